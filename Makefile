@@ -1,0 +1,51 @@
+# Two commands: `make run` (the full pipeline on configs/quick.yaml) and `make test`.
+# Both create .venv and install the package with its dependencies on first use.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+CONFIG ?= configs/quick.yaml
+export PREFECT_HOME ?= $(CURDIR)/.prefect
+export MLFLOW_TRACKING_URI ?= sqlite:///$(CURDIR)/mlruns/mlflow.db
+
+.PHONY: setup run smoke test test-fast lint format bench ui clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+run: setup  ## full pipeline on configs/quick.yaml (override with CONFIG=...)
+	$(BIN)/clusterte run $(CONFIG)
+
+smoke: setup
+	$(BIN)/clusterte run configs/smoke.yaml
+
+test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
+	$(BIN)/ruff check .
+	$(BIN)/pytest -q
+
+test-fast: setup
+	$(BIN)/pytest -q -m "not slow"
+
+lint: setup
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
+
+format: setup
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+bench: setup
+	$(BIN)/python benchmarks/sim.py
+	$(BIN)/python benchmarks/adapt.py
+	$(BIN)/python benchmarks/dp.py
+
+ui: setup  ## MLflow UI on http://127.0.0.1:5000
+	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) --host 127.0.0.1 --port 5000
+
+clean:
+	rm -rf outputs .prefect mlruns/mlflow.db mlruns/artifacts

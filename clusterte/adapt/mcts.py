@@ -1,0 +1,601 @@
+"""UCT planner with double progressive widening over a repertoire of walking policies.
+
+This is the planning half of RTE (Chatzilygeroudis et al., 2018, "Reset-free Trial-and-Error
+Learning for Robot Damage Recovery"): the robot stands at ``pose = (x, y, yaw)`` in a walled
+arena with box obstacles and must reach ``target = (tx, ty)``.  An action is a repertoire policy
+id ``a``; executing it moves the robot by a robot-frame displacement ``(dx, dy, dyaw)`` which the
+learned model predicts as the independent Gaussian ``N(mean[a], var[a])`` per dimension.
+
+The search is Monte-Carlo tree search with UCT and *double progressive widening* (DPW):
+
+* a state node visited ``N`` times may have ``ceil(pw_action_k * N**pw_action_alpha)`` action
+  children; actions are added in a goal-directed order (policies whose predicted mean end point
+  is closest to the target first, mean end points that collide last, plus a few random
+  policies) taken from a per-node preselection of ``n_candidates + n_random`` policies, so
+  per-node work is ``O(n_candidates)`` once the ``O(K)`` vectorised ranking is done;
+* an action node tried ``n`` times may have ``ceil(pw_outcome_k * n**pw_outcome_alpha)``
+  sampled outcome children; otherwise an existing outcome is revisited with probability
+  proportional to its visit count.
+
+Rewards: ``reward_reach`` when the end point is within ``arena.target_radius`` of the target
+(terminal), ``penalty_collision`` when the straight segment of the move leaves the arena or
+hits an obstacle (terminal, checked for a disc of radius ``arena.robot_radius``), otherwise
+``-step_cost``.  Returns are discounted with ``gamma``; leaves are valued with a goal-directed
+epsilon-greedy rollout up to a total horizon of ``max_depth`` steps.
+
+Everything is pure numpy + Python; all randomness comes from the ``numpy.random.Generator``
+passed to :func:`plan`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Arena",
+    "MCTSConfig",
+    "benchmark_decision",
+    "compose",
+    "greedy_action",
+    "plan",
+    "wrap_angle",
+]
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(a):
+    """Wrap angle(s) to [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + math.pi) % TWO_PI - math.pi
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % TWO_PI - math.pi
+
+
+def compose(pose, delta) -> np.ndarray:
+    """Pose composition ``pose ⊕ delta``.
+
+    ``pose``: (3,) or (N, 3) world poses (x, y, yaw); ``delta``: (3,) or (K, 3) robot-frame
+    displacements (dx, dy, dyaw).  Broadcasts like numpy (one pose with many deltas gives
+    (K, 3)).  Yaw is wrapped to [-pi, pi).
+    """
+    pose = np.asarray(pose, dtype=float)
+    delta = np.asarray(delta, dtype=float)
+    yaw = pose[..., 2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = delta[..., 0], delta[..., 1]
+    x = pose[..., 0] + c * dx - s * dy
+    y = pose[..., 1] + s * dx + c * dy
+    th = wrap_angle(yaw + delta[..., 2])
+    return np.stack(np.broadcast_arrays(x, y, th), axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Arena
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Arena:
+    """Rectangular walled arena with axis-aligned box obstacles ``(cx, cy, hx, hy)``
+    (centre and half extents).  The robot is a disc of radius ``robot_radius``."""
+
+    xmin: float
+    xmax: float
+    ymin: float
+    ymax: float
+    obstacles: tuple[tuple[float, float, float, float], ...] = ()
+    target_radius: float = 0.25
+    robot_radius: float = 0.15
+    _boxes: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        obs = tuple(tuple(float(v) for v in b) for b in self.obstacles)
+        for b in obs:
+            if len(b) != 4:
+                raise ValueError(f"obstacle must be (cx, cy, hx, hy), got {b}")
+        if not (self.xmin < self.xmax and self.ymin < self.ymax):
+            raise ValueError("arena bounds must satisfy xmin < xmax and ymin < ymax")
+        object.__setattr__(self, "obstacles", obs)
+        boxes = np.array(obs, dtype=float).reshape(-1, 4)
+        boxes.setflags(write=False)
+        object.__setattr__(self, "_boxes", boxes)
+
+    # ---- vectorised API ---------------------------------------------------------------------
+    def inside(self, xy, margin: float = 0.0) -> np.ndarray:
+        """True where the point(s) ``xy`` (..., 2) lie inside the walls shrunk by ``margin``."""
+        xy = np.asarray(xy, dtype=float)
+        x, y = xy[..., 0], xy[..., 1]
+        return (
+            (x - margin >= self.xmin)
+            & (x + margin <= self.xmax)
+            & (y - margin >= self.ymin)
+            & (y + margin <= self.ymax)
+        )
+
+    def collides(self, xy, radius: float | None = None) -> np.ndarray:
+        """True where a disc of ``radius`` (default ``robot_radius``) centred at ``xy`` (..., 2)
+        crosses a wall or overlaps an obstacle box."""
+        r = self.robot_radius if radius is None else float(radius)
+        xy = np.asarray(xy, dtype=float)
+        hit = ~self.inside(xy, r)
+        if len(self._boxes):
+            b = self._boxes
+            ex = np.maximum(np.abs(xy[..., 0, None] - b[:, 0]) - b[:, 2], 0.0)
+            ey = np.maximum(np.abs(xy[..., 1, None] - b[:, 1]) - b[:, 3], 0.0)
+            hit = hit | np.any(ex * ex + ey * ey < r * r, axis=-1)
+        return hit
+
+    def segment_collides(
+        self, p0, p1, radius: float | None = None, n_samples: int = 4
+    ) -> np.ndarray:
+        """True where the straight move from ``p0`` to ``p1`` (..., 2) collides, checked at
+        ``n_samples`` points ``p0 + t (p1 - p0)``, ``t = 1/n .. 1`` (the start is excluded)."""
+        p0 = np.asarray(p0, dtype=float)[..., :2]
+        p1 = np.asarray(p1, dtype=float)[..., :2]
+        t = np.arange(1, n_samples + 1, dtype=float) / n_samples
+        pts = p0[..., None, :] + t[:, None] * (p1 - p0)[..., None, :]
+        return np.any(self.collides(pts, radius), axis=-1)
+
+    # ---- scalar fast paths used inside the tree ---------------------------------------------
+    def _point_hits(self, x: float, y: float, r: float) -> bool:
+        if x - r < self.xmin or x + r > self.xmax or y - r < self.ymin or y + r > self.ymax:
+            return True
+        for cx, cy, hx, hy in self.obstacles:
+            ex = abs(x - cx) - hx
+            if ex >= r:
+                continue
+            ey = abs(y - cy) - hy
+            if ey >= r:
+                continue
+            if ex <= 0.0 or ey <= 0.0 or ex * ex + ey * ey < r * r:
+                return True
+        return False
+
+    def _segment_hits(self, x0: float, y0: float, x1: float, y1: float, n: int) -> bool:
+        r = self.robot_radius
+        if self._point_hits(x1, y1, r):
+            return True
+        ddx, ddy = x1 - x0, y1 - y0
+        for i in range(1, n):
+            t = i / n
+            if self._point_hits(x0 + t * ddx, y0 + t * ddy, r):
+                return True
+        return False
+
+
+# --------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MCTSConfig:
+    """Planner settings.  Defaults keep one decision at K = 2000 well under 0.3 s."""
+
+    iterations: int = 300
+    max_depth: int = 10  # total horizon (tree + rollout), in steps
+    c_uct: float = 1.0
+    gamma: float = 0.95
+    pw_action_k: float = 1.0
+    pw_action_alpha: float = 0.5
+    pw_outcome_k: float = 1.0
+    pw_outcome_alpha: float = 0.3
+    reward_reach: float = 1.0
+    penalty_collision: float = -5.0
+    step_cost: float = 0.02
+    n_candidates: int = 16  # best policies by predicted end point per node
+    n_random: int = 4  # extra random policies per node (interleaved)
+    rollout_epsilon: float = 0.05  # rollout picks a uniformly random policy with this prob.
+    segment_samples: int = 4  # collision checks along a move
+    time_budget_s: float | None = None  # optional wall-clock cap on the search
+
+    def __post_init__(self):
+        if self.iterations < 1 or self.max_depth < 1:
+            raise ValueError("iterations and max_depth must be >= 1")
+        if not (0.0 < self.gamma <= 1.0):
+            raise ValueError("gamma must be in (0, 1]")
+        if self.n_candidates < 1 or self.n_random < 0 or self.segment_samples < 1:
+            raise ValueError("n_candidates >= 1, n_random >= 0, segment_samples >= 1")
+
+
+# --------------------------------------------------------------------------------------------
+# Search internals
+# --------------------------------------------------------------------------------------------
+
+
+class _Stream:
+    """Buffered draws from a Generator (Python floats are much cheaper inside the tree)."""
+
+    __slots__ = ("rng", "_z", "_zi", "_u", "_ui", "chunk")
+
+    def __init__(self, rng: np.random.Generator, chunk: int):
+        self.rng = rng
+        self.chunk = max(256, int(chunk))
+        self._z: list[float] = []
+        self._zi = 0
+        self._u: list[float] = []
+        self._ui = 0
+
+    def normal(self) -> float:
+        if self._zi >= len(self._z):
+            self._z = self.rng.standard_normal(self.chunk).tolist()
+            self._zi = 0
+        v = self._z[self._zi]
+        self._zi += 1
+        return v
+
+    def uniform(self) -> float:
+        if self._ui >= len(self._u):
+            self._u = self.rng.random(self.chunk).tolist()
+            self._ui = 0
+        v = self._u[self._ui]
+        self._ui += 1
+        return v
+
+
+class _State:
+    __slots__ = (
+        "x",
+        "y",
+        "yaw",
+        "n",
+        "reward",
+        "terminal",
+        "actions",
+        "cands",
+        "ci",
+        "visits",
+        "seen",
+        "ext",
+    )
+
+    def __init__(self, x, y, yaw, reward=0.0, terminal=False):
+        self.x = x
+        self.y = y
+        self.yaw = yaw
+        self.n = 0  # times simulate() passed through this state
+        self.visits = 0  # times chosen as an outcome (for DPW revisit sampling)
+        self.reward = reward  # reward of the transition into this state
+        self.terminal = terminal
+        self.actions: list[_Action] = []
+        self.cands: list[int] | None = None  # ordered candidate actions (lazy)
+        self.ci = 0  # next candidate to add as an action child
+        self.seen: set[int] | None = None
+        self.ext = 0
+
+
+class _Action:
+    __slots__ = ("a", "n", "w", "outcomes", "det")
+
+    def __init__(self, a: int, det: bool):
+        self.a = a
+        self.n = 0
+        self.w = 0.0
+        self.outcomes: list[_State] = []
+        self.det = det  # zero variance: a single outcome child suffices
+
+
+class _Search:
+    def __init__(self, target, mean, var, arena: Arena, cfg: MCTSConfig, rng):
+        self.cfg = cfg
+        self.arena = arena
+        self.rng = rng
+        self.tx = float(target[0])
+        self.ty = float(target[1])
+        self.r2 = float(arena.target_radius) ** 2
+        mean = np.asarray(mean, dtype=float)
+        var = np.asarray(var, dtype=float)
+        if mean.ndim != 2 or mean.shape[1] != 3 or var.shape != mean.shape:
+            raise ValueError(f"mean and var must both be (K, 3), got {mean.shape}, {var.shape}")
+        std = np.sqrt(np.maximum(var, 0.0))
+        self.K = mean.shape[0]
+        self.mxy = np.ascontiguousarray(mean[:, :2])
+        self.m2 = np.einsum("ij,ij->i", self.mxy, self.mxy)
+        self.mean_l = mean.tolist()
+        self.std_l = std.tolist()
+        self.det_l = (std.max(axis=1) == 0.0).tolist()
+        self.stream = _Stream(rng, 3 * cfg.iterations * cfg.max_depth)
+        self.n_pre = min(self.K, cfg.n_candidates)
+
+    # ---- helpers ------------------------------------------------------------------------
+    def _local_target(self, x, y, yaw):
+        c, s = math.cos(yaw), math.sin(yaw)
+        ddx, ddy = self.tx - x, self.ty - y
+        return c * ddx + s * ddy, -s * ddx + c * ddy
+
+    def _scores(self, x, y, yaw) -> np.ndarray:
+        """Squared distance (up to a constant) of every policy's mean end point to the target."""
+        lx, ly = self._local_target(x, y, yaw)
+        return self.m2 - self.mxy @ np.array((2.0 * lx, 2.0 * ly))
+
+    def _mean_hits(self, x, y, yaw, a) -> bool:
+        m = self.mean_l[a]
+        c, s = math.cos(yaw), math.sin(yaw)
+        x1 = x + c * m[0] - s * m[1]
+        y1 = y + s * m[0] + c * m[1]
+        return self.arena._segment_hits(x, y, x1, y1, self.cfg.segment_samples)
+
+    def _extend_candidates(self, node: _State) -> bool:
+        """Append the next goal-directed batch to ``node.cands``: the ``n_candidates`` unseen
+        policies whose predicted mean end points are closest to the target (colliding means
+        last) with ``n_random`` random unseen policies interleaved.  Returns False when every
+        policy is already a candidate."""
+        cfg = self.cfg
+        K = self.K
+        if node.cands is None:
+            node.cands, node.seen, node.ext = [], set(), 0
+        seen = node.seen
+        if len(seen) >= K:
+            return False
+        n = self.n_pre
+        sc = self._scores(node.x, node.y, node.yaw)
+        pool = min(K, len(seen) + 3 * n)
+        idx = np.argpartition(sc, pool - 1)[:pool] if pool < K else np.arange(K)
+        idx = idx[np.argsort(sc[idx], kind="stable")].tolist()
+        free, blocked = [], []
+        for a in idx:
+            if a in seen:
+                continue
+            (blocked if self._mean_hits(node.x, node.y, node.yaw, a) else free).append(a)
+            if len(free) >= n:
+                break
+        batch = free + blocked[: max(0, n - len(free))]
+        seen.update(batch)
+        if cfg.n_random > 0 and len(seen) < K:
+            extra = []
+            for a in self.rng.integers(0, K, size=3 * cfg.n_random).tolist():
+                if a not in seen:
+                    seen.add(a)
+                    extra.append(a)
+                    if len(extra) == cfg.n_random:
+                        break
+            if extra and batch:
+                stride = max(2, len(batch) // len(extra))
+                out, ei = [], 0
+                for i, a in enumerate(batch):
+                    out.append(a)
+                    if (i + 1) % stride == 0 and ei < len(extra):
+                        out.append(extra[ei])
+                        ei += 1
+                out.extend(extra[ei:])
+                batch = out
+            else:
+                batch = batch + extra
+        node.cands.extend(batch)
+        node.ext += 1
+        return bool(batch)
+
+    def _step(self, x, y, yaw, a):
+        """Sample an outcome of policy ``a`` from (x, y, yaw): new pose, reward, terminal."""
+        m = self.mean_l[a]
+        sd = self.std_l[a]
+        st = self.stream
+        if self.det_l[a]:
+            ddx, ddy, dth = m
+        else:
+            ddx = m[0] + sd[0] * st.normal()
+            ddy = m[1] + sd[1] * st.normal()
+            dth = m[2] + sd[2] * st.normal()
+        c, s = math.cos(yaw), math.sin(yaw)
+        x1 = x + c * ddx - s * ddy
+        y1 = y + s * ddx + c * ddy
+        yaw1 = _wrap(yaw + dth)
+        cfg = self.cfg
+        if self.arena._segment_hits(x, y, x1, y1, cfg.segment_samples):
+            return x1, y1, yaw1, cfg.penalty_collision, True
+        ex, ey = x1 - self.tx, y1 - self.ty
+        if ex * ex + ey * ey <= self.r2:
+            return x1, y1, yaw1, cfg.reward_reach, True
+        return x1, y1, yaw1, -cfg.step_cost, False
+
+    def _rollout_action(self, x, y, yaw) -> int:
+        st = self.stream
+        if st.uniform() < self.cfg.rollout_epsilon:
+            return min(int(st.uniform() * self.K), self.K - 1)
+        sc = self._scores(x, y, yaw)
+        a = int(np.argmin(sc))
+        if not self._mean_hits(x, y, yaw, a):
+            return a
+        m = min(self.K, 16)
+        idx = np.argpartition(sc, m - 1)[:m] if m < self.K else np.arange(self.K)
+        for b in idx[np.argsort(sc[idx])].tolist():
+            if not self._mean_hits(x, y, yaw, b):
+                return b
+        return min(int(st.uniform() * self.K), self.K - 1)
+
+    def _rollout(self, x, y, yaw, steps: int) -> float:
+        g = self.cfg.gamma
+        ret, disc = 0.0, 1.0
+        for _ in range(steps):
+            a = self._rollout_action(x, y, yaw)
+            x, y, yaw, r, term = self._step(x, y, yaw, a)
+            ret += disc * r
+            if term:
+                break
+            disc *= g
+        return ret
+
+    # ---- tree ---------------------------------------------------------------------------
+    def simulate(self, node: _State, depth: int) -> float:
+        """One UCT descent from ``node`` (non-terminal) at ``depth``; returns the discounted
+        return from ``node`` onward."""
+        cfg = self.cfg
+        if depth >= cfg.max_depth:
+            return 0.0
+        node.n += 1
+        # progressive widening over actions
+        limit = math.ceil(cfg.pw_action_k * node.n**cfg.pw_action_alpha)
+        if len(node.actions) < limit and (
+            (node.cands is not None and node.ci < len(node.cands)) or self._extend_candidates(node)
+        ):
+            a = node.cands[node.ci]
+            node.ci += 1
+            node.actions.append(_Action(a, self.det_l[a]))
+        # UCT selection
+        best, best_u = None, -math.inf
+        logn = math.log(node.n)
+        c = cfg.c_uct
+        for act in node.actions:
+            if act.n == 0:
+                best = act
+                break
+            u = act.w / act.n + c * math.sqrt(logn / act.n)
+            if u > best_u:
+                best, best_u = act, u
+        act = best
+        # progressive widening over outcomes
+        olimit = 1 if act.det else math.ceil(cfg.pw_outcome_k * (act.n + 1) ** cfg.pw_outcome_alpha)
+        if len(act.outcomes) < olimit:
+            x1, y1, yaw1, r, term = self._step(node.x, node.y, node.yaw, act.a)
+            child = _State(x1, y1, yaw1, r, term)
+            child.visits = 1
+            act.outcomes.append(child)
+            if term:
+                v = r
+            else:
+                left = cfg.max_depth - depth - 1
+                v = r + cfg.gamma * self._rollout(x1, y1, yaw1, left)
+                child.n = 1  # the rollout counts as the child's first visit
+        else:
+            outs = act.outcomes
+            if len(outs) == 1:
+                child = outs[0]
+            else:
+                u = self.stream.uniform() * act.n
+                acc = 0
+                child = outs[-1]
+                for o in outs:
+                    acc += o.visits
+                    if u < acc:
+                        child = o
+                        break
+            child.visits += 1
+            v = child.reward
+            if not child.terminal:
+                v += cfg.gamma * self.simulate(child, depth + 1)
+        act.n += 1
+        act.w += v
+        return v
+
+
+def _root_choice(root: _State) -> int:
+    best = max(root.actions, key=lambda a: (a.n, a.w / a.n if a.n else -math.inf))
+    return int(best.a)
+
+
+def plan(
+    pose,
+    target,
+    mean,
+    var,
+    arena: Arena,
+    cfg: MCTSConfig | None = None,
+    rng: np.random.Generator | None = None,
+    return_stats: bool = False,
+):
+    """Choose the repertoire policy to execute next.
+
+    ``pose`` (3,) world pose, ``target`` (2,), ``mean``/``var`` (K, 3) predicted robot-frame
+    outcome moments, ``rng`` an explicit ``numpy.random.Generator``.  Returns the most-visited
+    root action (ties broken by mean value); with ``return_stats=True`` returns
+    ``(action, stats)`` where stats holds per-root-action visits/values and the run time.
+    """
+    cfg = MCTSConfig() if cfg is None else cfg
+    if rng is None:
+        raise ValueError("plan() needs an explicit numpy Generator (rng=np.random.default_rng(s))")
+    t0 = time.perf_counter()
+    s = _Search(target, mean, var, arena, cfg, rng)
+    root = _State(float(pose[0]), float(pose[1]), float(pose[2]))
+    deadline = None if cfg.time_budget_s is None else t0 + cfg.time_budget_s
+    it = 0
+    for it in range(1, cfg.iterations + 1):  # noqa: B007
+        s.simulate(root, 0)
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+    a = _root_choice(root)
+    if not return_stats:
+        return a
+    stats = {
+        "iterations": it,
+        "seconds": time.perf_counter() - t0,
+        "root_actions": [x.a for x in root.actions],
+        "root_visits": [x.n for x in root.actions],
+        "root_values": [x.w / x.n if x.n else float("nan") for x in root.actions],
+    }
+    return a, stats
+
+
+def greedy_action(pose, target, mean, arena: Arena, segment_samples: int = 4) -> int:
+    """One-step baseline: the policy whose predicted mean end point is closest to ``target``
+    among those whose mean move does not collide (closest overall if all collide)."""
+    mean = np.asarray(mean, dtype=float)
+    ends = compose(np.asarray(pose, dtype=float), mean)
+    d2 = np.sum((ends[:, :2] - np.asarray(target, dtype=float)[:2]) ** 2, axis=1)
+    hits = arena.segment_collides(
+        np.asarray(pose, dtype=float)[:2], ends[:, :2], n_samples=segment_samples
+    )
+    if np.all(hits):
+        return int(np.argmin(d2))
+    return int(np.argmin(np.where(hits, np.inf, d2)))
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------------------------
+
+
+def synthetic_repertoire(K: int, rng: np.random.Generator, radius: float = 0.5):
+    """Synthetic (mean, var): end points uniform over a disc of ``radius``, yaw in ±0.6 rad,
+    per-dim std between 1 and 8 cm (yaw 0.02–0.15 rad)."""
+    r = radius * np.sqrt(rng.random(K))
+    th = rng.uniform(-math.pi, math.pi, K)
+    mean = np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-0.6, 0.6, K)], axis=1)
+    std = np.stack(
+        [rng.uniform(0.01, 0.08, K), rng.uniform(0.01, 0.08, K), rng.uniform(0.02, 0.15, K)],
+        axis=1,
+    )
+    return mean, std**2
+
+
+def benchmark_decision(K: int = 2000, seeds: int = 5, cfg: MCTSConfig | None = None) -> dict:
+    """Time single decisions at ``cfg`` (default config) on synthetic repertoires in a 4 m x 4 m
+    arena with two obstacles, target ~1.8 m away (several steps)."""
+    cfg = MCTSConfig() if cfg is None else cfg
+    arena = Arena(-2.0, 2.0, -2.0, 2.0, obstacles=((0.0, 0.6, 0.3, 0.3), (-0.8, -0.6, 0.25, 0.4)))
+    pose = np.array([-1.2, 0.0, 0.3])
+    target = np.array([0.6, 1.2])
+    times, actions = [], []
+    # warm-up (imports, caches)
+    wm, wv = synthetic_repertoire(K, np.random.default_rng(12345))
+    plan(pose, target, wm, wv, arena, cfg, np.random.default_rng(0))
+    for sd in range(seeds):
+        rng = np.random.default_rng(sd)
+        mean, var = synthetic_repertoire(K, rng)
+        t0 = time.perf_counter()
+        a = plan(pose, target, mean, var, arena, cfg, rng)
+        times.append(time.perf_counter() - t0)
+        actions.append(a)
+    ms = 1e3 * np.asarray(times)
+    return {
+        "K": K,
+        "seeds": seeds,
+        "iterations": cfg.iterations,
+        "max_depth": cfg.max_depth,
+        "n_candidates": cfg.n_candidates,
+        "ms_per_decision_median": float(np.median(ms)),
+        "ms_per_decision_mean": float(ms.mean()),
+        "ms_per_decision_max": float(ms.max()),
+        "us_per_iteration_median": float(1e3 * np.median(ms) / cfg.iterations),
+        "actions": actions,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    for k in (500, 2000):
+        print(benchmark_decision(K=k))

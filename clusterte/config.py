@@ -1,0 +1,195 @@
+"""Pydantic models of the YAML experiment configs (configs/*.yaml).
+
+Every section forbids unknown keys, so a typo is an error naming the file and the key.
+Paths inside a config (condition files) are relative to the config file's directory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from clusterte.sim.conditions import (
+    ConditionDistribution,
+    ConditionSpec,
+    ConfigFileError,
+    format_validation_error,
+    load_condition_list,
+    load_distribution,
+    read_yaml,
+)
+from clusterte.sim.world import SimSettings
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimConfig(_Section):
+    timestep: float = Field(1 / 120, ge=1 / 2000, le=1 / 50)
+    solver_iterations: int = Field(20, ge=1, le=500)
+    policy_duration: float = Field(3.0, gt=0, le=10)
+    settle_duration: float = Field(1.0, ge=0, le=5)
+    servo_gain: float = Field(10.0, gt=0, le=200)
+
+    def settings(self) -> SimSettings:
+        return SimSettings(**self.model_dump())
+
+
+class RepertoireConfig(_Section):
+    niches: int = Field(500, ge=4, le=20000)
+    initial_random: int = Field(200, ge=1)
+    batch_size: int = Field(64, ge=1, le=4096)
+    batches: int = Field(40, ge=0)
+    sigma_iso: float = Field(0.01, gt=0)
+    sigma_line: float = Field(0.2, ge=0)
+    descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.6), (-0.6, 0.6))
+    checkpoint_every: int = Field(5, ge=1)
+    cvt_samples: int = Field(20000, ge=100)
+
+
+class ConditionsConfig(_Section):
+    distribution: str = "conditions/evaluation.yaml"
+    n_conditions: int = Field(16, ge=1, le=1000)
+    n_heldout: int = Field(4, ge=0, le=200)
+
+
+class BasisConfig(_Section):
+    rank: int | None = Field(None, ge=0)
+    explained_variance: float = Field(0.9, gt=0, le=1)
+
+
+class KernelConfig(_Section):
+    kind: Literal["matern52", "se"] = "matern52"
+    lengthscale: float = Field(0.1, gt=0)
+    signal_var: float = Field(0.01, gt=0)
+    noise_var: float = Field(0.001, gt=0)
+
+
+class ArenaConfig(_Section):
+    bounds: tuple[float, float, float, float] = (-1.5, 1.5, -1.5, 1.5)
+    obstacles: tuple[tuple[float, float, float, float], ...] = ()
+    n_targets: int = Field(5, ge=1)
+    max_actions_per_target: int = Field(10, ge=1)
+    target_radius: float = Field(0.25, gt=0)
+    target_min_distance: float = Field(0.5, ge=0)
+
+
+class MCTSSettings(_Section):
+    iterations: int = Field(300, ge=1)
+    max_depth: int = Field(6, ge=1)
+    c_uct: float = Field(1.0, ge=0)
+    gamma: float = Field(0.9, gt=0, le=1)
+
+
+class RTEConfig(_Section):
+    """RTE's GP: input = the 2-D intact descriptor, fixed isotropic SE kernel."""
+
+    kernel: KernelConfig = KernelConfig(
+        kind="se", lengthscale=0.1, signal_var=0.01, noise_var=0.0001
+    )
+
+
+class FleetConfig(_Section):
+    world: str = "conditions/world.yaml"
+    n_robots: int = Field(40, ge=1)
+    batch_size: int = Field(8, ge=1)
+    agent: Literal["rte", "proposed", "auto"] = "rte"
+
+
+class ClusteringConfig(_Section):
+    features: Literal["descriptor", "svd"] = "descriptor"
+    p0: float = Field(0.005, gt=0, lt=1)
+    n0: int = Field(1000, ge=2)
+    sweeps: int = Field(10, ge=1)
+    burn_in: int = Field(2, ge=0)
+    kernel: KernelConfig = KernelConfig()
+    mle_restarts: int = Field(1, ge=0)
+    coefficient_prior_var: float = Field(1.0, gt=0)
+    schedule_cron: str = "0 * * * *"
+
+    @model_validator(mode="after")
+    def _burn(self) -> ClusteringConfig:
+        if self.burn_in >= self.sweeps:
+            raise ValueError(
+                f"burn_in ({self.burn_in}) must be smaller than sweeps ({self.sweeps})"
+            )
+        return self
+
+
+class EvaluationConfig(_Section):
+    n_seen: int = Field(10, ge=0)
+    novel: str | None = "conditions/novel.yaml"
+    methods: tuple[
+        Literal["no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle"], ...
+    ] = (
+        "no_adapt",
+        "rte",
+        "aprol",
+        "sim_mixture",
+        "proposed",
+        "oracle",
+    )
+    collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
+    intact_prior_weight: float = Field(0.05, ge=0, lt=1)
+    bootstrap: int = Field(2000, ge=100)
+
+
+class ExperimentConfig(_Section):
+    name: str
+    seed: int = 0
+    workers: int = Field(2, ge=1, le=256)
+    sim: SimConfig = SimConfig()
+    repertoire: RepertoireConfig = RepertoireConfig()
+    conditions: ConditionsConfig = ConditionsConfig()
+    basis: BasisConfig = BasisConfig()
+    rte: RTEConfig = RTEConfig()
+    arena: ArenaConfig = ArenaConfig()
+    mcts: MCTSSettings = MCTSSettings()
+    fleet: FleetConfig = FleetConfig()
+    clustering: ClusteringConfig = ClusteringConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    output_dir: str = "outputs"
+    source: str = Field("", exclude=True, description="the file this config was read from")
+
+    def resolve(self, relative: str) -> Path:
+        return (Path(self.source).parent / relative).resolve() if self.source else Path(relative)
+
+    def evaluation_distribution(self) -> ConditionDistribution:
+        return load_distribution(self.resolve(self.conditions.distribution))
+
+    def world_distribution(self) -> ConditionDistribution:
+        return load_distribution(self.resolve(self.fleet.world))
+
+    def novel_conditions(self) -> list[ConditionSpec]:
+        if not self.evaluation.novel:
+            return []
+        return load_condition_list(self.resolve(self.evaluation.novel))
+
+    def section_hash(self, *sections: str) -> str:
+        """Content hash of some sections (and the condition files they point to)."""
+        data = {s: self.model_dump(mode="json")[s] for s in sections}
+        for s, key in (("conditions", "distribution"), ("fleet", "world"), ("evaluation", "novel")):
+            if s in sections and data[s].get(key):
+                path = self.resolve(data[s][key])
+                data[s][key + "_content"] = path.read_text() if path.is_file() else None
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """Read and validate an experiment config, and the condition files it references."""
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigFileError(f"{path}: expected a mapping at the top level")
+    try:
+        cfg = ExperimentConfig.model_validate({**data, "source": str(Path(path).resolve())})
+    except ValidationError as err:
+        raise ConfigFileError(format_validation_error(path, err)) from None
+    cfg.evaluation_distribution()
+    cfg.world_distribution()
+    cfg.novel_conditions()
+    return cfg

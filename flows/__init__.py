@@ -1,0 +1,1 @@
+"""Prefect flows: composition only. Each flow owns its MLflow run."""
