@@ -64,10 +64,18 @@ class BasisConfig(_Section):
 
 
 class KernelConfig(_Section):
+    """A kernel per output dim (dx, dy, dyaw): shared length scale, per-dim variances."""
+
     kind: Literal["matern52", "se"] = "matern52"
     lengthscale: float = Field(0.1, gt=0)
-    signal_var: float = Field(0.01, gt=0)
-    noise_var: float = Field(0.001, gt=0)
+    signal_var: tuple[float, float, float] = (0.01, 0.01, 0.1)
+    noise_var: tuple[float, float, float] = (1e-4, 1e-4, 1e-3)
+
+    @model_validator(mode="after")
+    def _positive(self) -> KernelConfig:
+        if min(self.signal_var) <= 0 or min(self.noise_var) <= 0:
+            raise ValueError("signal_var and noise_var must be positive")
+        return self
 
 
 class ArenaConfig(_Section):
@@ -89,9 +97,7 @@ class MCTSSettings(_Section):
 class RTEConfig(_Section):
     """RTE's GP: input = the 2-D intact descriptor, fixed isotropic SE kernel."""
 
-    kernel: KernelConfig = KernelConfig(
-        kind="se", lengthscale=0.1, signal_var=0.01, noise_var=0.0001
-    )
+    kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.1)
 
 
 class FleetConfig(_Section):

@@ -157,9 +157,13 @@ class DPConfig:
         :func:`default_kernels_for`.
     lengthscale_bounds, signal_var_bounds, noise_var_bounds : MLE box bounds (natural units).
     mle_restarts : random L-BFGS-B restarts per kernel fit (besides the warm start).
-    mle_max_experiences : if set, each kernel MLE uses at most this many member experiences
-        (a seeded random subset); None = all.
+    mle_max_experiences : each kernel MLE uses at most this many member experiences (those
+        with the lowest of a fixed seeded random priority, so the subset is stable while the
+        membership is); None = all. Keeps the per-sweep MLE cost bounded as clusters grow
+        (256 blocks of ~20 observations pin down q + 2 hyperparameters well).
     fit_kernels : refit kernels at the end of each sweep (False keeps the defaults).
+    kernel_tol : a refitted kernel whose log-hyperparameters all moved by less than this
+        keeps the previous kernel (so its cached statistics are reused).
     coef_prior_scale : ``scale`` of :func:`clusterte.priors.coefficient_prior_variance`.
     coef_prior_var : explicit coefficient prior variance (overrides the scale rule).
     new_cluster_likelihood : "marginal" (default): a new cluster's likelihood integrates its
@@ -182,8 +186,9 @@ class DPConfig:
     signal_var_bounds: tuple[float, float] = (1e-6, 1e2)
     noise_var_bounds: tuple[float, float] = (1e-8, 1e1)
     mle_restarts: int = 0
-    mle_max_experiences: int | None = None
+    mle_max_experiences: int | None = 256
     fit_kernels: bool = True
+    kernel_tol: float = 1e-3
     coef_prior_scale: float = 2.0
     coef_prior_var: float | None = None
     new_cluster_likelihood: str = "marginal"
@@ -254,6 +259,7 @@ class _Sampler:
             blocks.intact, blocks.vectors, sim_outcomes, cfg.coef_prior_scale, cfg.coef_prior_var
         )
         self.prec = 1.0 / self.prior_var
+        self.prec_eye = self.prec[:, :, None] * np.eye(self.R)
         self.cond_alpha = condition_coefficients(blocks.intact, blocks.vectors, sim_outcomes)
         kernels = cfg.default_kernels or default_kernels_for(
             blocks.features, blocks.intact, sim_outcomes, cfg.kernel_kind
@@ -272,6 +278,9 @@ class _Sampler:
         self.new_ll = new_ll.max(axis=1)
         self.new_src = new_ll.argmax(axis=1)
         self.assign = np.full(self.E, -1, dtype=np.int64)
+        # fixed random priorities: a capped kernel MLE uses a subset that is stable while
+        # the membership is, so warm-started kernels converge and statistics get reused
+        self.priority = rng.random(self.E)
         self.cap = 0
         self._grow(8)
 
@@ -313,7 +322,9 @@ class _Sampler:
         self.stc = np.stack([s.c for s in stats], axis=1)
 
     def _solve(self, z: int) -> None:
-        self.alpha[z] = solve_coefficients(self.SA[z], self.Sb[z], self.prior_var, self.center[z])
+        # == solve_coefficients(SA, Sb, prior_var, center), minus the per-call overhead
+        rhs = self.Sb[z] + self.prec * self.center[z]
+        self.alpha[z] = np.linalg.solve(self.SA[z] + self.prec_eye, rhs[:, :, None])[:, :, 0]
 
     def _add(self, e: int, z: int) -> None:
         k = self.kid[z]
@@ -358,6 +369,7 @@ class _Sampler:
         """Resample ``z_e`` (seed eq. 22). Returns True if the assignment changed."""
         z_old = int(self.assign[e])
         if z_old >= 0:
+            saved = (self.SA[z_old].copy(), self.Sb[z_old].copy(), self.alpha[z_old].copy())
             self._remove(e, z_old)
         act = self.active()
         k = self.kid[act]
@@ -371,6 +383,11 @@ class _Sampler:
         cum = np.cumsum(p)
         j = int(np.searchsorted(cum, self.rng.random() * cum[-1], side="right"))
         j = min(j, act.size)
+        if j < act.size and act[j] == z_old:  # stays: restore instead of re-solving
+            self.SA[z_old], self.Sb[z_old], self.alpha[z_old] = saved
+            self.N[z_old] += 1
+            self.assign[e] = z_old
+            return False
         z = self._open(int(self.new_src[e])) if j == act.size else int(act[j])
         self._add(e, z)
         return z != z_old
@@ -429,8 +446,8 @@ class _Sampler:
         new_sets: dict[int, tuple] = {}
         for z, idx in members.items():
             fit_idx = idx
-            if cap is not None and idx.size > cap:
-                fit_idx = np.sort(self.rng.choice(idx, size=cap, replace=False))
+            if cap is not None and idx.size > cap:  # the cap members of lowest priority
+                fit_idx = np.sort(idx[np.argsort(self.priority[idx], kind="stable")[:cap]])
             old = self.kernel_sets[self.kid[z]]
             ks = []
             for d in range(D_OUT):
@@ -438,17 +455,21 @@ class _Sampler:
                 if not rb:
                     ks.append(old[d])
                     continue
-                ks.append(
-                    fit_kernel(
-                        self.cfg.kernel_kind,
-                        Xb,
-                        rb,
-                        theta0=old[d].theta,
-                        bounds=self.bounds,
-                        n_restarts=self.cfg.mle_restarts,
-                        rng=self.rng,
-                    )
+                k_new = fit_kernel(
+                    self.cfg.kernel_kind,
+                    Xb,
+                    rb,
+                    theta0=old[d].theta,
+                    bounds=self.bounds,
+                    n_restarts=self.cfg.mle_restarts,
+                    rng=self.rng,
                 )
+                if (
+                    k_new.kind == old[d].kind
+                    and np.max(np.abs(k_new.theta - old[d].theta)) < self.cfg.kernel_tol
+                ):
+                    k_new = old[d]  # negligible change: keep it, reuse cached statistics
+                ks.append(k_new)
             new_sets[z] = tuple(ks)
         seconds = time.perf_counter() - t0
         sets = [self.default]
@@ -584,8 +605,8 @@ def gibbs_cluster(
     -------
     model : ClusterModel of the best state
     trace : one record per sweep: ``sweep``, ``log_prob``, ``log_prior``, ``log_lik``,
-        ``n_clusters``, ``changed`` (moves that changed an assignment), ``seconds``,
-        ``seconds_kernels``
+        ``n_clusters``, ``changed`` (moves that changed an assignment), ``seconds`` (whole
+        sweep), ``seconds_moves`` (Gibbs moves), ``seconds_kernels`` (kernel MLE)
     """
     cfg = config or DPConfig()
     with _blas_limit(cfg.blas_threads):
@@ -686,6 +707,7 @@ def _gibbs_cluster(
                 "n_clusters": int(sampler.active().size),
                 "changed": 0,
                 "seconds": time.perf_counter() - t0,
+                "seconds_moves": 0.0,
                 "seconds_kernels": tk,
             }
         )
@@ -695,6 +717,7 @@ def _gibbs_cluster(
         changed = 0
         for e in rng.permutation(blocks.E):
             changed += sampler.step(int(e))
+        t_moves = time.perf_counter() - t0
         tk = sampler.refit(cfg.fit_kernels)
         lj, lp, lik = sampler.joint()
         rec = {
@@ -705,6 +728,7 @@ def _gibbs_cluster(
             "n_clusters": int(sampler.active().size),
             "changed": int(changed),
             "seconds": time.perf_counter() - t0,
+            "seconds_moves": t_moves,
             "seconds_kernels": tk,
         }
         trace.append(rec)
@@ -716,9 +740,7 @@ def _gibbs_cluster(
     assert best is not None or blocks.E == 0 or cfg.sweeps == 0
     if best is None:
         best = (0.0, sampler.snapshot(), None)
-    model = _build_model(
-        best[1], blocks, sampler, cfg, trace, best[2], repertoire_id, feature_spec
-    )
+    model = _build_model(best[1], blocks, sampler, cfg, trace, best[2], repertoire_id, feature_spec)
     return model, trace
 
 

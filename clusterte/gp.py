@@ -198,8 +198,9 @@ class GaussianProcess:
         if not np.all(np.isfinite(prior_mean)):
             raise ValueError("prior_mean contains non-finite values")
         self.kernel = kernel
-        self.X_all = X_all
-        self.prior_mean = prior_mean
+        self.X_all, self.prior_mean = X_all.copy(), prior_mean.copy()  # private, read-only
+        self.X_all.setflags(write=False)
+        self.prior_mean.setflags(write=False)
         self._Xs = X_all / kernel.lengthscales  # scaled inputs
         self.reset()
 
@@ -389,7 +390,7 @@ class Blocks:
 def pack_blocks(
     X_blocks: list[np.ndarray], r_blocks: list[np.ndarray], slack: float = 0.25
 ) -> Blocks:
-    """Validate blocks and stack them into groups whose sizes differ by at most ``slack``.
+    """Validate blocks and stack them into groups whose sizes differ by a factor <= 1 + slack.
 
     Parameters
     ----------

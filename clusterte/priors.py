@@ -181,24 +181,28 @@ def condition_coefficients(
 ) -> np.ndarray:
     """Basis coefficients of the simulated conditions, shape (M + 1, 3, r + 1).
 
-    Row 0 is the intact condition (all zeros); row ``m >= 1`` is the least-squares fit of
-    ``sim_outcomes[m - 1] - intact`` on ``[vectors[d]^T, 1]`` (exact when the shift lies in
-    the basis span, e.g. when ``vectors`` is the full-rank SVD of these shifts).
+    Row 0 is the intact condition (all zeros). Row ``m >= 1`` projects the shift
+    ``sim_outcomes[m - 1] - intact`` on the basis (least squares on ``vectors[d]^T``; for
+    orthonormal SVD vectors these are ``u_mj s_j``), and the offset is the mean of what the
+    basis leaves. Exact when the shift lies in the basis span (e.g. a full-rank SVD of these
+    shifts).
     """
     intact, vectors = _check_basis(intact, vectors)
     sim = np.asarray(sim_outcomes, dtype=float)
     if sim.ndim != 3 or sim.shape[1:] != intact.shape:
         raise ValueError(f"sim_outcomes must have shape (M, {intact.shape}); got {sim.shape}")
-    M, K = sim.shape[0], intact.shape[0]
+    M = sim.shape[0]
     r = vectors.shape[1]
     out = np.zeros((M + 1, D_OUT, r + 1))
     if M == 0:
         return out
     for d in range(D_OUT):
-        Phi = np.concatenate([vectors[d].T, np.ones((K, 1))], axis=1)  # (K, R)
         shifts = (sim[:, :, d] - intact[:, d]).T  # (K, M)
-        coef, *_ = np.linalg.lstsq(Phi, shifts, rcond=None)
-        out[1:, d] = coef.T
+        if r:
+            coef, *_ = np.linalg.lstsq(vectors[d].T, shifts, rcond=None)  # (r, M)
+            out[1:, d, :r] = coef.T
+            shifts = shifts - vectors[d].T @ coef
+        out[1:, d, r] = shifts.mean(axis=0)
     return out
 
 

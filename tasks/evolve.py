@@ -58,7 +58,9 @@ def run_map_elites(
 
     def on_batch(me, stats):
         now = time.perf_counter()
-        me.history[-1]["evals_per_second"] = (stats.evaluations - clock["evals"]) / max(now - clock["t"], 1e-9)
+        me.history[-1]["evals_per_second"] = (stats.evaluations - clock["evals"]) / max(
+            now - clock["t"], 1e-9
+        )
         clock.update(t=now, evals=stats.evaluations)
         bar.update(1)
         logger.info(

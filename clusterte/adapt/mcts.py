@@ -192,6 +192,7 @@ class MCTSConfig:
     n_candidates: int = 16  # best policies by predicted end point per node
     n_random: int = 4  # extra random policies per node (interleaved)
     rollout_epsilon: float = 0.05  # rollout picks a uniformly random policy with this prob.
+    rollout_noise: bool = False  # rollouts follow mean outcomes (tree nodes always sample)
     segment_samples: int = 4  # collision checks along a move
     time_budget_s: float | None = None  # optional wall-clock cap on the search
 
@@ -302,6 +303,7 @@ class _Search:
         self.det_l = (std.max(axis=1) == 0.0).tolist()
         self.stream = _Stream(rng, 3 * cfg.iterations * cfg.max_depth)
         self.n_pre = min(self.K, cfg.n_candidates)
+        self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
     # ---- helpers ------------------------------------------------------------------------
     def _local_target(self, x, y, yaw):
@@ -321,11 +323,38 @@ class _Search:
         y1 = y + s * m[0] + c * m[1]
         return self.arena._segment_hits(x, y, x1, y1, self.cfg.segment_samples)
 
+    def _free(self, x, y, yaw, idx: np.ndarray) -> np.ndarray:
+        """Vectorised: True where the mean move of policy ``idx[i]`` from (x, y, yaw) is free."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        m = self.mxy[idx]
+        ex = c * m[:, 0] - s * m[:, 1]
+        ey = s * m[:, 0] + c * m[:, 1]
+        t = self.tseg
+        pts = np.stack((x + ex[:, None] * t, y + ey[:, None] * t), axis=-1)
+        return ~np.any(self.arena.collides(pts), axis=1)
+
+    def _ranked_free(self, x, y, yaw, sc, want: int, skip=None):
+        """Up to ``want`` policies (not in ``skip``) with collision-free mean moves, closest
+        predicted end point first, examining a geometrically growing prefix of the ranking.
+        Also returns the blocked ones met on the way (in rank order)."""
+        K = self.K
+        nskip = 0 if skip is None else len(skip)
+        pool = min(K, nskip + 3 * want)
+        while True:
+            idx = np.argpartition(sc, pool - 1)[:pool] if pool < K else np.arange(K)
+            idx = idx[np.argsort(sc[idx], kind="stable")]
+            if skip:
+                idx = idx[[a not in skip for a in idx.tolist()]]
+            ok = self._free(x, y, yaw, idx) if len(idx) else np.zeros(0, bool)
+            if ok.sum() >= want or pool >= K:
+                return idx[ok][:want].tolist(), idx[~ok].tolist()
+            pool = min(K, 4 * pool)
+
     def _extend_candidates(self, node: _State) -> bool:
         """Append the next goal-directed batch to ``node.cands``: the ``n_candidates`` unseen
-        policies whose predicted mean end points are closest to the target (colliding means
-        last) with ``n_random`` random unseen policies interleaved.  Returns False when every
-        policy is already a candidate."""
+        policies whose predicted mean end points are closest to the target among those whose
+        mean move is collision-free (colliding ones only once no free one is left), with
+        ``n_random`` random unseen policies interleaved.  Returns False when nothing is left."""
         cfg = self.cfg
         K = self.K
         if node.cands is None:
@@ -335,17 +364,9 @@ class _Search:
             return False
         n = self.n_pre
         sc = self._scores(node.x, node.y, node.yaw)
-        pool = min(K, len(seen) + 3 * n)
-        idx = np.argpartition(sc, pool - 1)[:pool] if pool < K else np.arange(K)
-        idx = idx[np.argsort(sc[idx], kind="stable")].tolist()
-        free, blocked = [], []
-        for a in idx:
-            if a in seen:
-                continue
-            (blocked if self._mean_hits(node.x, node.y, node.yaw, a) else free).append(a)
-            if len(free) >= n:
-                break
-        batch = free + blocked[: max(0, n - len(free))]
+        batch, blocked = self._ranked_free(node.x, node.y, node.yaw, sc, n, seen)
+        if len(batch) < n:
+            batch += blocked[: n - len(batch)]
         seen.update(batch)
         if cfg.n_random > 0 and len(seen) < K:
             extra = []
@@ -371,12 +392,13 @@ class _Search:
         node.ext += 1
         return bool(batch)
 
-    def _step(self, x, y, yaw, a):
-        """Sample an outcome of policy ``a`` from (x, y, yaw): new pose, reward, terminal."""
+    def _step(self, x, y, yaw, a, noise: bool = True):
+        """Sample an outcome of policy ``a`` from (x, y, yaw) (its mean if ``noise`` is False):
+        new pose, reward, terminal."""
         m = self.mean_l[a]
         sd = self.std_l[a]
         st = self.stream
-        if self.det_l[a]:
+        if not noise or self.det_l[a]:
             ddx, ddy, dth = m
         else:
             ddx = m[0] + sd[0] * st.normal()
@@ -394,27 +416,35 @@ class _Search:
             return x1, y1, yaw1, cfg.reward_reach, True
         return x1, y1, yaw1, -cfg.step_cost, False
 
-    def _rollout_action(self, x, y, yaw) -> int:
+    def _rollout_action(self, x, y, yaw) -> int | None:
+        """Goal-directed default policy: the policy whose mean end point is closest to the
+        target among collision-free mean moves (epsilon: a random free policy instead)."""
         st = self.stream
-        if st.uniform() < self.cfg.rollout_epsilon:
-            return min(int(st.uniform() * self.K), self.K - 1)
+        K = self.K
+        if self.cfg.rollout_epsilon > 0.0 and st.uniform() < self.cfg.rollout_epsilon:
+            a = min(int(st.uniform() * K), K - 1)
+            if not self._mean_hits(x, y, yaw, a):
+                return a
         sc = self._scores(x, y, yaw)
         a = int(np.argmin(sc))
         if not self._mean_hits(x, y, yaw, a):
             return a
-        m = min(self.K, 16)
-        idx = np.argpartition(sc, m - 1)[:m] if m < self.K else np.arange(self.K)
-        for b in idx[np.argsort(sc[idx])].tolist():
-            if not self._mean_hits(x, y, yaw, b):
-                return b
-        return min(int(st.uniform() * self.K), self.K - 1)
+        free, _ = self._ranked_free(x, y, yaw, sc, 1)
+        return free[0] if free else None
 
     def _rollout(self, x, y, yaw, steps: int) -> float:
-        g = self.cfg.gamma
+        cfg = self.cfg
+        g = cfg.gamma
         ret, disc = 0.0, 1.0
         for _ in range(steps):
             a = self._rollout_action(x, y, yaw)
-            x, y, yaw, r, term = self._step(x, y, yaw, a)
+            if a is None:  # boxed in: every mean move collides
+                ret += disc * cfg.penalty_collision
+                break
+            if cfg.rollout_noise:
+                x, y, yaw, r, term = self._step(x, y, yaw, a)
+            else:
+                x, y, yaw, r, term = self._step(x, y, yaw, a, noise=False)
             ret += disc * r
             if term:
                 break

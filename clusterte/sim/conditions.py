@@ -134,11 +134,20 @@ class ConditionDistribution(BaseModel):
     def names(self) -> list[str]:
         return [c.spec.name for c in self.conditions]
 
-    def sample(self, n: int, rng: np.random.Generator) -> list[tuple[int, ConditionSpec]]:
-        """Draw ``n`` jittered specs; returns (index of the source entry, spec) pairs."""
+    def sample(self, n: int, seed: int, stream: int = 0) -> list[tuple[int, ConditionSpec]]:
+        """Draw ``n`` jittered specs; returns (index of the source entry, spec) pairs.
+
+        Draw ``k`` depends only on (seed, stream, k), so asking for one more draw keeps the
+        first ``n`` unchanged (adding a condition to a config re-evaluates only that one).
+        """
+        return [self.draw(seed, stream, k) for k in range(n)]
+
+    def draw(self, seed: int, stream: int, k: int) -> tuple[int, ConditionSpec]:
+        """Draw number ``k`` of a stream: (index of the source entry, jittered spec)."""
+        rng = np.random.default_rng([seed, stream, k])
         w = np.array([c.weight for c in self.conditions])
-        picks = rng.choice(len(w), size=n, p=w / w.sum())
-        return [(int(i), jitter(self.conditions[i], rng, k)) for k, i in enumerate(picks)]
+        i = int(rng.choice(len(w), p=w / w.sum()))
+        return i, jitter(self.conditions[i], rng, k)
 
 
 def jitter(entry: WeightedCondition, rng: np.random.Generator, draw: int) -> ConditionSpec:

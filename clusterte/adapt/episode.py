@@ -1,0 +1,162 @@
+"""RTE's arena task: reach a sequence of targets, reset-free, one repertoire policy per action.
+
+Every executed action is recorded (policy, predicted and observed outcome, poses, events);
+that record is the robot's *experience*.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from clusterte.adapt.mcts import Arena, MCTSConfig, plan
+from clusterte.sim.world import HexapodWorld, Walls
+
+WALL_THICKNESS = 0.05
+
+
+@dataclass(frozen=True)
+class ArenaTask:
+    arena: Arena
+    targets: np.ndarray  # (T, 2)
+    max_actions_per_target: int
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def arena_walls(arena: Arena, height: float = 0.15) -> Walls:
+    """The arena's four walls and its obstacles as static boxes (cx, cy, hx, hy)."""
+    t = WALL_THICKNESS
+    cx, cy = (arena.xmin + arena.xmax) / 2, (arena.ymin + arena.ymax) / 2
+    hx, hy = (arena.xmax - arena.xmin) / 2 + 2 * t, (arena.ymax - arena.ymin) / 2 + 2 * t
+    boxes = (
+        (arena.xmin - t, cy, t, hy),
+        (arena.xmax + t, cy, t, hy),
+        (cx, arena.ymin - t, hx, t),
+        (cx, arena.ymax + t, hx, t),
+        *arena.obstacles,
+    )
+    return Walls(boxes, height)
+
+
+def sample_targets(
+    arena: Arena, n: int, min_distance: float, rng: np.random.Generator, start=(0.0, 0.0)
+) -> np.ndarray:
+    """``n`` free targets, each at least ``min_distance`` from the previous one (or the start)."""
+    margin = arena.robot_radius + 0.1
+    out, prev = [], np.asarray(start, float)
+    for _ in range(n):
+        for _attempt in range(1000):
+            p = np.array(
+                [
+                    rng.uniform(arena.xmin + margin, arena.xmax - margin),
+                    rng.uniform(arena.ymin + margin, arena.ymax - margin),
+                ]
+            )
+            if np.linalg.norm(p - prev) >= min_distance and not arena.collides(p[None])[0]:
+                break
+        out.append(p)
+        prev = p
+    return np.array(out).reshape(n, 2)
+
+
+def run_episode(
+    world: HexapodWorld,
+    params: np.ndarray,
+    agent,
+    task: ArenaTask,
+    mcts: MCTSConfig,
+    rng: np.random.Generator,
+    on_step: Callable[[dict], None] | None = None,
+) -> pd.DataFrame:
+    """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action."""
+    world.reset(task.start_pose)
+    rows: list[dict] = []
+    step, sim_time = 0, 0.0
+    duration = world.settings.policy_duration + world.settings.settle_duration
+    for t_idx, target in enumerate(task.targets):
+        for _ in range(task.max_actions_per_target):
+            pose = np.array(world.pose())
+            mean, var = agent.predict()
+            t0 = time.perf_counter()
+            a = plan(pose, target, mean, var, task.arena, mcts, rng)
+            plan_s = time.perf_counter() - t0
+            roll = world.rollout(params[a])
+            end = np.array(roll.end_pose)
+            if roll.flipped or roll.nonfinite:
+                # Reset-free, but a flipped robot is put back on its feet where it lies.
+                safe = end if np.all(np.isfinite(end)) else pose
+                world.reset((float(safe[0]), float(safe[1]), float(safe[2])))
+                end = np.array(world.pose())
+            else:
+                agent.observe(a, roll.outcome)
+            hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
+            d_before = float(np.linalg.norm(pose[:2] - target))
+            d_after = float(np.linalg.norm(end[:2] - target))
+            reached = d_after <= task.arena.target_radius
+            sim_time += duration
+            w = agent.weights() if hasattr(agent, "weights") else np.ones(1)
+            row = {
+                "step": step,
+                "target_index": t_idx,
+                "target_x": float(target[0]),
+                "target_y": float(target[1]),
+                "policy_id": int(a),
+                "pred_dx": float(mean[a, 0]),
+                "pred_dy": float(mean[a, 1]),
+                "pred_dyaw": float(mean[a, 2]),
+                "pred_sd_dx": math.sqrt(var[a, 0]),
+                "pred_sd_dy": math.sqrt(var[a, 1]),
+                "dx": roll.dx,
+                "dy": roll.dy,
+                "dyaw": roll.dyaw,
+                "start_x": float(pose[0]),
+                "start_y": float(pose[1]),
+                "start_yaw": float(pose[2]),
+                "end_x": float(end[0]),
+                "end_y": float(end[1]),
+                "end_yaw": float(end[2]),
+                "distance_before": d_before,
+                "distance_after": d_after,
+                "reached": reached,
+                "collision": hit,
+                "flipped": bool(roll.flipped),
+                "valid": bool(roll.valid),
+                "time": sim_time,
+                "plan_seconds": plan_s,
+                "top_weight": float(w.max()),
+                "top_component": int(np.argmax(w)),
+                "weights": ",".join(f"{x:.4f}" for x in w),
+            }
+            rows.append(row)
+            if on_step is not None:
+                on_step(row)
+            step += 1
+            if reached:
+                break
+    return pd.DataFrame(rows)
+
+
+def episode_summary(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:
+    """Actions per target (a missed target costs the budget), success rate, collisions."""
+    if steps.empty:
+        return {
+            "actions_per_target": float(max_actions),
+            "success_rate": 0.0,
+            "collisions": 0,
+            "n_actions": 0,
+        }
+    per_target = steps.groupby("target_index").agg(n=("step", "size"), reached=("reached", "any"))
+    per_target = per_target.reindex(range(n_targets), fill_value=0)
+    cost = np.where(per_target["reached"].astype(bool), per_target["n"], max_actions)
+    return {
+        "actions_per_target": float(np.mean(cost)),
+        "success_rate": float(per_target["reached"].astype(bool).mean()),
+        "collisions": int(steps["collision"].sum()),
+        "n_actions": len(steps),
+        "progress_per_action": float((steps["distance_before"] - steps["distance_after"]).mean()),
+    }

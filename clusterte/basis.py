@@ -1,0 +1,137 @@
+"""SVD basis of outcome shifts (seed §3.4, eq. 24).
+
+For each output dimension d, the shifts of the repertoire's outcomes in M simulated conditions
+from the intact outcome form A_d (M x K); its first r right singular vectors are basis
+functions over policies.
+
+Invalid rollouts (flipped or non-finite) are treated as *missing* entries of A_d, never averaged
+in: they are filled by iterative rank-r SVD imputation (start from a zero shift, reconstruct at
+rank r, replace only the missing entries, repeat until they change by < 1e-6 or 50 rounds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DIMS = ("dx", "dy", "dyaw")
+
+
+@dataclass(frozen=True)
+class Basis:
+    vectors: np.ndarray  # (3, r, K) right singular vectors per output dim
+    singular_values: np.ndarray  # (3, min(M, K))
+    intact: np.ndarray  # (K, 3)
+    rank: int
+
+    @property
+    def explained_variance(self) -> np.ndarray:
+        """(3, min(M, K)) cumulative fraction of ||A_d||^2 kept by the first i+1 vectors."""
+        power = self.singular_values**2
+        return np.cumsum(power, axis=1) / np.maximum(power.sum(axis=1, keepdims=True), 1e-300)
+
+    def coordinates(self) -> np.ndarray:
+        """(K, 3 r) policy features: each policy's loadings on every dim's basis vectors."""
+        return np.concatenate([self.vectors[d].T for d in range(3)], axis=1)
+
+    def save_arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "vectors": self.vectors,
+            "singular_values": self.singular_values,
+            "intact": self.intact,
+            "rank": np.array(self.rank),
+        }
+
+    @classmethod
+    def from_arrays(cls, a) -> Basis:
+        return cls(a["vectors"], a["singular_values"], a["intact"], int(a["rank"]))
+
+
+def impute_low_rank(
+    A: np.ndarray, missing: np.ndarray, rank: int, rounds: int = 50, tol: float = 1e-6
+) -> np.ndarray:
+    """Fill ``missing`` entries of A (M x K) by iterated rank-``rank`` reconstruction."""
+    X = np.where(missing, 0.0, A)
+    if not missing.any() or rank == 0:
+        return X
+    for _ in range(rounds):
+        U, S, Vt = np.linalg.svd(X, full_matrices=False)
+        R = (U[:, :rank] * S[:rank]) @ Vt[:rank]
+        change = np.abs(R[missing] - X[missing]).max()
+        X[missing] = R[missing]
+        if change < tol:
+            break
+    return X
+
+
+def choose_rank(singular_values: np.ndarray, explained_variance: float) -> int:
+    """Smallest r whose first r vectors keep ``explained_variance`` of every dim's power."""
+    power = singular_values**2
+    cum = np.cumsum(power, axis=1) / np.maximum(power.sum(axis=1, keepdims=True), 1e-300)
+    return int(
+        max(np.searchsorted(cum[d], explained_variance - 1e-12) + 1 for d in range(cum.shape[0]))
+    )
+
+
+def fit_basis(
+    outcomes: np.ndarray,
+    valid: np.ndarray,
+    intact: np.ndarray,
+    rank: int | None = None,
+    explained_variance: float = 0.9,
+) -> Basis:
+    """Basis from condition outcomes (M, K, 3) with validity mask (M, K) and intact (K, 3)."""
+    outcomes, valid, intact = (
+        np.asarray(outcomes, float),
+        np.asarray(valid, bool),
+        np.asarray(intact, float),
+    )
+    M, K, _ = outcomes.shape
+    if valid.shape != (M, K) or intact.shape != (K, 3):
+        raise ValueError(
+            f"shapes disagree: outcomes {outcomes.shape}, valid {valid.shape}, intact {intact.shape}"
+        )
+    missing = ~valid | ~np.all(np.isfinite(outcomes), axis=2)
+    shifts = outcomes - intact[None]
+    # First pass: singular values with zero-filled gaps pick the rank; then impute at that rank.
+    svals0 = np.stack(
+        [np.linalg.svd(np.where(missing, 0.0, shifts[:, :, d]), compute_uv=False) for d in range(3)]
+    )
+    r = min(rank if rank is not None else choose_rank(svals0, explained_variance), min(M, K))
+    vectors, svals = np.zeros((3, r, K)), np.zeros((3, min(M, K)))
+    for d in range(3):
+        A = impute_low_rank(shifts[:, :, d], missing, max(r, 1))
+        _, S, Vt = np.linalg.svd(A, full_matrices=False)
+        # Fix the sign of each vector (largest loading positive) so bases are reproducible.
+        signs = np.sign(Vt[np.arange(len(Vt)), np.argmax(np.abs(Vt), axis=1)])
+        vectors[d], svals[d] = (Vt * signs[:, None])[:r], S
+    return Basis(vectors, svals, intact, r)
+
+
+def reconstruction_error(
+    basis: Basis, outcomes: np.ndarray, valid: np.ndarray, max_rank: int | None = None
+) -> np.ndarray:
+    """Relative squared error of held-out shifts projected on the first r vectors, r = 0..R.
+
+    Returns (R + 1, 3): row r, dim d = ||s - P_r s||^2 / ||s||^2 summed over the held-out
+    conditions (valid entries only); row 0 is the intact outcome alone (= 1 by definition).
+    """
+    shifts = np.asarray(outcomes, float) - basis.intact[None]
+    R = basis.rank if max_rank is None else max_rank
+    err = np.zeros((R + 1, 3))
+    for d in range(3):
+        V = basis.vectors[d] if R <= basis.rank else None
+        if V is None:
+            raise ValueError(f"max_rank {R} exceeds the basis rank {basis.rank}")
+        for m in range(shifts.shape[0]):
+            ok = valid[m] & np.isfinite(shifts[m, :, d])
+            s = np.where(ok, shifts[m, :, d], 0.0)
+            total = float(s @ s)
+            for r in range(R + 1):
+                Vr = V[:r][:, ok]
+                # Least-squares fit on the valid entries only (V restricted to them is not orthonormal).
+                coef = np.linalg.lstsq(Vr.T, s[ok], rcond=None)[0] if r else np.zeros(0)
+                resid = s[ok] - Vr.T @ coef
+                err[r, d] += float(resid @ resid) / max(total, 1e-300) / shifts.shape[0]
+    return err

@@ -1,0 +1,160 @@
+"""Simulated fleet deployment: robots in hidden situations run the arena task and upload.
+
+A robot job is a plain picklable record; :func:`run_robot` executes it in any process (a local
+pool or a Dask worker), loading the shared adaptation context once per process.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import pandas as pd
+
+from clusterte.adapt.context import AdaptationContext
+from clusterte.adapt.episode import (
+    ArenaTask,
+    arena_walls,
+    episode_summary,
+    run_episode,
+    sample_targets,
+)
+from clusterte.adapt.mcts import Arena, MCTSConfig
+from clusterte.priors import ClusterModel
+from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
+from clusterte.sim.world import HexapodWorld, SimSettings
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    bounds: tuple[float, float, float, float]
+    obstacles: tuple[tuple[float, float, float, float], ...]
+    target_radius: float
+    n_targets: int
+    max_actions_per_target: int
+    target_min_distance: float
+
+    def arena(self) -> Arena:
+        return Arena(*self.bounds, obstacles=self.obstacles, target_radius=self.target_radius)
+
+
+@dataclass(frozen=True)
+class RobotJob:
+    robot_id: str
+    experience_id: str
+    spec_json: str
+    seed: int
+    method: str
+    context_path: str
+    settings: SimSettings
+    task: TaskSettings
+    mcts: dict = field(default_factory=dict)
+    model_dir: str | None = None
+    oracle_path: str | None = None  # .npy of the test condition's true outcomes (K, 3)
+    tags: tuple[tuple[str, str], ...] = ()
+
+
+@lru_cache(maxsize=4)
+def _context(path: str) -> AdaptationContext:
+    return AdaptationContext.load(path)
+
+
+@lru_cache(maxsize=8)
+def _model(path: str) -> ClusterModel:
+    return ClusterModel.load(path)
+
+
+def robot_task(job: RobotJob) -> ArenaTask:
+    arena = job.task.arena()
+    rng = np.random.default_rng([job.seed, 7])
+    targets = sample_targets(arena, job.task.n_targets, job.task.target_min_distance, rng)
+    return ArenaTask(arena, targets, job.task.max_actions_per_target)
+
+
+def run_robot(job: RobotJob) -> pd.DataFrame:
+    """One robot's episode; the rows carry the job's ids and tags."""
+    ctx = _context(job.context_path)
+    model = _model(job.model_dir) if job.model_dir else None
+    oracle = np.load(job.oracle_path) if job.oracle_path else None
+    agent = ctx.make_agent(job.method, model, oracle)
+    task = robot_task(job)
+    with HexapodWorld(
+        ConditionSpec.model_validate_json(job.spec_json), job.settings, arena_walls(task.arena)
+    ) as world:
+        steps = run_episode(
+            world,
+            ctx.params,
+            agent,
+            task,
+            MCTSConfig(**job.mcts),
+            np.random.default_rng([job.seed, 11]),
+        )
+    steps.insert(0, "method", job.method)
+    steps.insert(0, "experience_id", job.experience_id)
+    steps.insert(0, "robot_id", job.robot_id)
+    for k, v in job.tags:
+        steps[k] = v
+    return steps
+
+
+def run_robots(
+    jobs: list[RobotJob],
+    workers: int = 1,
+    dask_address: str | None = None,
+    progress: Callable[[RobotJob, pd.DataFrame], None] | None = None,
+) -> list[pd.DataFrame]:
+    """Run jobs in parallel; results in job order (each job is deterministic given its seed)."""
+    if dask_address is not None:
+        from distributed import Client
+
+        client = Client(dask_address, set_as_default=False)
+        try:
+            results = client.gather([client.submit(run_robot, j, pure=False) for j in jobs])
+        finally:
+            client.close()
+        if progress:
+            for j, r in zip(jobs, results, strict=True):
+                progress(j, r)
+        return results
+    if workers <= 1:
+        out = []
+        for j in jobs:
+            out.append(run_robot(j))
+            if progress:
+                progress(j, out[-1])
+        return out
+    from clusterte.sim.evaluator import process_pool
+
+    pool = process_pool(workers)
+    futures = {pool.submit(run_robot, j): i for i, j in enumerate(jobs)}
+    results: list[pd.DataFrame | None] = [None] * len(jobs)
+    for fut in cf.as_completed(futures):
+        i = futures[fut]
+        results[i] = fut.result()
+        if progress:
+            progress(jobs[i], results[i])
+    return [r for r in results if r is not None]
+
+
+def draw_situations(
+    world: ConditionDistribution, n: int, seed: int, start: int = 0, stream: int = 10
+) -> pd.DataFrame:
+    """Hidden situations of robots ``start .. start+n-1`` (ground truth: evaluation only)."""
+    rows = []
+    for k in range(start, start + n):
+        src, spec = world.draw(seed, stream, k)
+        rows.append(
+            {
+                "robot_id": f"robot-{k:05d}",
+                "situation": world.names[src],
+                "spec": spec.model_dump_json(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def summarize(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:
+    return episode_summary(steps, n_targets, max_actions)
