@@ -118,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     growth = ratios.get("1000->2000")
 
     print()
-    print(f"{'experiences':>11} {'s/sweep':>9} {'MLE s':>8} {'ratio':>7} {'clusters':>8} {'ARI':>6}")
+    print(
+        f"{'experiences':>11} {'s/sweep':>9} {'MLE s':>8} {'ratio':>7} {'clusters':>8} {'ARI':>6}"
+    )
     prev = None
     for r in rows:
         ratio = "" if prev is None else f"{r['seconds_per_sweep'] / prev:.2f}x"

@@ -115,7 +115,8 @@ class ClusteringConfig(_Section):
     burn_in: int = Field(2, ge=0)
     kernel: KernelConfig = KernelConfig()
     mle_restarts: int = Field(1, ge=0)
-    coefficient_prior_var: float = Field(1.0, gt=0)
+    coefficient_prior_scale: float = Field(2.0, gt=0)
+    mle_max_experiences: int | None = Field(60, ge=1)
     schedule_cron: str = "0 * * * *"
 
     @model_validator(mode="after")
@@ -130,6 +131,7 @@ class ClusteringConfig(_Section):
 class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
+    novel_seeds: int = Field(2, ge=1, description="test cases (seeds) per novel condition")
     methods: tuple[
         Literal["no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle"], ...
     ] = (

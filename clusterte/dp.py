@@ -17,12 +17,13 @@ Rules implemented by :func:`gibbs_cluster`:
   default kernels (seed §3.4). By default (``new_cluster_likelihood="marginal"``) the new
   cluster's coefficients are integrated over their Gaussian prior centred on that
   condition, ``N(r_e; Phi_e a_m, K_e + Phi_e Lambda Phi_e^T)`` -- the DP predictive of an
-  empty table whose base measure is centred on condition ``m``. This lets a sub-population
-  of a wrongly merged cluster split off even when no simulated condition matches it (with
-  the plug-in rule, ``"plugin"``, such a split has to beat the raw simulated prior, and the
-  sampler can stay stuck in a merged state whose per-experience GPs absorb the mismatch).
-  A newly opened cluster starts from that condition: its coefficient prior is centred on
-  the condition's coefficients (``source``).
+  empty table whose base measure is centred on condition ``m``; the condition maximising
+  it is the new cluster's ``source``. With the plug-in rule (``"plugin"``, the condition's
+  prior mean as is) a sub-population that no simulated condition matches can only leave a
+  wrongly merged cluster by beating the raw simulated prior; the sampler then stays stuck
+  in merged states whose per-experience GPs absorb the mismatch (synthetic recovery, 12
+  problems: plug-in 8/12 exact, marginal 12/12). A newly opened cluster's coefficient prior
+  is centred on its source's coefficients.
 * **Moves**: one sweep visits every experience in a random order, removes it from its
   cluster (refitting that cluster's coefficients by subtracting the experience's cached
   statistics; an emptied cluster disappears), scores it under every remaining cluster (with
@@ -30,11 +31,21 @@ Rules implemented by :func:`gibbs_cluster`:
   and refits the receiving cluster's coefficients (an add). Kernels stay fixed during the
   moves, so the per-(experience, cluster) statistics are computed once per sweep (batched
   Cholesky factors and triangular solves over experiences of equal length).
+* **Split / merge search** (``split_merge=True``): single-site moves cannot separate two
+  similar situations once merged (each member alone prefers the merged cluster, whose GP
+  absorbs the difference, although the split state is hundreds of nats better). After the
+  moves, every cluster gets one split proposal (plug-in 2-means seeded at its worst-fit
+  member, same kernels) and then pairs are merged greedily (under the larger cluster's
+  kernels); a proposal is accepted iff it raises the collapsed posterior
+  ``log CRP + sum_c log p(Y_c | kernels_c)``, the coefficients integrated over their prior
+  (the Occam factor that keeps homogeneous clusters whole). This is a deterministic search
+  step, not a Metropolis-Hastings move.
 * **End of sweep**: each cluster's source becomes the condition that best explains its
   pooled members; coefficients are refitted; each kernel (per dimension) is refitted by
   warm-started L-BFGS-B MLE (:func:`clusterte.gp.fit_kernel`) on the members' residual
   blocks ``y_e - mu_c(p_e)``; statistics and coefficients are recomputed under the new
-  kernels.
+  kernels (a kernel whose log-hyperparameters moved by less than ``kernel_tol`` is kept,
+  so its statistics are reused; an MLE uses at most ``mle_max_experiences`` members).
 * **Joint probability** (traced per sweep): ``log CRP(partition) + sum_e log p(y_e | c_e)``
   with ``log CRP = C log alpha + sum_c log Gamma(N_c) + log Gamma(alpha) - log Gamma(alpha + N)``.
 * **Best state**: the end-of-sweep state with the highest joint log probability among the
@@ -70,7 +81,6 @@ from clusterte.priors import (
     condition_coefficients,
     condition_logliks,
     loglik_from_stats,
-    solve_coefficients,
 )
 
 __all__ = [
@@ -126,10 +136,7 @@ def default_kernels_for(
     sim = np.asarray(sim_outcomes, dtype=float)
     ls = features.std(axis=0) if features.shape[0] > 1 else np.ones(features.shape[1])
     ls = np.where(ls > 0, ls, 1.0)
-    if sim.shape[0]:
-        ms = np.mean((sim - intact[None]) ** 2, axis=(0, 1))
-    else:
-        ms = np.var(intact, axis=0)
+    ms = np.mean((sim - intact[None]) ** 2, axis=(0, 1)) if sim.shape[0] else np.var(intact, 0)
     ms = np.where(ms > 0, ms, 1.0)
     return tuple(Kernel(kind, ls, 0.1 * float(m), 0.01 * float(m)) for m in ms)  # type: ignore[return-value]
 
@@ -162,6 +169,8 @@ class DPConfig:
         membership is); None = all. Keeps the per-sweep MLE cost bounded as clusters grow
         (256 blocks of ~20 observations pin down q + 2 hyperparameters well).
     fit_kernels : refit kernels at the end of each sweep (False keeps the defaults).
+    split_merge : after the Gibbs moves of each sweep, try a split of every cluster and
+        greedy merges, accepted when the collapsed posterior improves (module docstring).
     kernel_tol : a refitted kernel whose log-hyperparameters all moved by less than this
         keeps the previous kernel (so its cached statistics are reused).
     coef_prior_scale : ``scale`` of :func:`clusterte.priors.coefficient_prior_variance`.
@@ -188,6 +197,7 @@ class DPConfig:
     mle_restarts: int = 0
     mle_max_experiences: int | None = 256
     fit_kernels: bool = True
+    split_merge: bool = True
     kernel_tol: float = 1e-3
     coef_prior_scale: float = 2.0
     coef_prior_var: float | None = None
@@ -260,6 +270,7 @@ class _Sampler:
         )
         self.prec = 1.0 / self.prior_var
         self.prec_eye = self.prec[:, :, None] * np.eye(self.R)
+        self.log_lam = np.log(self.prior_var).sum(axis=1)  # (3,) log|Lambda_d|
         self.cond_alpha = condition_coefficients(blocks.intact, blocks.vectors, sim_outcomes)
         kernels = cfg.default_kernels or default_kernels_for(
             blocks.features, blocks.intact, sim_outcomes, cfg.kernel_kind
@@ -428,6 +439,128 @@ class _Sampler:
             X_blocks.extend(g.X[m])
             r_blocks.extend(res)
         return X_blocks, r_blocks
+
+    # ------------------------------------------------------- split / merge search
+
+    def _group(self, idx: np.ndarray, k: int) -> tuple[np.ndarray, ...]:
+        return (
+            self.stA[idx, k].sum(axis=0),
+            self.stb[idx, k].sum(axis=0),
+            self.sts[idx, k].sum(axis=0),
+            self.stc[idx, k].sum(axis=0),
+        )
+
+    def _center(self, idx: np.ndarray) -> tuple[int, np.ndarray]:
+        src = int(np.argmax(self.cond_ll[idx].sum(axis=0)))
+        return src, self.cond_alpha[src]
+
+    def _fit(self, SA: np.ndarray, Sb: np.ndarray, center: np.ndarray) -> np.ndarray:
+        rhs = Sb + self.prec * center
+        return np.linalg.solve(SA + self.prec_eye, rhs[:, :, None])[:, :, 0]
+
+    def collapsed(self, idx: np.ndarray, k: int) -> float:
+        """log p(Y_idx | kernels k) with the coefficients integrated over their prior
+        ``N(center, Lambda)`` (center = the group's best pooled condition)."""
+        SA, Sb, ss, cc = self._group(idx, k)
+        _, m = self._center(idx)
+        P = SA + self.prec_eye
+        bp = Sb - np.einsum("dij,dj->di", SA, m)
+        sol = np.linalg.solve(P, bp[:, :, None])[:, :, 0]
+        quad = ss - 2.0 * np.sum(m * Sb, axis=1) + np.einsum("di,dij,dj->d", m, SA, m)
+        quad -= np.sum(bp * sol, axis=1)
+        _, logdet_p = np.linalg.slogdet(P)
+        return float(-0.5 * np.sum(quad + cc + logdet_p + self.log_lam))
+
+    def try_split(self, z: int, idx: np.ndarray, max_iter: int = 10) -> bool:
+        """Propose a 2-way split of cluster ``z`` (plug-in 2-means seeded at its worst-fit
+        member; kernels stay the cluster's) and accept it if it raises the collapsed
+        posterior ``log CRP + sum_c log p(Y_c)``."""
+        n = idx.size
+        if n < 2:
+            return False
+        k = int(self.kid[z])
+        st = (self.stA[idx, k], self.stb[idx, k], self.sts[idx, k], self.stc[idx, k])
+        ll = loglik_from_stats(*st, self.alpha[z])
+        in2 = np.zeros(n, dtype=bool)
+        in2[int(np.argmin(ll))] = True
+        for _ in range(max_iter):
+            fits = []
+            for part in (~in2, in2):
+                SA, Sb, _, _ = self._group(idx[part], k)
+                fits.append(self._fit(SA, Sb, self._center(idx[part])[1]))
+            new = loglik_from_stats(*st, fits[1]) > loglik_from_stats(*st, fits[0])
+            if new.all() or not new.any():
+                return False
+            if np.array_equal(new, in2):
+                break
+            in2 = new
+        g1, g2 = idx[~in2], idx[in2]
+        delta = (
+            self.log_alpha
+            + gammaln(g1.size)
+            + gammaln(g2.size)
+            - gammaln(n)
+            + self.collapsed(g1, k)
+            + self.collapsed(g2, k)
+            - self.collapsed(idx, k)
+        )
+        if not delta > 0:
+            return False
+        z2 = self._open(self._center(g2)[0])
+        self.kid[z2] = k
+        for zz, g in ((z, g1), (z2, g2)):
+            src, m = self._center(g)
+            self.src[zz], self.center[zz] = src, m
+            self.N[zz] = g.size
+            self.assign[g] = zz
+            self.SA[zz], self.Sb[zz], _, _ = self._group(g, k)
+            self._solve(zz)
+        return True
+
+    def try_merge(self, members: dict[int, np.ndarray]) -> bool:
+        """Merge the pair of clusters (under the larger one's kernels) that most raises the
+        collapsed posterior, if any does."""
+        zs = sorted(members)
+        own = {z: self.collapsed(members[z], int(self.kid[z])) for z in zs}
+        best, best_delta = None, 0.0
+        for i, z1 in enumerate(zs):
+            for z2 in zs[i + 1 :]:
+                n1, n2 = members[z1].size, members[z2].size
+                big = z1 if n1 >= n2 else z2
+                union = np.sort(np.concatenate([members[z1], members[z2]]))
+                delta = (
+                    gammaln(n1 + n2)
+                    - gammaln(n1)
+                    - gammaln(n2)
+                    - self.log_alpha
+                    + self.collapsed(union, int(self.kid[big]))
+                    - own[z1]
+                    - own[z2]
+                )
+                if delta > best_delta:
+                    best, best_delta = (big, z2 if big == z1 else z1, union), delta
+        if best is None:
+            return False
+        big, small, union = best
+        self.N[small] = 0
+        self.SA[small] = 0.0
+        self.Sb[small] = 0.0
+        src, m = self._center(union)
+        self.src[big], self.center[big] = src, m
+        self.N[big] = union.size
+        self.assign[union] = big
+        self.SA[big], self.Sb[big], _, _ = self._group(union, int(self.kid[big]))
+        self._solve(big)
+        return True
+
+    def split_merge(self) -> tuple[int, int]:
+        """One split attempt per cluster, then greedy merges. Returns (splits, merges)."""
+        splits = merges = 0
+        for z, idx in self.members().items():
+            splits += self.try_split(z, idx)
+        while len(self.members()) > 1 and self.try_merge(self.members()):
+            merges += 1
+        return splits, merges
 
     def refit(self, fit_kernels: bool) -> float:
         """End-of-sweep update: sources, coefficients, kernels (MLE), statistics.
@@ -693,7 +826,7 @@ def _gibbs_cluster(
 
     # ---- sweeps
     trace: list[dict] = []
-    best: tuple[float, dict, int] | None = None
+    best: tuple[float, dict, int] | None = None  # set by sweep 0 or the last sweep
     if cfg.sweeps == 0:
         t0 = time.perf_counter()
         tk = sampler.refit(cfg.fit_kernels)
@@ -706,6 +839,8 @@ def _gibbs_cluster(
                 "log_lik": lik,
                 "n_clusters": int(sampler.active().size),
                 "changed": 0,
+                "splits": 0,
+                "merges": 0,
                 "seconds": time.perf_counter() - t0,
                 "seconds_moves": 0.0,
                 "seconds_kernels": tk,
@@ -717,6 +852,7 @@ def _gibbs_cluster(
         changed = 0
         for e in rng.permutation(blocks.E):
             changed += sampler.step(int(e))
+        splits, merges = sampler.split_merge() if cfg.split_merge else (0, 0)
         t_moves = time.perf_counter() - t0
         tk = sampler.refit(cfg.fit_kernels)
         lj, lp, lik = sampler.joint()
@@ -727,6 +863,8 @@ def _gibbs_cluster(
             "log_lik": lik,
             "n_clusters": int(sampler.active().size),
             "changed": int(changed),
+            "splits": int(splits),
+            "merges": int(merges),
             "seconds": time.perf_counter() - t0,
             "seconds_moves": t_moves,
             "seconds_kernels": tk,
@@ -737,9 +875,7 @@ def _gibbs_cluster(
             best = (lj, sampler.snapshot(), sweep)
         if progress is not None:
             progress(dict(rec))
-    assert best is not None or blocks.E == 0 or cfg.sweeps == 0
-    if best is None:
-        best = (0.0, sampler.snapshot(), None)
+    assert best is not None
     model = _build_model(best[1], blocks, sampler, cfg, trace, best[2], repertoire_id, feature_spec)
     return model, trace
 

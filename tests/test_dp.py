@@ -168,9 +168,7 @@ def test_single_experience_gets_matching_condition_prior(problem):
     assert cl.kernels == default
     mu = cl.mean(problem.intact, problem.vectors)
     err = np.sqrt(np.mean((mu - problem.sim_outcomes[m]) ** 2))
-    others = [
-        np.sqrt(np.mean((mu - s) ** 2)) for j, s in enumerate(problem.sim_outcomes) if j != m
-    ]
+    others = [np.sqrt(np.mean((mu - s) ** 2)) for j, s in enumerate(problem.sim_outcomes) if j != m]
     assert err < 0.01 < min(others)
 
 
@@ -183,3 +181,49 @@ def test_config_validation():
         DPConfig(default_kernels=(Kernel("se", [1.0], 1.0, 1.0),))
     d = DPConfig(default_kernels=tuple(Kernel("se", [1.0], 1.0, 0.1) for _ in range(3))).to_dict()
     assert d["default_kernels"][0]["kind"] == "se" and d["concentration"] > 0
+
+
+def test_wrongly_merged_or_split_start_is_repaired(problem):
+    truth = problem.labels
+    merged = np.where(truth == 1, 0, truth)  # two situations in one cluster
+    model, trace = run(problem, init=merged, cfg={"sweeps": 3, "burn_in": 0})
+    assert adjusted_rand_score(truth, model.assignment()) == 1.0
+    split = truth.copy()
+    split[np.flatnonzero(truth == 2)[::2]] = 9  # one situation in two clusters
+    model2, trace2 = run(problem, init=split, cfg={"sweeps": 3, "burn_in": 0})
+    assert adjusted_rand_score(truth, model2.assignment()) == 1.0
+    assert all("splits" in r and "merges" in r for r in trace + trace2)
+
+
+def test_collapsed_cluster_marginal_equals_dense(problem):
+    from scipy.linalg import block_diag
+    from scipy.stats import multivariate_normal
+
+    from clusterte.dp import _Sampler
+    from clusterte.gp import kernel_matrix
+    from clusterte.priors import ExperienceBlocks, design_matrix
+
+    exps = problem.experiences[:4]
+    ks = tuple(Kernel("matern52", [0.4, 0.7], 1e-3 * (d + 1), 4e-4) for d in range(3))
+    blocks = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors)
+    s = _Sampler(
+        blocks, problem.sim_outcomes, DPConfig(default_kernels=ks), np.random.default_rng(0)
+    )
+    idx = np.arange(4)
+    src = int(np.argmax(s.cond_ll[idx].sum(axis=0)))
+    P = np.concatenate([e.policy_ids for e in exps])
+    Y = np.concatenate([e.outcomes for e in exps])
+    Phi = design_matrix(problem.vectors, P)
+    want = 0.0
+    for d in range(3):
+        Kd = block_diag(
+            *[
+                kernel_matrix(ks[d], problem.features[e.policy_ids], problem.features[e.policy_ids])
+                + ks[d].noise_var * np.eye(e.n)
+                for e in exps
+            ]
+        )
+        cov = Kd + Phi[d] @ np.diag(s.prior_var[d]) @ Phi[d].T
+        mean = problem.intact[P, d] + Phi[d] @ s.cond_alpha[src, d]
+        want += multivariate_normal(mean, cov).logpdf(Y[:, d])
+    assert s.collapsed(idx, 0) == pytest.approx(want, rel=1e-9)

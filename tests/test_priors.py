@@ -195,7 +195,9 @@ def test_marginal_condition_loglik_equals_dense(problem):
                 mu = problem.intact[e.policy_ids, d] + Phi[d] @ cond[m, d]
                 y = e.outcomes[:, d]
                 want_p += multivariate_normal(mu, Kd).logpdf(y)
-                want_m += multivariate_normal(mu, Kd + Phi[d] @ np.diag(lam[d]) @ Phi[d].T).logpdf(y)
+                want_m += multivariate_normal(mu, Kd + Phi[d] @ np.diag(lam[d]) @ Phi[d].T).logpdf(
+                    y
+                )
             assert plug[i, m] == pytest.approx(want_p, rel=1e-9)
             assert marg[i, m] == pytest.approx(want_m, rel=1e-9)
 

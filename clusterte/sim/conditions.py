@@ -50,7 +50,7 @@ class ConditionSpec(BaseModel):
     shortened_legs: dict[int, float] = Field(default_factory=dict)
     blocked_legs: tuple[int, ...] = ()
     passive_legs: tuple[int, ...] = ()
-    motor_strength: float = Field(1.0, gt=0.0, le=2.0)
+    motor_strength: float = Field(1.0, gt=0.0, le=2.0, description="scale of the 30 N m joint torque")
     friction: float = Field(1.0, gt=0.0, le=5.0)
     payload: Payload = Payload()
     slope_deg: float = Field(0.0, ge=-20.0, le=20.0)
@@ -169,7 +169,7 @@ def jitter(entry: WeightedCondition, rng: np.random.Generator, draw: int) -> Con
         shortened_legs={k: noisy(v, j.tibia_scale, 0.05, 1.0) for k, v in s.shortened_legs.items()},
         blocked_legs=s.blocked_legs,
         passive_legs=s.passive_legs,
-        motor_strength=noisy(s.motor_strength, j.motor_strength, 0.05, 2.0),
+        motor_strength=noisy(s.motor_strength, j.motor_strength, 0.005, 2.0),
         friction=noisy(s.friction, j.friction, 0.02, 5.0),
         payload=Payload(mass=noisy(s.payload.mass, j.payload_mass, 0.0, 5.0), offset=offset),
         slope_deg=noisy(s.slope_deg, j.slope_deg, -20.0, 20.0),

@@ -12,8 +12,8 @@ conditions:
   - spec: {name: blocked_one, blocked_legs: [1]}
   - spec: {name: blocked_two, blocked_legs: [2, 5]}
   - spec: {name: passive_one, passive_legs: [4]}
-  - spec: {name: weak_motors, motor_strength: 0.4}
-    jitter: {motor_strength: 0.15}
+  - spec: {name: weak_motors, motor_strength: 0.025}
+    jitter: {motor_strength: 0.005}
   - spec: {name: low_friction, friction: 0.3}
     jitter: {friction: 0.1}
   - spec: {name: high_friction, friction: 2.0}

@@ -1,0 +1,212 @@
+"""The `clusterte` command line: run the pipeline or one stage, render, manage the archive."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _env_defaults() -> None:
+    os.environ.setdefault("PREFECT_HOME", str(Path(".prefect").resolve()))
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+
+
+def _check_config(path: str):
+    from clusterte.config import load_config
+
+    return load_config(path)
+
+
+def cmd_run(args) -> int:
+    _check_config(args.config)
+    if args.runner == "dask" and not args.address:
+        raise SystemExit(
+            "--runner dask needs --address tcp://HOST:PORT of a running dask scheduler"
+        )
+    from flows.pipeline import pipeline
+
+    res = pipeline(args.config, args.address if args.runner == "dask" else None, until=args.until)
+    if "evaluation" in res:
+        print(f"\nresults: {res['evaluation']['out_dir']}/results.md")
+    return 0
+
+
+def cmd_stage(stage: str):
+    def run(args) -> int:
+        _check_config(args.config)
+        from flows.pipeline import pipeline
+
+        kwargs = {}
+        if stage == "evaluate":
+            kwargs = {"test_conditions": args.test_conditions, "out_dir": args.out}
+            if args.test_conditions:
+                from clusterte.sim.conditions import load_condition_list
+
+                load_condition_list(args.test_conditions)
+        res = pipeline(args.config, args.address, until=stage, **kwargs)
+        key = {"evolve": "repertoire", "recluster": "clusters", "evaluate": "evaluation"}[stage]
+        out = res[key]
+        print(
+            json.dumps(
+                {
+                    k: v
+                    for k, v in out.items()
+                    if k in ("repertoire", "final", "model_dir", "n_clusters", "scores", "out_dir")
+                },
+                indent=2,
+                default=str,
+            )
+        )
+        return 0
+
+    return run
+
+
+def cmd_render(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from clusterte.sim.conditions import load_condition
+    from clusterte.sim.render import render_rollout
+
+    spec = load_condition(args.condition)
+    if args.repertoire:
+        rep = pd.read_parquet(args.repertoire)
+        if not 0 <= args.policy < len(rep):
+            raise SystemExit(f"--policy must be in 0..{len(rep) - 1} for {args.repertoire}")
+        params = rep[[f"p{i:02d}" for i in range(36)]].to_numpy()[args.policy]
+    else:
+        params = np.random.default_rng(args.policy).random(36)
+    out = Path(args.out or f"{spec.name}.png")
+    res = render_rollout(spec, params, out, out.with_suffix(".gif") if args.gif else None)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def _archive(args):
+    from clusterte.archive import ExperienceArchive
+
+    return ExperienceArchive(args.root, args.repertoire_id, args.n_policies)
+
+
+def cmd_archive(args) -> int:
+    from clusterte.archive import ArchiveValidationError, validate_file
+
+    try:
+        if args.action == "ingest":
+            print(_archive(args).ingest_file(args.file))
+        elif args.action == "validate":
+            print(validate_file(args.file, args.repertoire_id, args.n_policies))
+        else:
+            print(json.dumps(_archive(args).stats(), indent=2, default=str))
+    except ArchiveValidationError as err:
+        print(f"rejected: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="clusterte",
+        description="Collaborative learning of priors for repertoire-based robot adaptation (Prefect + MLflow).",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser(
+        "run",
+        help="run the whole pipeline (cached stages) on a config",
+        description="Evolve, evaluate conditions, fit the basis, deploy the fleet, re-cluster, evaluate.",
+    )
+    r.add_argument("config", help="experiment config, e.g. configs/quick.yaml")
+    r.add_argument(
+        "--runner",
+        choices=["local", "dask"],
+        default="local",
+        help="where rollouts run (default: local process pool)",
+    )
+    r.add_argument(
+        "--address", help="dask scheduler address for --runner dask, e.g. tcp://127.0.0.1:8786"
+    )
+    r.add_argument(
+        "--until",
+        default="evaluate",
+        choices=["evolve", "conditions", "basis", "fleet", "recluster", "evaluate"],
+        help="stop after this stage",
+    )
+    r.set_defaults(func=cmd_run)
+
+    for stage, helptext in (
+        ("evolve", "evolve the repertoire (MAP-Elites)"),
+        ("recluster", "re-cluster the archive now"),
+        ("evaluate", "evaluate every method on test conditions"),
+    ):
+        s = sub.add_parser(
+            stage,
+            help=helptext,
+            description=f"{helptext}; earlier stages come from the cache (or run).",
+        )
+        s.add_argument("config")
+        s.add_argument("--address", help="dask scheduler address (optional)")
+        if stage == "evaluate":
+            s.add_argument(
+                "--test-conditions",
+                help="YAML list of condition specs (DESIGN.md format) to use as the novel test set",
+            )
+            s.add_argument("--out", help="directory for summary.json, results.md, plots and tables")
+        s.set_defaults(func=cmd_stage(stage))
+
+    v = sub.add_parser("validate-config", help="check a config and the condition files it names")
+    v.add_argument("config")
+    v.set_defaults(func=lambda a: print(f"{a.config}: ok ({_check_config(a.config).name})") or 0)
+
+    d = sub.add_parser(
+        "render", help="render a rollout of one policy under a condition to PNG (and GIF)"
+    )
+    d.add_argument(
+        "condition", help="condition spec YAML, e.g. configs/conditions/lf_missing_ice.yaml"
+    )
+    d.add_argument(
+        "--policy",
+        type=int,
+        default=0,
+        help="policy index in --repertoire, or the seed of a random policy",
+    )
+    d.add_argument("--repertoire", help="repertoire.parquet (default: a random policy)")
+    d.add_argument("--out", help="PNG path (default: <condition name>.png)")
+    d.add_argument("--gif", action="store_true", help="also write an animated GIF beside the PNG")
+    d.set_defaults(func=cmd_render)
+
+    a = sub.add_parser("archive", help="the experience archive: ingest, validate, stats")
+    a.add_argument("action", choices=["ingest", "validate", "stats"])
+    a.add_argument("file", nargs="?", help="Parquet upload (ingest / validate)")
+    a.add_argument("--root", required=True, help="archive directory (outputs/archive/<key>)")
+    a.add_argument(
+        "--repertoire-id",
+        required=True,
+        help="content hash of the repertoire (tag repertoire_id of the evolve run)",
+    )
+    a.add_argument("--n-policies", type=int, required=True, help="repertoire size K")
+    a.set_defaults(func=cmd_archive)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    _env_defaults()
+    args = build_parser().parse_args(argv)
+    if args.command == "archive" and args.action in ("ingest", "validate") and not args.file:
+        raise SystemExit(f"clusterte archive {args.action}: FILE is required")
+    from clusterte.sim.conditions import ConfigFileError
+
+    try:
+        return int(args.func(args) or 0)
+    except ConfigFileError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
