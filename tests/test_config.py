@@ -1,0 +1,54 @@
+"""Experiment configs: the shipped ones load; bad ones name the file and the key."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from clusterte.config import load_config
+from clusterte.sim.conditions import ConfigFileError
+
+
+@pytest.mark.parametrize("name", ["smoke", "quick", "paper"])
+def test_shipped_configs_load(repo, name):
+    cfg = load_config(repo / "configs" / f"{name}.yaml")
+    assert cfg.name == name
+    assert cfg.evaluation_distribution().conditions and cfg.world_distribution().conditions
+
+
+def test_paper_config_has_seed_scale(repo):
+    cfg = load_config(repo / "configs/paper.yaml")
+    assert cfg.repertoire.niches == 2000 and cfg.conditions.n_conditions == 64
+
+
+@pytest.mark.parametrize(
+    "patch, key",
+    [
+        ({"repertoire": {"niches": "many"}}, "repertoire.niches"),
+        ({"repertoire": {"nichez": 10}}, "repertoire.nichez"),
+        ({"sim": {"timestep": 1.0}}, "sim.timestep"),
+        ({"clustering": {"sweeps": 2, "burn_in": 5}}, "clustering"),
+        ({"evaluation": {"methods": ["rte", "magic"]}}, "evaluation.methods"),
+        ({"workers": 0}, "workers"),
+    ],
+)
+def test_bad_config_names_file_and_key(repo, tmp_path, patch, key):
+    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
+    for section, value in patch.items():
+        data[section] = {**data[section], **value} if isinstance(value, dict) and isinstance(data.get(section), dict) else value
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    (tmp_path / "conditions").symlink_to(repo / "configs/conditions")
+    with pytest.raises(ConfigFileError) as err:
+        load_config(path)
+    assert str(path) in str(err.value) and key in str(err.value)
+
+
+def test_missing_condition_file_is_reported(repo, tmp_path):
+    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
+    data["fleet"]["world"] = "nowhere.yaml"
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(data))
+    (tmp_path / "conditions").symlink_to(repo / "configs/conditions")
+    with pytest.raises(ConfigFileError, match="nowhere.yaml: file not found"):
+        load_config(path)
