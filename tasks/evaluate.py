@@ -25,7 +25,7 @@ CACHE = INPUTS - "config_path" + TASK_SOURCE
 def oracle_outcomes(condition_parquet: str, out_path: str) -> str:
     """The test condition's own outcomes (K, 3) as .npy; invalid rollouts -> NaN."""
     df = pd.read_parquet(condition_parquet).sort_values("policy_id")
-    out = df[["dx", "dy", "dyaw"]].to_numpy()
+    out = df[["dx", "dy", "dyaw"]].to_numpy(copy=True)
     out[(df["flipped"] | df["nonfinite"]).to_numpy()] = np.nan
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(out_path).with_suffix(".tmp.npy")

@@ -123,12 +123,21 @@ class Arena:
         crosses a wall or overlaps an obstacle box."""
         r = self.robot_radius if radius is None else float(radius)
         xy = np.asarray(xy, dtype=float)
-        hit = ~self.inside(xy, r)
-        if len(self._boxes):
-            b = self._boxes
-            ex = np.maximum(np.abs(xy[..., 0, None] - b[:, 0]) - b[:, 2], 0.0)
-            ey = np.maximum(np.abs(xy[..., 1, None] - b[:, 1]) - b[:, 3], 0.0)
-            hit = hit | np.any(ex * ex + ey * ey < r * r, axis=-1)
+        return self._hits_xy(xy[..., 0], xy[..., 1], r)
+
+    def _hits_xy(self, px: np.ndarray, py: np.ndarray, r: float) -> np.ndarray:
+        hit = (px < self.xmin + r) | (px > self.xmax - r) | (py < self.ymin + r)
+        hit |= py > self.ymax - r
+        r2 = r * r
+        for cx, cy, hx, hy in self.obstacles:
+            ex = np.abs(px - cx) - hx
+            np.maximum(ex, 0.0, out=ex)
+            ey = np.abs(py - cy) - hy
+            np.maximum(ey, 0.0, out=ey)
+            ex *= ex
+            ey *= ey
+            ex += ey
+            hit |= ex < r2
         return hit
 
     def segment_collides(
@@ -303,6 +312,8 @@ class _Search:
         self.det_l = (std.max(axis=1) == 0.0).tolist()
         self.stream = _Stream(rng, 3 * cfg.iterations * cfg.max_depth)
         self.n_pre = min(self.K, cfg.n_candidates)
+        self.n_roll = min(self.K, 32)
+        self.rr = float(arena.robot_radius)
         self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
     # ---- helpers ------------------------------------------------------------------------
@@ -330,8 +341,8 @@ class _Search:
         ex = c * m[:, 0] - s * m[:, 1]
         ey = s * m[:, 0] + c * m[:, 1]
         t = self.tseg
-        pts = np.stack((x + ex[:, None] * t, y + ey[:, None] * t), axis=-1)
-        return ~np.any(self.arena.collides(pts), axis=1)
+        hit = self.arena._hits_xy(x + ex[:, None] * t, y + ey[:, None] * t, self.rr)
+        return ~hit.any(axis=1)
 
     def _ranked_free(self, x, y, yaw, sc, want: int, skip=None):
         """Up to ``want`` policies (not in ``skip``) with collision-free mean moves, closest
@@ -429,8 +440,13 @@ class _Search:
         a = int(np.argmin(sc))
         if not self._mean_hits(x, y, yaw, a):
             return a
-        free, _ = self._ranked_free(x, y, yaw, sc, 1)
-        return free[0] if free else None
+        m = self.n_roll
+        idx = np.argpartition(sc, m - 1)[:m] if m < K else np.arange(K)
+        idx = idx[np.argsort(sc[idx])]
+        ok = self._free(x, y, yaw, idx)
+        if ok.any():
+            return int(idx[int(np.argmax(ok))])
+        return None
 
     def _rollout(self, x, y, yaw, steps: int) -> float:
         cfg = self.cfg
