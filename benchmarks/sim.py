@@ -14,8 +14,8 @@
     precomputed targets: the minimum any controller must do, same motion as the rollout).
     Target: rollout / bare <= 1.15.
 (3) Parallel speedup: ``evaluate_batch`` of 64 policies at workers=1 vs workers=2 (warm pool),
-    against the machine's ceiling: two spawned processes doing bare physics (as many steps as 32
-    rollouts each) in parallel vs one process doing both halves in series. Repeats are
+    against the machine's ceiling: two spawned processes doing bare physics (32 x (reset + the steps
+    of one rollout) each) in parallel vs one process doing both halves in series. Repeats are
     interleaved and medians reported. Target: speedup / ceiling >= 0.9.
 
     python benchmarks/sim.py [--quick] [--policies 200] [--repeats 3] \
@@ -184,20 +184,7 @@ def bench_selection(args, params: np.ndarray) -> dict:
         name = label(dt, it)
         t0 = time.perf_counter()
         batch = evaluate_batch(params, spec, s, workers=2)
-        wall_parallel = time.perf_counter() - t0
-        # Serial timing pass (and determinism check against the pool's outcomes).
-        world = HexapodWorld(spec, s)
-        world.rollout_from_reset(params[0])  # warm
-        times, serial = [], []
-        for p in params[: args.time_policies or len(params)]:
-            t1 = time.perf_counter()
-            r = world.rollout_from_reset(p)
-            times.append(time.perf_counter() - t1)
-            serial.append((r.dx, r.dy, r.dyaw))
-        world.close()
-        serial = np.array(serial)
-        par = batch.outcomes[: len(serial)]
-        same = bool(np.array_equal(serial, par, equal_nan=True))
+        wall = time.perf_counter() - t0
         runs[name] = {
             "kind": kind,
             "timestep": dt,
@@ -206,16 +193,38 @@ def bench_selection(args, params: np.ndarray) -> dict:
             "outcomes": batch.outcomes,
             "flipped": batch.flipped,
             "valid": batch.valid,
-            "ms_per_rollout": 1e3 * statistics.median(times),
-            "ms_per_rollout_mean": 1e3 * statistics.fmean(times),
-            "timed_policies": len(times),
-            "wall_s_workers2": wall_parallel,
-            "pool_identical_to_serial": same,
+            "wall_s_workers2": wall,
         }
+        print(f"  {name:<16} batch of {len(params)} at workers=2: {wall:.1f} s", flush=True)
+    # Serial timing pass in this process, interleaved over the settings (policy i runs at every
+    # setting, in an order rotated by i) so the machine's load drifts hit them alike; it also
+    # checks that the pool's outcomes are identical to serial ones.
+    worlds = {label(dt, it): HexapodWorld(spec, settings_for(dt, it)) for _, (dt, it) in configs}
+    for w in worlds.values():
+        w.rollout_from_reset(params[0])  # warm
+    names = list(worlds)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    serial: dict[str, list[tuple]] = {n: [] for n in names}
+    timed = params[: args.time_policies or len(params)]
+    for i, p in enumerate(timed):
+        for k in range(len(names)):
+            name = names[(i + k) % len(names)]
+            t1 = time.perf_counter()
+            r = worlds[name].rollout_from_reset(p)
+            times[name].append(time.perf_counter() - t1)
+            serial[name].append((r.dx, r.dy, r.dyaw))
+    for name, w in worlds.items():
+        w.close()
+        run = runs[name]
+        run["ms_per_rollout"] = 1e3 * statistics.median(times[name])
+        run["ms_per_rollout_mean"] = 1e3 * statistics.fmean(times[name])
+        run["timed_policies"] = len(timed)
+        run["pool_identical_to_serial"] = bool(
+            np.array_equal(np.array(serial[name]), run["outcomes"][: len(timed)], equal_nan=True)
+        )
         print(
-            f"  {name:<16} {runs[name]['ms_per_rollout']:7.1f} ms/rollout  "
-            f"(batch of {len(params)} at workers=2: {wall_parallel:.1f} s, "
-            f"identical to serial: {same})",
+            f"  {name:<16} {run['ms_per_rollout']:7.1f} ms/rollout (median of {len(timed)}); "
+            f"pool identical to serial: {run['pool_identical_to_serial']}",
             flush=True,
         )
     # Ceiling: reference vs itself, start moved 1 mm in x.
@@ -273,6 +282,7 @@ def bench_selection(args, params: np.ndarray) -> dict:
             row["start_pose"] = run["start_pose"]
         rows.append(row)
     ceiling = rows[-1]
+    ceiling["ceiling_note"] = "reference vs itself with the start moved 1 mm in x"
     meets = [
         r["name"]
         for r in rows
@@ -286,7 +296,10 @@ def bench_selection(args, params: np.ndarray) -> dict:
         "policies": len(params),
         "reference": ref_name,
         "rows": rows,
-        "ceiling": {k: ceiling[k] for k in ("corr_dx", "corr_dy", "corr_dyaw", "n_valid_both")},
+        "ceiling": {
+            k: ceiling[k]
+            for k in ("corr_dx", "corr_dy", "corr_dyaw", "rmse_dx", "rmse_dy", "n_valid_both")
+        },
         "reference_std_dx": rows[0]["std_dx"],
         "reference_std_dy": rows[0]["std_dy"],
         "reference_std_dyaw": rows[0]["std_dyaw"],
@@ -330,6 +343,25 @@ def replay(world: HexapodWorld, plan: list[list[float] | None]) -> None:
         step(physicsClientId=c)
 
 
+def mean_contacts(world: HexapodWorld, plan: list[list[float] | None] | None, n: int) -> float:
+    """Mean contact points of the robot per step: replaying ``plan``, or ``n`` bare steps."""
+    c, robot, s = world.client, world._robot, world.settings
+    powered = [j for j, on in zip(world._joints, world._powered, strict=True) if on]
+    forces = [float(f) for f in world._forces[world._powered]]
+    gains = [s.servo_gain * s.timestep] * len(powered)
+    world.reset()
+    total = 0
+    for step in range(n):
+        targets = plan[step] if plan is not None else None
+        if targets is not None:
+            pb.setJointMotorControlArray(robot, powered, pb.POSITION_CONTROL,
+                targetPositions=targets, forces=forces, positionGains=gains,
+                physicsClientId=c)  # fmt: skip
+        pb.stepSimulation(physicsClientId=c)
+        total += len(pb.getContactPoints(bodyA=robot, physicsClientId=c))
+    return total / n
+
+
 def bench_overhead(args, params: np.ndarray) -> dict:
     s = SimSettings()
     n = n_steps(s)
@@ -354,6 +386,9 @@ def bench_overhead(args, params: np.ndarray) -> dict:
             t_replay.append(time.perf_counter() - t0)
             x, y, _ = world.pose()
             max_diff = max(max_diff, abs(x - r.dx), abs(y - r.dy))
+    # Untimed: how many contacts each loop has to solve (walking vs standing robot).
+    contacts_walk = statistics.fmean(mean_contacts(world, plan, n) for plan in plans)
+    contacts_stand = mean_contacts(world, None, n)
     world.close()
     roll, bare, rep = (1e3 * statistics.median(t) for t in (t_roll, t_bare, t_replay))
     out = {
@@ -376,13 +411,16 @@ def bench_overhead(args, params: np.ndarray) -> dict:
             a / b for a, b in zip(t_roll, t_replay, strict=True)
         ),
         "replay_max_abs_diff_xy": max_diff,
+        "mean_contact_points_rollout": contacts_walk,
+        "mean_contact_points_bare": contacts_stand,
         "target_ratio": TARGET_OVERHEAD,
         "meets_target_vs_bare": roll / bare <= TARGET_OVERHEAD,
         "meets_target_vs_replay": roll / rep <= TARGET_OVERHEAD,
     }
     print(
         f"  rollout {roll:.1f} ms, bare {bare:.1f} ms, replay {rep:.1f} ms "
-        f"(replay reproduces the rollout to {max_diff:.1e} m)",
+        f"(replay reproduces the rollout to {max_diff:.1e} m); contact points per step: "
+        f"walking {contacts_walk:.1f}, standing {contacts_stand:.1f}",
         flush=True,
     )
     return out
@@ -391,7 +429,7 @@ def bench_overhead(args, params: np.ndarray) -> dict:
 # --- (3) parallel speedup ----------------------------------------------------------------------
 def bench_parallel(args, params: np.ndarray) -> dict:
     spec, s = ConditionSpec(), SimSettings()
-    half_steps = (len(params) // 2) * n_steps(s)
+    half = len(params) // 2  # rollouts per process; each = reset + n_steps bare steps
     ctx = mp.get_context("spawn")
     procs, conns = [], []
     for _ in range(2):
@@ -419,13 +457,13 @@ def bench_parallel(args, params: np.ndarray) -> dict:
             assert np.array_equal(r1.outcomes, r2.outcomes, equal_nan=True)
 
             t0 = time.perf_counter()
-            conns[rep % 2].send(("run", half_steps, 2))
+            conns[rep % 2].send(("run", n_steps(s), 2 * half))
             conns[rep % 2].recv()
             c1s.append(time.perf_counter() - t0)
 
             t0 = time.perf_counter()
             for c in conns:
-                c.send(("run", half_steps, 1))
+                c.send(("run", n_steps(s), half))
             for c in conns:
                 c.recv()
             c2s.append(time.perf_counter() - t0)
@@ -445,7 +483,8 @@ def bench_parallel(args, params: np.ndarray) -> dict:
     return {
         "batch": len(params),
         "repeats": args.repeats,
-        "bare_steps_per_half": half_steps,
+        "bare_runs_per_half": half,
+        "bare_steps_per_half": half * n_steps(s),
         "s_workers1": t1,
         "s_workers2": t2,
         "speedup": speedup,
@@ -520,7 +559,10 @@ def main(argv: list[str] | None = None) -> int:
         sel = bench_selection(args, np.random.default_rng(0).random((args.policies, 36)))
         print(f"(2) overhead: {args.overhead_policies} policies x {args.repeats}", flush=True)
         ovh = bench_overhead(args, np.random.default_rng(2).random((args.overhead_policies, 36)))
-        print(f"(3) parallel: batch of {args.batch}, {args.repeats} repeats", flush=True)
+        print(
+            f"(3) parallel: batch of {args.batch}, {args.repeats} repeats (ceiling: 2 x {args.batch // 2} bare runs)",
+            flush=True,
+        )
         par = bench_parallel(args, np.random.default_rng(1).random((args.batch, 36)))
     finally:
         shutdown_pools()
@@ -534,16 +576,30 @@ def main(argv: list[str] | None = None) -> int:
         f"reference {sel['reference']}"
     )
     print_table(
-        ["setting", "steps", "ms/rollout", "speed", "r(dx)", "r(dy)", "r(dyaw)", "flip", "valid"],
+        [
+            "setting",
+            "steps",
+            "ms/rollout",
+            "speed",
+            "r(dx)",
+            "r(dy)",
+            "r(dyaw)",
+            "rmse dx mm",
+            "rmse dy mm",
+            "flip",
+            "valid",
+        ],
         [
             [
                 r["name"],
                 str(r["steps_per_rollout"]),
                 fmt(r["ms_per_rollout"], ".1f"),
                 fmt(r["speedup_vs_reference"], ".2f") + "x",
-                fmt(r["corr_dx"], ".3f"),
-                fmt(r["corr_dy"], ".3f"),
-                fmt(r["corr_dyaw"], ".3f"),
+                fmt(r["corr_dx"], ".4f"),
+                fmt(r["corr_dy"], ".4f"),
+                fmt(r["corr_dyaw"], ".4f"),
+                fmt(1e3 * r["rmse_dx"] if r["rmse_dx"] is not None else None, ".1f"),
+                fmt(1e3 * r["rmse_dy"] if r["rmse_dy"] is not None else None, ".1f"),
                 fmt(r["flip_rate"], ".1%"),
                 str(r["n_valid_both"]),
             ]
@@ -556,8 +612,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     c = sel["ceiling"]
     print(
-        f"ceiling (reference vs itself, start +1 mm in x): r(dx) {fmt(c['corr_dx'], '.3f')}, "
-        f"r(dy) {fmt(c['corr_dy'], '.3f')}, r(dyaw) {fmt(c['corr_dyaw'], '.3f')}"
+        f"ceiling (reference vs itself, start +1 mm in x): r(dx) {fmt(c['corr_dx'], '.4f')}, "
+        f"r(dy) {fmt(c['corr_dy'], '.4f')}, r(dyaw) {fmt(c['corr_dyaw'], '.4f')}"
     )
     meets = sel["candidates_meeting_target"]
     print(
@@ -592,6 +648,11 @@ def main(argv: list[str] | None = None) -> int:
                 "yes" if ovh["meets_target_vs_replay"] else "NO",
             ],
         ],
+    )
+
+    print(
+        f"contact points per step: rollouts {ovh['mean_contact_points_rollout']:.1f}, "
+        f"bare (standing) {ovh['mean_contact_points_bare']:.1f}"
     )
 
     print()

@@ -87,6 +87,24 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_schedule(args) -> int:
+    _check_config(args.config)
+    from flows.deploy import WORK_POOL, recluster_deployment
+
+    if args.serve:
+        from prefect import serve
+
+        print(f"serving the re-clustering of {args.config} on its schedule (Ctrl-C stops)")
+        serve(recluster_deployment(args.config))
+        return 0
+    dep = recluster_deployment(args.config, work_pool=args.work_pool or WORK_POOL)
+    dep_id = dep.apply()
+    print(
+        f"deployment {dep.name} ({dep_id}) on work pool {args.work_pool or WORK_POOL}: start a worker with `prefect worker start --pool {args.work_pool or WORK_POOL}`"
+    )
+    return 0
+
+
 def _archive(args):
     from clusterte.archive import ExperienceArchive
 
@@ -158,6 +176,20 @@ def build_parser() -> argparse.ArgumentParser:
             )
             s.add_argument("--out", help="directory for summary.json, results.md, plots and tables")
         s.set_defaults(func=cmd_stage(stage))
+
+    sc = sub.add_parser(
+        "schedule", help="deploy the scheduled re-clustering (cron from the config)"
+    )
+    sc.add_argument("config")
+    sc.add_argument(
+        "--serve",
+        action="store_true",
+        help="run the schedule in this process (no work pool or worker needed)",
+    )
+    sc.add_argument(
+        "--work-pool", help="work pool for a served-by-worker deployment (default clusterte-pool)"
+    )
+    sc.set_defaults(func=cmd_schedule)
 
     v = sub.add_parser("validate-config", help="check a config and the condition files it names")
     v.add_argument("config")

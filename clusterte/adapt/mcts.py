@@ -123,6 +123,8 @@ class Arena:
         crosses a wall or overlaps an obstacle box."""
         r = self.robot_radius if radius is None else float(radius)
         xy = np.asarray(xy, dtype=float)
+        if xy.ndim == 1:
+            return self._hits_xy(xy[None, 0], xy[None, 1], r)[0]
         return self._hits_xy(xy[..., 0], xy[..., 1], r)
 
     def _hits_xy(self, px: np.ndarray, py: np.ndarray, r: float) -> np.ndarray:
@@ -137,7 +139,7 @@ class Arena:
             ex *= ex
             ey *= ey
             ex += ey
-            hit |= ex < r2
+            hit |= ex <= r2 if r2 == 0.0 else ex < r2
         return hit
 
     def segment_collides(
@@ -187,20 +189,21 @@ class Arena:
 class MCTSConfig:
     """Planner settings.  Defaults keep one decision at K = 2000 well under 0.3 s."""
 
-    iterations: int = 300
+    iterations: int = 600
     max_depth: int = 10  # total horizon (tree + rollout), in steps
     c_uct: float = 1.0
     gamma: float = 0.95
     pw_action_k: float = 1.0
     pw_action_alpha: float = 0.5
     pw_outcome_k: float = 1.0
-    pw_outcome_alpha: float = 0.3
+    pw_outcome_alpha: float = 0.4
     reward_reach: float = 1.0
     penalty_collision: float = -5.0
     step_cost: float = 0.02
-    n_candidates: int = 16  # best policies by predicted end point per node
-    n_random: int = 4  # extra random policies per node (interleaved)
-    rollout_epsilon: float = 0.05  # rollout picks a uniformly random policy with this prob.
+    n_candidates: int = 12  # best policies by predicted end point per node (per batch)
+    n_random: int = 6  # extra random policies per batch (interleaved)
+    outcome_samples: int = 32  # outcome draws per (node, action) batch, checked vectorised
+    rollout_epsilon: float = 0.05  # rollout picks a random (free) policy with this prob.
     rollout_noise: bool = False  # rollouts follow mean outcomes (tree nodes always sample)
     segment_samples: int = 4  # collision checks along a move
     time_budget_s: float | None = None  # optional wall-clock cap on the search
@@ -212,6 +215,8 @@ class MCTSConfig:
             raise ValueError("gamma must be in (0, 1]")
         if self.n_candidates < 1 or self.n_random < 0 or self.segment_samples < 1:
             raise ValueError("n_candidates >= 1, n_random >= 0, segment_samples >= 1")
+        if self.outcome_samples < 1:
+            raise ValueError("outcome_samples must be >= 1")
 
 
 # --------------------------------------------------------------------------------------------
@@ -220,9 +225,10 @@ class MCTSConfig:
 
 
 class _Stream:
-    """Buffered draws from a Generator (Python floats are much cheaper inside the tree)."""
+    """Buffered draws from the caller's Generator (refilled in chunks, so the sequence, and
+    hence the plan, is a deterministic function of the Generator's state)."""
 
-    __slots__ = ("rng", "_z", "_zi", "_u", "_ui", "chunk")
+    __slots__ = ("rng", "chunk", "_z", "_zi", "_u", "_ui", "_zb", "_zbi")
 
     def __init__(self, rng: np.random.Generator, chunk: int):
         self.rng = rng
@@ -231,6 +237,8 @@ class _Stream:
         self._zi = 0
         self._u: list[float] = []
         self._ui = 0
+        self._zb = np.empty((0, 3))
+        self._zbi = 0
 
     def normal(self) -> float:
         if self._zi >= len(self._z):
@@ -248,31 +256,24 @@ class _Stream:
         self._ui += 1
         return v
 
+    def normal_block(self, n: int) -> np.ndarray:
+        if self._zbi + n > len(self._zb):
+            self._zb = self.rng.standard_normal((max(self.chunk, n), 3))
+            self._zbi = 0
+        out = self._zb[self._zbi : self._zbi + n]
+        self._zbi += n
+        return out
+
 
 class _State:
-    __slots__ = (
-        "x",
-        "y",
-        "yaw",
-        "n",
-        "reward",
-        "terminal",
-        "actions",
-        "cands",
-        "ci",
-        "visits",
-        "seen",
-        "ext",
-    )
+    __slots__ = ("x", "y", "yaw", "n", "visits", "actions", "cands", "ci", "seen", "ext")
 
-    def __init__(self, x, y, yaw, reward=0.0, terminal=False):
+    def __init__(self, x: float, y: float, yaw: float):
         self.x = x
         self.y = y
         self.yaw = yaw
-        self.n = 0  # times simulate() passed through this state
-        self.visits = 0  # times chosen as an outcome (for DPW revisit sampling)
-        self.reward = reward  # reward of the transition into this state
-        self.terminal = terminal
+        self.n = 0  # descents through this state
+        self.visits = 0  # times chosen as an outcome of its parent action
         self.actions: list[_Action] = []
         self.cands: list[int] | None = None  # ordered candidate actions (lazy)
         self.ci = 0  # next candidate to add as an action child
@@ -281,14 +282,22 @@ class _State:
 
 
 class _Action:
-    __slots__ = ("a", "n", "w", "outcomes", "det")
+    """Statistics of one (state, policy) pair.  Terminal outcomes (collision / reach) are
+    accounted for in expectation from all outcome draws; the non-terminal draws form the pool
+    from which DPW adds continuing outcome children."""
+
+    __slots__ = ("a", "n", "w", "det", "ns", "nc", "nr", "pool", "outcomes")
 
     def __init__(self, a: int, det: bool):
         self.a = a
         self.n = 0
         self.w = 0.0
+        self.det = det  # zero variance: one draw / one outcome child suffices
+        self.ns = 0  # outcome draws
+        self.nc = 0  # ... that collide
+        self.nr = 0  # ... that reach the target
+        self.pool: list[list[float]] = []  # unused non-terminal end poses
         self.outcomes: list[_State] = []
-        self.det = det  # zero variance: a single outcome child suffices
 
 
 class _Search:
@@ -303,28 +312,29 @@ class _Search:
         var = np.asarray(var, dtype=float)
         if mean.ndim != 2 or mean.shape[1] != 3 or var.shape != mean.shape:
             raise ValueError(f"mean and var must both be (K, 3), got {mean.shape}, {var.shape}")
+        if mean.shape[0] < 1:
+            raise ValueError("empty repertoire")
         std = np.sqrt(np.maximum(var, 0.0))
         self.K = mean.shape[0]
+        self.mean = mean
+        self.std = std
         self.mxy = np.ascontiguousarray(mean[:, :2])
         self.m2 = np.einsum("ij,ij->i", self.mxy, self.mxy)
         self.mean_l = mean.tolist()
         self.std_l = std.tolist()
         self.det_l = (std.max(axis=1) == 0.0).tolist()
-        self.stream = _Stream(rng, 3 * cfg.iterations * cfg.max_depth)
+        self.stream = _Stream(rng, 4096)
         self.n_pre = min(self.K, cfg.n_candidates)
         self.n_roll = min(self.K, 32)
         self.rr = float(arena.robot_radius)
         self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
-    # ---- helpers ------------------------------------------------------------------------
-    def _local_target(self, x, y, yaw):
-        c, s = math.cos(yaw), math.sin(yaw)
-        ddx, ddy = self.tx - x, self.ty - y
-        return c * ddx + s * ddy, -s * ddx + c * ddy
-
+    # ---- geometry helpers ---------------------------------------------------------------
     def _scores(self, x, y, yaw) -> np.ndarray:
         """Squared distance (up to a constant) of every policy's mean end point to the target."""
-        lx, ly = self._local_target(x, y, yaw)
+        c, s = math.cos(yaw), math.sin(yaw)
+        ddx, ddy = self.tx - x, self.ty - y
+        lx, ly = c * ddx + s * ddy, -s * ddx + c * ddy  # target in the robot frame
         return self.m2 - self.mxy @ np.array((2.0 * lx, 2.0 * ly))
 
     def _mean_hits(self, x, y, yaw, a) -> bool:
@@ -361,6 +371,7 @@ class _Search:
                 return idx[ok][:want].tolist(), idx[~ok].tolist()
             pool = min(K, 4 * pool)
 
+    # ---- tree pieces --------------------------------------------------------------------
     def _extend_candidates(self, node: _State) -> bool:
         """Append the next goal-directed batch to ``node.cands``: the ``n_candidates`` unseen
         policies whose predicted mean end points are closest to the target among those whose
@@ -403,18 +414,41 @@ class _Search:
         node.ext += 1
         return bool(batch)
 
-    def _step(self, x, y, yaw, a, noise: bool = True):
-        """Sample an outcome of policy ``a`` from (x, y, yaw) (its mean if ``noise`` is False):
-        new pose, reward, terminal."""
+    def _draw(self, node: _State, act: _Action) -> None:
+        """Draw a batch of outcomes of ``act`` from ``node`` (vectorised): count collisions and
+        reaches, keep non-terminal end poses in the pool."""
+        a = act.a
+        S = 1 if act.det else self.cfg.outcome_samples
+        d = self.mean[a] + self.std[a] * self.stream.normal_block(S)  # (S, 3) robot frame
+        x, y, yaw = node.x, node.y, node.yaw
+        c, s = math.cos(yaw), math.sin(yaw)
+        ex = c * d[:, 0] - s * d[:, 1]
+        ey = s * d[:, 0] + c * d[:, 1]
+        t = self.tseg
+        hit = self.arena._hits_xy(x + ex[:, None] * t, y + ey[:, None] * t, self.rr).any(axis=1)
+        ex += x
+        ey += y
+        reach = ((ex - self.tx) ** 2 + (ey - self.ty) ** 2 <= self.r2) & ~hit
+        cont = ~(hit | reach)
+        act.ns += S
+        nc = int(hit.sum())
+        nr = int(reach.sum())
+        act.nc += nc
+        act.nr += nr
+        if nc + nr < S:
+            th = (yaw + d[cont, 2] + math.pi) % TWO_PI - math.pi
+            act.pool.extend(np.stack((ex[cont], ey[cont], th), axis=1).tolist())
+
+    def _step_mean(self, x, y, yaw, a):
+        """Deterministic (mean) outcome of policy ``a``: new pose, reward, terminal."""
         m = self.mean_l[a]
-        sd = self.std_l[a]
-        st = self.stream
-        if not noise or self.det_l[a]:
-            ddx, ddy, dth = m
-        else:
-            ddx = m[0] + sd[0] * st.normal()
-            ddy = m[1] + sd[1] * st.normal()
-            dth = m[2] + sd[2] * st.normal()
+        ddx, ddy, dth = m
+        if self.cfg.rollout_noise and not self.det_l[a]:
+            sd = self.std_l[a]
+            st = self.stream
+            ddx += sd[0] * st.normal()
+            ddy += sd[1] * st.normal()
+            dth += sd[2] * st.normal()
         c, s = math.cos(yaw), math.sin(yaw)
         x1 = x + c * ddx - s * ddy
         y1 = y + s * ddx + c * ddy
@@ -454,23 +488,19 @@ class _Search:
         ret, disc = 0.0, 1.0
         for _ in range(steps):
             a = self._rollout_action(x, y, yaw)
-            if a is None:  # boxed in: every mean move collides
+            if a is None:  # boxed in: no goal-directed free mean move
                 ret += disc * cfg.penalty_collision
                 break
-            if cfg.rollout_noise:
-                x, y, yaw, r, term = self._step(x, y, yaw, a)
-            else:
-                x, y, yaw, r, term = self._step(x, y, yaw, a, noise=False)
+            x, y, yaw, r, term = self._step_mean(x, y, yaw, a)
             ret += disc * r
             if term:
                 break
             disc *= g
         return ret
 
-    # ---- tree ---------------------------------------------------------------------------
     def simulate(self, node: _State, depth: int) -> float:
-        """One UCT descent from ``node`` (non-terminal) at ``depth``; returns the discounted
-        return from ``node`` onward."""
+        """One UCT descent from the non-terminal ``node`` at ``depth``; returns the (partly
+        expected) discounted return from ``node`` onward."""
         cfg = self.cfg
         if depth >= cfg.max_depth:
             return 0.0
@@ -478,53 +508,57 @@ class _Search:
         # progressive widening over actions
         limit = math.ceil(cfg.pw_action_k * node.n**cfg.pw_action_alpha)
         if len(node.actions) < limit and (
-            (node.cands is not None and node.ci < len(node.cands)) or self._extend_candidates(node)
+            (node.cands is not None and node.ci < len(node.cands))
+            or self._extend_candidates(node)
         ):
             a = node.cands[node.ci]
             node.ci += 1
             node.actions.append(_Action(a, self.det_l[a]))
-        # UCT selection
-        best, best_u = None, -math.inf
+        # UCT selection (untried actions first)
+        act, best_u = None, -math.inf
         logn = math.log(node.n)
         c = cfg.c_uct
-        for act in node.actions:
-            if act.n == 0:
-                best = act
+        for b in node.actions:
+            if b.n == 0:
+                act = b
                 break
-            u = act.w / act.n + c * math.sqrt(logn / act.n)
+            u = b.w / b.n + c * math.sqrt(logn / b.n)
             if u > best_u:
-                best, best_u = act, u
-        act = best
-        # progressive widening over outcomes
-        olimit = 1 if act.det else math.ceil(cfg.pw_outcome_k * (act.n + 1) ** cfg.pw_outcome_alpha)
-        if len(act.outcomes) < olimit:
-            x1, y1, yaw1, r, term = self._step(node.x, node.y, node.yaw, act.a)
-            child = _State(x1, y1, yaw1, r, term)
-            child.visits = 1
-            act.outcomes.append(child)
-            if term:
-                v = r
-            else:
-                left = cfg.max_depth - depth - 1
-                v = r + cfg.gamma * self._rollout(x1, y1, yaw1, left)
-                child.n = 1  # the rollout counts as the child's first visit
+                act, best_u = b, u
+        if act.ns == 0:
+            self._draw(node, act)
+        # terminal outcomes in expectation, continuing ones through DPW
+        n_cont = act.ns - act.nc - act.nr
+        q_term = (act.nc * cfg.penalty_collision + act.nr * cfg.reward_reach) / act.ns
+        if n_cont == 0:
+            v = q_term
         else:
-            outs = act.outcomes
-            if len(outs) == 1:
-                child = outs[0]
+            olimit = 1 if act.det else math.ceil(cfg.pw_outcome_k * (act.n + 1) ** cfg.pw_outcome_alpha)
+            if len(act.outcomes) < olimit and not act.pool:
+                self._draw(node, act)  # more draws (also refines the terminal estimates)
+                n_cont = act.ns - act.nc - act.nr
+                q_term = (act.nc * cfg.penalty_collision + act.nr * cfg.reward_reach) / act.ns
+            if len(act.outcomes) < olimit and act.pool:
+                x1, y1, yaw1 = act.pool.pop()
+                child = _State(x1, y1, yaw1)
+                child.visits = 1
+                child.n = 1  # the rollout is the child's first visit
+                act.outcomes.append(child)
+                vc = self._rollout(x1, y1, yaw1, cfg.max_depth - depth - 1)
             else:
-                u = self.stream.uniform() * act.n
-                acc = 0
-                child = outs[-1]
-                for o in outs:
-                    acc += o.visits
-                    if u < acc:
-                        child = o
-                        break
-            child.visits += 1
-            v = child.reward
-            if not child.terminal:
-                v += cfg.gamma * self.simulate(child, depth + 1)
+                # revisit the least-visited outcome: children are i.i.d. draws, so balanced
+                # visits keep Q an average over them (visit-proportional revisiting is a Polya
+                # urn whose shares do not converge to the sample frequencies)
+                outs = act.outcomes
+                child = outs[0]
+                if len(outs) > 1:
+                    cv = child.visits
+                    for o in outs:
+                        if o.visits < cv:
+                            child, cv = o, o.visits
+                child.visits += 1
+                vc = self.simulate(child, depth + 1)
+            v = q_term + (n_cont / act.ns) * (cfg.gamma * vc - cfg.step_cost)
         act.n += 1
         act.w += v
         return v

@@ -1,0 +1,143 @@
+"""End-to-end on configs/smoke.yaml: the whole pipeline, its caches, MLflow, the schedule, Dask."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+pytestmark = pytest.mark.slow
+
+
+def smoke_copy(repo: Path, root: Path, name: str) -> str:
+    root.mkdir(parents=True, exist_ok=True)
+    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
+    data["output_dir"] = str(root / "outputs")
+    path = root / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    if not (root / "conditions").exists():
+        (root / "conditions").symlink_to(repo / "configs/conditions")
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def smoke_config(repo, tmp_root) -> str:
+    return smoke_copy(repo, tmp_root / "smoke", "smoke")
+
+
+@pytest.fixture(scope="session")
+def first_run(prefect_harness, smoke_config):
+    from flows.pipeline import pipeline
+
+    t0 = time.perf_counter()
+    results = pipeline(smoke_config)
+    return results, time.perf_counter() - t0
+
+
+def test_pipeline_outputs(first_run):
+    results, _ = first_run
+    out = Path(results["evaluation"]["out_dir"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) >= {"methods", "tests"}
+    assert {"rte", "proposed", "oracle"} <= set(summary["methods"]["seen"])
+    actions = pd.read_parquet(out / "actions.parquet")
+    assert set(actions["test_set"]) == {"seen", "novel", "reference"}
+    # Every method faced the same cases and targets.
+    targets = actions[actions["test_set"] != "reference"].groupby(["case", "method"])["target_x"].first().unstack()
+    assert targets.nunique(axis=1).max() == 1
+    for png in ("learning_curves.png", "prediction_error.png", "paths_seen.png"):
+        assert (out / png).stat().st_size > 1000
+    assert "| proposed |" in (out / "results.md").read_text()
+
+
+def test_fleet_archive_and_ground_truth_are_separate(first_run):
+    from clusterte.archive import SCHEMA, ExperienceArchive
+
+    fleet = first_run[0]["fleet"]
+    archive = ExperienceArchive(fleet["archive"], fleet["repertoire_id"], fleet["n_policies"])
+    df = archive.read()
+    assert list(df.columns) == SCHEMA.names and "situation" not in df.columns
+    truth = pd.read_parquet(fleet["ground_truth"])
+    assert set(df["robot_id"]) <= set(truth["robot_id"])
+
+
+def test_mlflow_runs_and_registered_model(first_run, smoke_config):
+    from mlflow.tracking import MlflowClient
+
+    from flows.tracking import tracking_uri
+
+    client = MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name("clusterte-smoke")
+    runs = client.search_runs([exp.experiment_id])
+    stages = {r.data.tags.get("stage") for r in runs}
+    assert {"pipeline", "evolve", "conditions", "basis", "fleet", "recluster", "evaluate", "method=proposed"} <= stages
+    child = next(r for r in runs if r.data.tags.get("stage") == "method=rte")
+    assert "seen.actions_per_target" in child.data.metrics
+    version = client.get_model_version_by_alias("clusterte-smoke-clusters", "current")
+    assert int(version.version) >= 1
+
+
+def test_second_run_is_cached_and_identical(first_run, smoke_config):
+    from flows.pipeline import pipeline
+
+    results, t_first = first_run
+    t0 = time.perf_counter()
+    again = pipeline(smoke_config)
+    t_second = time.perf_counter() - t0
+    assert again["repertoire"]["repertoire_id"] == results["repertoire"]["repertoire_id"]
+    assert again["evaluation"]["summary"] == results["evaluation"]["summary"]
+    assert again["clusters"]["skipped"]  # no new experiences: the re-clustering skipped
+    print(f"first run {t_first:.1f} s, cached rerun {t_second:.1f} s ({t_second / t_first:.0%})")
+    assert t_second < 0.5 * t_first
+
+
+def test_scheduled_recluster_deployment_runs(first_run, smoke_config, repo):
+    """Apply the deployment to the test server and execute one of its runs to completion."""
+    import asyncio
+    import os
+    import subprocess
+    import sys
+
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.deploy import recluster_deployment
+
+    dep_id = recluster_deployment(smoke_config, name="recluster-smoke-test").apply()
+
+    async def create():
+        async with get_client() as client:
+            d = await client.read_deployment(dep_id)
+            limit = d.concurrency_limit or getattr(d.global_concurrency_limit, "limit", None)
+            assert limit == 1 and d.schedules[0].schedule.cron == "0 * * * *"
+            return (await client.create_flow_run_from_deployment(dep_id)).id
+
+    async def read(fr_id):
+        async with get_client() as client:
+            return await client.read_flow_run(fr_id)
+
+    fr_id = asyncio.run(create())
+    # What a worker does with a scheduled run: execute it in a fresh process.
+    env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value()}
+    proc = subprocess.run([sys.executable, "-m", "prefect", "flow-run", "execute", str(fr_id)], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    state = asyncio.run(read(fr_id)).state
+    assert state.is_completed(), state
+
+
+def test_dask_runner_gives_identical_results(prefect_harness, repo, tmp_root, first_run):
+    distributed = pytest.importorskip("distributed")
+    from flows.pipeline import pipeline
+
+    cfg = smoke_copy(repo, tmp_root / "smoke-dask", "smoke")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+        res = pipeline(cfg, cluster.scheduler_address, until="basis")
+    local = first_run[0]
+    assert res["repertoire"]["repertoire_id"] == local["repertoire"]["repertoire_id"]
+    with np.load(res["basis"]["basis"]) as a, np.load(local["basis"]["basis"]) as b:
+        np.testing.assert_array_equal(a["vectors"], b["vectors"])
