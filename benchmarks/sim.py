@@ -57,6 +57,7 @@ CEILING_POSE = (0.001, 0.0, 0.0)
 TARGET_OVERHEAD = 1.15
 TARGET_EFFICIENCY = 0.9
 TARGET_CORRELATION = 0.95
+MIN_CONCLUSIVE_CEILING = 1.5  # below this the machine had no spare core: (3) says nothing
 
 
 # --- helpers -----------------------------------------------------------------------------------
@@ -501,6 +502,8 @@ def bench_parallel(args, params: np.ndarray) -> dict:
         "all_s_bare_parallel": c2s,
         "target_efficiency": TARGET_EFFICIENCY,
         "meets_target": speedup / ceiling >= TARGET_EFFICIENCY,
+        "min_conclusive_ceiling": MIN_CONCLUSIVE_CEILING,
+        "conclusive": ceiling >= MIN_CONCLUSIVE_CEILING,
     }
 
 
@@ -677,6 +680,12 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"speedup / ceiling = {par['efficiency']:.3f} (target >= {TARGET_EFFICIENCY}): "
         + ("OK" if par["meets_target"] else "BELOW TARGET")
+        + (
+            ""
+            if par["conclusive"]
+            else f" -- INCONCLUSIVE: the ceiling is {par['ceiling_speedup']:.2f}x < "
+            f"{MIN_CONCLUSIVE_CEILING}x, no spare core was free (other load on the machine)"
+        )
     )
     print(
         f"machine: {info['cpu_count']} CPUs, {info['platform']}, python {info['python']}, "

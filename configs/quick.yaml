@@ -7,8 +7,8 @@ repertoire:
   niches: 400
   initial_random: 256
   batch_size: 64
-  batches: 28
-  descriptor_bounds: [[-0.5, 0.5], [-0.5, 0.5]]
+  batches: 40
+  descriptor_bounds: [[-0.4, 0.4], [-0.4, 0.4]]  # measured reach: |dx|, |dy| <= 0.44 m after 2048 evaluations
   checkpoint_every: 4
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 12, n_heldout: 4}
 basis: {explained_variance: 0.9}

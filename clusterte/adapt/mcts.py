@@ -206,6 +206,7 @@ class MCTSConfig:
     rollout_epsilon: float = 0.05  # rollout picks a random (free) policy with this prob.
     rollout_noise: bool = False  # rollouts follow mean outcomes (tree nodes always sample)
     segment_samples: int = 4  # collision checks along a move
+    leaf_heuristic: bool = True  # value rollout ends by straight-line steps-to-go
     time_budget_s: float | None = None  # optional wall-clock cap on the search
 
     def __post_init__(self):
@@ -326,6 +327,7 @@ class _Search:
         self.stream = _Stream(rng, 4096)
         self.n_pre = min(self.K, cfg.n_candidates)
         self.n_roll = min(self.K, 32)
+        self.step_len = max(float(np.percentile(np.sqrt(self.m2), 90)), 1e-3)
         self.rr = float(arena.robot_radius)
         self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
@@ -488,22 +490,33 @@ class _Search:
         ret, disc = 0.0, 1.0
         for _ in range(steps):
             a = self._rollout_action(x, y, yaw)
-            if a is None:  # boxed in: no goal-directed free mean move
-                ret += disc * cfg.penalty_collision
+            if a is None:  # no goal-directed free mean move: stop, value by the heuristic
                 break
             x, y, yaw, r, term = self._step_mean(x, y, yaw, a)
             ret += disc * r
             if term:
-                break
+                return ret
             disc *= g
-        return ret
+        return ret + disc * self._leaf_value(x, y)
+
+    def _leaf_value(self, x, y) -> float:
+        """Optimistic value of an unexpanded pose: the discounted return of walking straight
+        to the target in steps of a typical long move (``leaf_heuristic``; else 0)."""
+        cfg = self.cfg
+        if not cfg.leaf_heuristic:
+            return 0.0
+        d = math.hypot(x - self.tx, y - self.ty) - self.arena.target_radius
+        n = max(1, math.ceil(d / self.step_len))
+        g = cfg.gamma ** (n - 1)
+        run = (n - 1) if cfg.gamma == 1.0 else (1.0 - g) / (1.0 - cfg.gamma)
+        return g * cfg.reward_reach - cfg.step_cost * run
 
     def simulate(self, node: _State, depth: int) -> float:
         """One UCT descent from the non-terminal ``node`` at ``depth``; returns the (partly
         expected) discounted return from ``node`` onward."""
         cfg = self.cfg
         if depth >= cfg.max_depth:
-            return 0.0
+            return self._leaf_value(node.x, node.y)
         node.n += 1
         # progressive widening over actions
         limit = math.ceil(cfg.pw_action_k * node.n**cfg.pw_action_alpha)
