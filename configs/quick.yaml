@@ -2,7 +2,9 @@
 name: quick
 seed: 0
 workers: 2
-sim: {timestep: 0.008333333333333333, solver_iterations: 20}
+# 1/120 s with 30 solver iterations: 2.5x faster than the 1/240 s reference, correlation dx 0.92,
+# dy 0.83 on 200 random policies (benchmarks/sim.py); the library default is 1/240 s, 20 iterations.
+sim: {timestep: 0.008333333333333333, solver_iterations: 30}
 repertoire:
   niches: 400
   initial_random: 256

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -39,7 +40,9 @@ __all__ = [
     "Arena",
     "MCTSConfig",
     "benchmark_decision",
+    "DistanceField",
     "compose",
+    "distance_field",
     "greedy_action",
     "plan",
     "wrap_angle",
@@ -181,6 +184,118 @@ class Arena:
 
 
 # --------------------------------------------------------------------------------------------
+# Distance-to-go field
+# --------------------------------------------------------------------------------------------
+
+
+class DistanceField:
+    """Approximate obstacle-aware (geodesic) distance from any point to ``target`` for a disc
+    robot: exact Euclidean distance on grid cells that see the target in a straight line,
+    8-connected wavefront beyond, values extended into (inflated) obstacles so that lookups
+    near their boundary stay finite; unreachable cells get ``euclid + max finite``.
+    Evaluated with bilinear interpolation.  Used to rank goal-directed actions and to value
+    leaves, so the planner is not trapped behind obstacles."""
+
+    def __init__(self, arena: Arena, target, res: float | None = None, max_cells: int = 12000):
+        tx, ty = float(target[0]), float(target[1])
+        w, h = arena.xmax - arena.xmin, arena.ymax - arena.ymin
+        if res is None:
+            res = max(0.04, math.sqrt(w * h / max_cells))
+        nx, ny = max(2, math.ceil(w / res)), max(2, math.ceil(h / res))
+        self.x0, self.y0, self.res, self.nx, self.ny = arena.xmin, arena.ymin, res, nx, ny
+        cx = arena.xmin + (np.arange(nx) + 0.5) * res
+        cy = arena.ymin + (np.arange(ny) + 0.5) * res
+        gx, gy = np.meshgrid(cx, cy)  # (ny, nx)
+        free = ~arena._hits_xy(gx, gy, arena.robot_radius)
+        eu = np.hypot(gx - tx, gy - ty)
+        # straight-line visibility of the target (walls are convex: only boxes can block)
+        vis = free.copy()
+        if arena.obstacles:
+            n_s = max(2, math.ceil(math.hypot(w, h) / (2.0 * res)))
+            t = np.linspace(0.0, 1.0, n_s)
+            for i in range(ny):  # row by row keeps the temporaries small
+                px = gx[i, :, None] + t * (tx - gx[i, :, None])
+                py = gy[i, :, None] + t * (ty - gy[i, :, None])
+                hit = np.zeros(px.shape, bool)
+                r2 = arena.robot_radius**2
+                for bx, by, hx, hy in arena.obstacles:
+                    ex = np.maximum(np.abs(px - bx) - hx, 0.0)
+                    ey = np.maximum(np.abs(py - by) - hy, 0.0)
+                    hit |= ex * ex + ey * ey < r2
+                vis[i] &= ~hit.any(axis=1)
+        D = np.where(vis, eu, np.inf)
+        # wavefront relaxation through free cells
+        steps = [(di, dj, res * math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1)]
+        steps = [st for st in steps if st[2] > 0]
+
+        def relax(D, mask):
+            Dn = D.copy()
+            for di, dj, c in steps:
+                src = D[max(0, -di) : ny - max(0, di), max(0, -dj) : nx - max(0, dj)]
+                dst = Dn[max(0, di) : ny - max(0, -di), max(0, dj) : nx - max(0, -dj)]
+                np.minimum(dst, src + c, out=dst)
+            return np.where(mask, Dn, D)
+
+        for _ in range(4 * (nx + ny)):
+            Dn = relax(D, free)
+            if np.array_equal(Dn, D):
+                break
+            D = Dn
+        # extend into blocked cells (bilinear lookups near boundaries)
+        for _ in range(math.ceil(arena.robot_radius / res) + 2):
+            D = relax(D, ~free & ~np.isfinite(D))
+        fin = np.isfinite(D)
+        if not fin.any():
+            D = eu
+        elif not fin.all():
+            D = np.where(fin, D, eu + D[fin].max())
+        self.grid = D
+        self.flat = D.ravel()
+        self.flat_l = self.flat.tolist()
+
+    def __call__(self, px, py) -> np.ndarray:
+        """Vectorised bilinear lookup."""
+        gx = (np.asarray(px, dtype=float) - self.x0) / self.res - 0.5
+        gy = (np.asarray(py, dtype=float) - self.y0) / self.res - 0.5
+        j0 = np.clip(np.floor(gx), 0, self.nx - 2).astype(np.intp)
+        i0 = np.clip(np.floor(gy), 0, self.ny - 2).astype(np.intp)
+        fx = np.clip(gx - j0, 0.0, 1.0)
+        fy = np.clip(gy - i0, 0.0, 1.0)
+        k = i0 * self.nx + j0
+        f = self.flat
+        top = f[k] + fx * (f[k + 1] - f[k])
+        bot = f[k + self.nx] + fx * (f[k + self.nx + 1] - f[k + self.nx])
+        return top + fy * (bot - top)
+
+    def at(self, x: float, y: float) -> float:
+        """Scalar bilinear lookup."""
+        gx = (x - self.x0) / self.res - 0.5
+        gy = (y - self.y0) / self.res - 0.5
+        j0 = min(max(int(math.floor(gx)), 0), self.nx - 2)
+        i0 = min(max(int(math.floor(gy)), 0), self.ny - 2)
+        fx = min(max(gx - j0, 0.0), 1.0)
+        fy = min(max(gy - i0, 0.0), 1.0)
+        f = self.flat_l
+        k = i0 * self.nx + j0
+        top = f[k] + fx * (f[k + 1] - f[k])
+        bot = f[k + self.nx] + fx * (f[k + self.nx + 1] - f[k + self.nx])
+        return top + fy * (bot - top)
+
+
+@lru_cache(maxsize=32)
+def _cached_field(arena: Arena, tx: float, ty: float) -> DistanceField:
+    return DistanceField(arena, (tx, ty))
+
+
+def distance_field(arena: Arena, target) -> DistanceField | None:
+    """Cached :class:`DistanceField` for (arena, target); None when the arena has no
+    obstacles (then the Euclidean distance is exact)."""
+    if not arena.obstacles:
+        return None
+    return _cached_field(arena, round(float(target[0]), 9), round(float(target[1]), 9))
+
+
+# --------------------------------------------------------------------------------------------
 # Config
 # --------------------------------------------------------------------------------------------
 
@@ -206,6 +321,7 @@ class MCTSConfig:
     rollout_epsilon: float = 0.05  # rollout picks a random (free) policy with this prob.
     rollout_noise: bool = False  # rollouts follow mean outcomes (tree nodes always sample)
     segment_samples: int = 4  # collision checks along a move
+    geodesic: bool = True  # obstacle-aware distance-to-go (grid wavefront, cached per target)
     leaf_heuristic: bool = True  # value rollout ends by straight-line steps-to-go
     time_budget_s: float | None = None  # optional wall-clock cap on the search
 
@@ -327,14 +443,20 @@ class _Search:
         self.stream = _Stream(rng, 4096)
         self.n_pre = min(self.K, cfg.n_candidates)
         self.n_roll = min(self.K, 32)
+        self.field = distance_field(arena, target) if cfg.geodesic else None
         self.step_len = max(float(np.percentile(np.sqrt(self.m2), 90)), 1e-3)
         self.rr = float(arena.robot_radius)
         self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
     # ---- geometry helpers ---------------------------------------------------------------
     def _scores(self, x, y, yaw) -> np.ndarray:
-        """Squared distance (up to a constant) of every policy's mean end point to the target."""
+        """Goal distance of every policy's mean end point (lower is better): obstacle-aware
+        distance-to-go when the arena has obstacles, else squared Euclidean distance up to a
+        constant."""
         c, s = math.cos(yaw), math.sin(yaw)
+        if self.field is not None:
+            mx, my = self.mxy[:, 0], self.mxy[:, 1]
+            return self.field(x + c * mx - s * my, y + s * mx + c * my)
         ddx, ddy = self.tx - x, self.ty - y
         lx, ly = c * ddx + s * ddy, -s * ddx + c * ddy  # target in the robot frame
         return self.m2 - self.mxy @ np.array((2.0 * lx, 2.0 * ly))
@@ -505,7 +627,10 @@ class _Search:
         cfg = self.cfg
         if not cfg.leaf_heuristic:
             return 0.0
-        d = math.hypot(x - self.tx, y - self.ty) - self.arena.target_radius
+        if self.field is not None:
+            d = self.field.at(x, y) - self.arena.target_radius
+        else:
+            d = math.hypot(x - self.tx, y - self.ty) - self.arena.target_radius
         n = max(1, math.ceil(d / self.step_len))
         g = cfg.gamma ** (n - 1)
         run = (n - 1) if cfg.gamma == 1.0 else (1.0 - g) / (1.0 - cfg.gamma)

@@ -24,7 +24,7 @@ START_HEIGHT = 0.2
 
 @dataclass(frozen=True)
 class SimSettings:
-    timestep: float = 1 / 120
+    timestep: float = 1 / 240
     solver_iterations: int = 20
     policy_duration: float = 3.0
     settle_duration: float = 1.0
