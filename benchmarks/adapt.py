@@ -13,11 +13,9 @@ Usage: python benchmarks/adapt.py [--quick] [--out benchmarks/results/adapt.json
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -30,6 +28,8 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _results import write_json_atomic  # noqa: E402
 
 from clusterte.gp import (  # noqa: E402
     GaussianProcess,
@@ -210,20 +210,6 @@ def bench_decision() -> dict | None:
 # --------------------------------------------------------------------------- main
 
 
-def write_json_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2, default=float)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def print_report(res: dict) -> None:
     g = res["gp"]
     print(f"\n(a) GP observe+predict, K={g['K']}, q={g['q']}, n=1..{g['n_steps']}")
@@ -294,7 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
         res["decision"] = {"error": f"{type(exc).__name__}: {exc}"}
     res["env"]["loadavg_1min_end"] = os.getloadavg()[0]
     print_report(res)
-    write_json_atomic(res, args.out)
+    write_json_atomic(args.out, res, default=float)
     print(f"\nwrote {args.out}")
     return res
 

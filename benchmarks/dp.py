@@ -14,32 +14,17 @@ Target: time per sweep grows linearly, i.e. the 1000 -> 2000 ratio is at most ~2
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from _results import write_json_atomic  # noqa: E402
 from sklearn.metrics import adjusted_rand_score
 
 from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
-
-
-def write_json_atomic(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def bench_one(n: int, args: argparse.Namespace) -> dict:

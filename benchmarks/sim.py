@@ -25,7 +25,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import multiprocessing as mp
 import os
@@ -41,6 +40,8 @@ import pybullet as pb
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _results import write_json_atomic  # noqa: E402
+
 from clusterte.sim.conditions import ConditionSpec  # noqa: E402
 from clusterte.sim.controller import N_SAMPLES, joint_table  # noqa: E402
 from clusterte.sim.evaluator import (  # noqa: E402
@@ -52,7 +53,7 @@ from clusterte.sim.evaluator import (  # noqa: E402
 from clusterte.sim.world import HexapodWorld, SimSettings  # noqa: E402
 
 REFERENCE = (1 / 240, 50)
-CANDIDATES = [(1 / 240, 20), (1 / 200, 20), (1 / 120, 30), (1 / 120, 20), (1 / 100, 20)]
+CANDIDATES = [(1 / 240, 30), (1 / 240, 20), (1 / 200, 20), (1 / 120, 50), (1 / 120, 30), (1 / 120, 20), (1 / 100, 20)]
 CEILING_POSE = (0.001, 0.0, 0.0)
 TARGET_OVERHEAD = 1.15
 TARGET_EFFICIENCY = 0.9
@@ -76,20 +77,6 @@ def _jsonable(x):
     if isinstance(x, Path):
         return str(x)
     return x
-
-
-def write_json_atomic(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_jsonable(obj), fh, indent=1, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def settings_for(timestep: float, iterations: int) -> SimSettings:
@@ -702,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
         "overhead": ovh,
         "parallel": par,
     }
-    write_json_atomic(args.out, result)
+    write_json_atomic(args.out, _jsonable(result), allow_nan=False)
     print(f"wrote {args.out}")
     return 0
 

@@ -105,24 +105,46 @@ def cmd_schedule(args) -> int:
     return 0
 
 
-def _archive(args):
-    from clusterte.archive import ExperienceArchive
+def _archive_target(args) -> tuple[str, str, int]:
+    """Archive root, repertoire id and size: from flags, else the manifest, else the config's pointer."""
+    root = args.root
+    if root is None and args.config:
+        from flows.recluster import pointer_path
+        from tasks.common import read_json
 
-    return ExperienceArchive(args.root, args.repertoire_id, args.n_policies)
+        pointer = pointer_path(_check_config(args.config))
+        if not pointer.is_file():
+            raise SystemExit(
+                f"{pointer} not found: run `clusterte run {args.config}` first, or pass --root"
+            )
+        root = read_json(pointer)["archive"]
+    if root is None:
+        raise SystemExit("name the archive with --root DIR or --config CONFIG")
+    manifest = Path(root) / "manifest.json"
+    rep_id, n = args.repertoire_id, args.n_policies
+    if (rep_id is None or n is None) and manifest.is_file():
+        m = json.loads(manifest.read_text())
+        rep_id, n = rep_id or m["repertoire_id"], n or m["n_policies"]
+    if rep_id is None or n is None:
+        raise SystemExit(
+            f"{root} is not an archive yet: a new archive needs --repertoire-id and --n-policies"
+        )
+    return root, rep_id, int(n)
 
 
 def cmd_archive(args) -> int:
-    from clusterte.archive import ArchiveValidationError, validate_file
+    from clusterte.archive import ArchiveValidationError, ExperienceArchive, validate_file
 
+    root, rep_id, n = _archive_target(args)
     try:
         if args.action == "ingest":
-            print(_archive(args).ingest_file(args.file))
+            print(ExperienceArchive(root, rep_id, n).ingest_file(args.file))
         elif args.action == "validate":
-            print(validate_file(args.file, args.repertoire_id, args.n_policies))
+            print(validate_file(args.file, rep_id, n))
         else:
-            print(json.dumps(_archive(args).stats(), indent=2, default=str))
+            print(json.dumps(ExperienceArchive(root, rep_id, n).stats(), indent=2, default=str))
     except ArchiveValidationError as err:
-        print(f"rejected: {err}", file=sys.stderr)
+        print(f"rejected, the archive is unchanged: {err}", file=sys.stderr)
         return 2
     return 0
 
@@ -215,13 +237,14 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("archive", help="the experience archive: ingest, validate, stats")
     a.add_argument("action", choices=["ingest", "validate", "stats"])
     a.add_argument("file", nargs="?", help="Parquet upload (ingest / validate)")
-    a.add_argument("--root", required=True, help="archive directory (outputs/archive/<key>)")
+    a.add_argument("--config", help="use the archive of this config's latest pipeline run")
+    a.add_argument("--root", help="archive directory (outputs/archive/<key>)")
     a.add_argument(
-        "--repertoire-id",
-        required=True,
-        help="content hash of the repertoire (tag repertoire_id of the evolve run)",
+        "--repertoire-id", help="repertoire content hash (default: the archive's manifest)"
     )
-    a.add_argument("--n-policies", type=int, required=True, help="repertoire size K")
+    a.add_argument(
+        "--n-policies", type=int, help="repertoire size K (default: the archive's manifest)"
+    )
     a.set_defaults(func=cmd_archive)
     return p
 

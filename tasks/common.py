@@ -11,11 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from prefect.cache_policies import INPUTS, TASK_SOURCE
 
 # Bump when a change to the library alters a stage's outputs without touching the task source.
 CODE_VERSION = "2026-12-13.1"
-CACHE = INPUTS + TASK_SOURCE
 
 
 def content_key(*parts: object) -> str:

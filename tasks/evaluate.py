@@ -90,6 +90,11 @@ def write_report(
     main = main[main["fleet_fraction"].astype(float) == top]
     save_figure(report.plot_learning_curves(main, n_targets), out / "learning_curves.png")
     save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
+    missing = main[(main["method"] == "rte") & main["condition"].str.contains("missing")]
+    if len(missing):
+        save_figure(report.plot_prediction_error(missing), out / "rte_missing_leg_prediction_error.png")
+        summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(missing).to_dict("list")
+        write_json(summary, out / "summary.json")
     if (main["method"] == "proposed").any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
     for test_set in sorted(main["test_set"].unique()):

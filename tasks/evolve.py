@@ -20,7 +20,7 @@ from clusterte.sim.conditions import ConditionSpec
 from clusterte.sim.evaluator import evaluate_batch
 from tasks.common import save_figure, write_json, write_parquet
 
-CACHE = INPUTS - "dask_address" + TASK_SOURCE
+CACHE = INPUTS - "dask_address" - "config_path" + TASK_SOURCE
 
 
 def repertoire_id(df: pd.DataFrame) -> str:

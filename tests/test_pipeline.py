@@ -141,3 +141,20 @@ def test_dask_runner_gives_identical_results(prefect_harness, repo, tmp_root, fi
     assert res["repertoire"]["repertoire_id"] == local["repertoire"]["repertoire_id"]
     with np.load(res["basis"]["basis"]) as a, np.load(local["basis"]["basis"]) as b:
         np.testing.assert_array_equal(a["vectors"], b["vectors"])
+
+
+def test_adding_a_condition_evaluates_only_that_one(first_run, smoke_config, monkeypatch):
+    import tasks.conditions as tc
+    from flows.conditions import evaluate_conditions
+
+    calls = []
+    real = tc.evaluate_batch
+    monkeypatch.setattr(tc, "evaluate_batch", lambda params, spec, *a, **k: calls.append(spec.name) or real(params, spec, *a, **k))
+    data = yaml.safe_load(Path(smoke_config).read_text())
+    data["conditions"]["n_conditions"] += 1
+    bigger = Path(smoke_config).with_name("smoke_plus_one.yaml")
+    bigger.write_text(yaml.safe_dump(data))
+    out = evaluate_conditions(str(bigger), first_run[0]["repertoire"])
+    conds = pd.read_parquet(out["conditions"])
+    assert len(conds[conds["split"] == "train"]) == data["conditions"]["n_conditions"]
+    assert calls == [conds[conds["split"] == "train"]["name"].iloc[-1]]

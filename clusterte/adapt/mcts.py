@@ -190,13 +190,23 @@ class Arena:
 
 class DistanceField:
     """Approximate obstacle-aware (geodesic) distance from any point to ``target`` for a disc
-    robot: exact Euclidean distance on grid cells that see the target in a straight line,
-    8-connected wavefront beyond, values extended into (inflated) obstacles so that lookups
-    near their boundary stay finite; unreachable cells get ``euclid + max finite``.
-    Evaluated with bilinear interpolation.  Used to rank goal-directed actions and to value
-    leaves, so the planner is not trapped behind obstacles."""
+    robot, on a grid: exact Euclidean distance on cells that see the target along a straight
+    line with clearance ``robot_radius + margin``; beyond, an 8-connected wavefront in which
+    cells with less than that clearance (narrow passages, near walls) cost ``narrow_cost``
+    times more; values are extended a few cells into obstacles so that lookups near their
+    boundary stay finite, and unreachable cells get ``euclid + max finite``.  Evaluated with
+    bilinear interpolation.  Used to rank goal-directed actions and to value leaves, so the
+    planner is neither trapped behind obstacles nor lured into gaps it cannot pass safely."""
 
-    def __init__(self, arena: Arena, target, res: float | None = None, max_cells: int = 12000):
+    def __init__(
+        self,
+        arena: Arena,
+        target,
+        res: float | None = None,
+        margin: float = 0.1,
+        narrow_cost: float = 4.0,
+        max_cells: int = 12000,
+    ):
         tx, ty = float(target[0]), float(target[1])
         w, h = arena.xmax - arena.xmin, arena.ymax - arena.ymin
         if res is None:
@@ -206,44 +216,55 @@ class DistanceField:
         cx = arena.xmin + (np.arange(nx) + 0.5) * res
         cy = arena.ymin + (np.arange(ny) + 0.5) * res
         gx, gy = np.meshgrid(cx, cy)  # (ny, nx)
-        free = ~arena._hits_xy(gx, gy, arena.robot_radius)
+        r = arena.robot_radius
+        free = ~arena._hits_xy(gx, gy, r)
+        wide = ~arena._hits_xy(gx, gy, r + margin)
+        cost = np.where(wide, 1.0, narrow_cost)
         eu = np.hypot(gx - tx, gy - ty)
-        # straight-line visibility of the target (walls are convex: only boxes can block)
-        vis = free.copy()
+        # straight-line visibility of the target with clearance r + margin (only boxes block:
+        # cells near walls are handled by the wide mask)
+        vis = wide.copy()
         if arena.obstacles:
             n_s = max(2, math.ceil(math.hypot(w, h) / (2.0 * res)))
             t = np.linspace(0.0, 1.0, n_s)
+            r2 = (r + margin) ** 2
             for i in range(ny):  # row by row keeps the temporaries small
+                if not vis[i].any():
+                    continue
                 px = gx[i, :, None] + t * (tx - gx[i, :, None])
                 py = gy[i, :, None] + t * (ty - gy[i, :, None])
                 hit = np.zeros(px.shape, bool)
-                r2 = arena.robot_radius**2
                 for bx, by, hx, hy in arena.obstacles:
                     ex = np.maximum(np.abs(px - bx) - hx, 0.0)
                     ey = np.maximum(np.abs(py - by) - hy, 0.0)
                     hit |= ex * ex + ey * ey < r2
                 vis[i] &= ~hit.any(axis=1)
         D = np.where(vis, eu, np.inf)
-        # wavefront relaxation through free cells
+        # the target's own neighbourhood always seeds the wavefront (target in a narrow spot)
+        near = free & (eu <= max(1.5 * res, arena.target_radius))
+        D = np.where(near & ~vis, eu * narrow_cost, D)
         steps = [(di, dj, res * math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1)]
         steps = [st for st in steps if st[2] > 0]
 
-        def relax(D, mask):
+        def relax(D, mask, cost):
             Dn = D.copy()
             for di, dj, c in steps:
-                src = D[max(0, -di) : ny - max(0, di), max(0, -dj) : nx - max(0, dj)]
-                dst = Dn[max(0, di) : ny - max(0, -di), max(0, dj) : nx - max(0, -dj)]
-                np.minimum(dst, src + c, out=dst)
+                sl_src = (slice(max(0, -di), ny - max(0, di)), slice(max(0, -dj), nx - max(0, dj)))
+                sl_dst = (slice(max(0, di), ny - max(0, -di)), slice(max(0, dj), nx - max(0, -dj)))
+                step_cost = c * 0.5 * (cost[sl_src] + cost[sl_dst])
+                dst = Dn[sl_dst]
+                np.minimum(dst, D[sl_src] + step_cost, out=dst)
             return np.where(mask, Dn, D)
 
-        for _ in range(4 * (nx + ny)):
-            Dn = relax(D, free)
+        for _ in range(8 * (nx + ny)):
+            Dn = relax(D, free, cost)
             if np.array_equal(Dn, D):
                 break
             D = Dn
         # extend into blocked cells (bilinear lookups near boundaries)
-        for _ in range(math.ceil(arena.robot_radius / res) + 2):
-            D = relax(D, ~free & ~np.isfinite(D))
+        ones = np.ones_like(cost)
+        for _ in range(math.ceil(r / res) + 2):
+            D = relax(D, ~free & ~np.isfinite(D), ones)
         fin = np.isfinite(D)
         if not fin.any():
             D = eu
