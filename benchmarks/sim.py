@@ -53,7 +53,15 @@ from clusterte.sim.evaluator import (  # noqa: E402
 from clusterte.sim.world import HexapodWorld, SimSettings  # noqa: E402
 
 REFERENCE = (1 / 240, 50)
-CANDIDATES = [(1 / 240, 30), (1 / 240, 20), (1 / 200, 20), (1 / 120, 50), (1 / 120, 30), (1 / 120, 20), (1 / 100, 20)]
+CANDIDATES = [
+    (1 / 240, 30),
+    (1 / 240, 20),
+    (1 / 200, 20),
+    (1 / 120, 50),
+    (1 / 120, 30),
+    (1 / 120, 20),
+    (1 / 100, 20),
+]
 CEILING_POSE = (0.001, 0.0, 0.0)
 TARGET_OVERHEAD = 1.15
 TARGET_EFFICIENCY = 0.9

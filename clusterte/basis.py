@@ -114,16 +114,16 @@ def reconstruction_error(
 ) -> np.ndarray:
     """Relative squared error of held-out shifts projected on the first r vectors, r = 0..R.
 
-    Returns (R + 1, 3): row r, dim d = ||s - P_r s||^2 / ||s||^2 summed over the held-out
+    Returns (R + 1, 3): row r, dim d = ||s - P_r s||^2 / ||s||^2 averaged over the held-out
     conditions (valid entries only); row 0 is the intact outcome alone (= 1 by definition).
     """
     shifts = np.asarray(outcomes, float) - basis.intact[None]
     R = basis.rank if max_rank is None else max_rank
+    if basis.rank < R:
+        raise ValueError(f"max_rank {R} exceeds the basis rank {basis.rank}")
     err = np.zeros((R + 1, 3))
     for d in range(3):
-        V = basis.vectors[d] if R <= basis.rank else None
-        if V is None:
-            raise ValueError(f"max_rank {R} exceeds the basis rank {basis.rank}")
+        V = basis.vectors[d]
         for m in range(shifts.shape[0]):
             ok = valid[m] & np.isfinite(shifts[m, :, d])
             s = np.where(ok, shifts[m, :, d], 0.0)

@@ -56,6 +56,7 @@ class ConditionsConfig(_Section):
     distribution: str = "conditions/evaluation.yaml"
     n_conditions: int = Field(16, ge=1, le=1000)
     n_heldout: int = Field(4, ge=0, le=200)
+    sampling: Literal["stratified", "random"] = "stratified"
 
 
 class BasisConfig(_Section):
@@ -115,6 +116,11 @@ class ClusteringConfig(_Section):
     burn_in: int = Field(2, ge=0)
     kernel: KernelConfig = KernelConfig()
     mle_restarts: int = Field(1, ge=0)
+    # Below the spacing of neighbouring policies (about 0.04 m in the quick repertoire) a length
+    # scale makes the GP uninformative, and free MLE drifts there (seed §3.2): bound it.
+    lengthscale_bounds: tuple[float, float] = (0.05, 2.0)
+    signal_var_bounds: tuple[float, float] = (1e-5, 1.0)
+    noise_var_bounds: tuple[float, float] = (1e-6, 0.1)
     coefficient_prior_scale: float = Field(2.0, gt=0)
     mle_max_experiences: int | None = Field(60, ge=1)
     schedule_cron: str = "0 * * * *"

@@ -12,7 +12,7 @@ repertoire:
   batches: 40
   descriptor_bounds: [[-0.4, 0.4], [-0.4, 0.4]]  # measured reach: |dx|, |dy| <= 0.44 m after 2048 evaluations
   checkpoint_every: 4
-conditions: {distribution: conditions/evaluation.yaml, n_conditions: 12, n_heldout: 4}
+conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4}
 basis: {explained_variance: 0.9}
 arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}

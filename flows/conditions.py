@@ -23,7 +23,9 @@ def sampled_conditions(cfg) -> pd.DataFrame:
         ("train", 0, cfg.conditions.n_conditions),
         ("heldout", HELDOUT_STREAM, cfg.conditions.n_heldout),
     ):
-        for k, (src, spec) in enumerate(dist.sample(n, cfg.seed, stream)):
+        for k, (src, spec) in enumerate(
+            dist.sample(n, cfg.seed, stream, stratified=cfg.conditions.sampling == "stratified")
+        ):
             rows.append(
                 {
                     "condition_id": f"{split}-{k:03d}",

@@ -92,8 +92,12 @@ def write_report(
     save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
     missing = main[(main["method"] == "rte") & main["condition"].str.contains("missing")]
     if len(missing):
-        save_figure(report.plot_prediction_error(missing), out / "rte_missing_leg_prediction_error.png")
-        summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(missing).to_dict("list")
+        save_figure(
+            report.plot_prediction_error(missing), out / "rte_missing_leg_prediction_error.png"
+        )
+        summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(
+            missing
+        ).to_dict("list")
         write_json(summary, out / "summary.json")
     if (main["method"] == "proposed").any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")

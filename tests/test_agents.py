@@ -25,7 +25,9 @@ def setup():
 
 def test_mixture_predictive_matches_formula(setup):
     X, a, b, kernels = setup
-    agent = MixtureAgent("m", [Component(a, kernels, np.log(0.7)), Component(b, kernels, np.log(0.3))], X)
+    agent = MixtureAgent(
+        "m", [Component(a, kernels, np.log(0.7)), Component(b, kernels, np.log(0.3))], X
+    )
     for i in (3, 10, 22):
         agent.observe(i, a[i] + 0.01)
     # Direct formula: per-component GP posteriors, weights ∝ p(D|c) π_c, then moments.
@@ -54,7 +56,9 @@ def test_mixture_predictive_matches_formula(setup):
 
 def test_weights_identify_the_right_component(setup):
     X, a, b, kernels = setup
-    agent = MixtureAgent("m", [Component(a, kernels, np.log(0.9)), Component(b, kernels, np.log(0.1))], X)
+    agent = MixtureAgent(
+        "m", [Component(a, kernels, np.log(0.9)), Component(b, kernels, np.log(0.1))], X
+    )
     np.testing.assert_allclose(agent.weights(), [0.9, 0.1])  # no data: the prior N_c / N
     for i in range(5):
         agent.observe(i, b[i])
@@ -63,7 +67,9 @@ def test_weights_identify_the_right_component(setup):
 
 def test_argmax_selection_uses_one_prior(setup):
     X, a, b, kernels = setup
-    agent = MixtureAgent("aprol", [Component(a, kernels), Component(b, kernels)], X, select="argmax")
+    agent = MixtureAgent(
+        "aprol", [Component(a, kernels), Component(b, kernels)], X, select="argmax"
+    )
     agent.observe(0, b[0])
     agent.observe(1, b[1])
     np.testing.assert_array_equal(agent.weights(), [0.0, 1.0])
@@ -72,7 +78,9 @@ def test_argmax_selection_uses_one_prior(setup):
 
 def test_proposed_falls_back_to_intact_prior(setup):
     X, a, b, kernels = setup
-    comps = proposed_components(np.stack([b]), [kernels], np.array([1.0]), a, kernels, intact_weight=0.05)
+    comps = proposed_components(
+        np.stack([b]), [kernels], np.array([1.0]), a, kernels, intact_weight=0.05
+    )
     assert len(comps) == 2 and np.isclose(np.exp(comps[1].log_weight), 0.05)
     agent = MixtureAgent("proposed", comps, X)
     for i in range(6):
@@ -104,7 +112,16 @@ def test_targets_respect_arena_and_spacing():
 def test_episode_summary_charges_missed_targets_the_budget():
     import pandas as pd
 
-    steps = pd.DataFrame({"target_index": [0, 0, 1, 1, 1], "step": range(5), "reached": [False, True, False, False, False], "collision": [False] * 4 + [True], "distance_before": [1.0] * 5, "distance_after": [0.8] * 5})
+    steps = pd.DataFrame(
+        {
+            "target_index": [0, 0, 1, 1, 1],
+            "step": range(5),
+            "reached": [False, True, False, False, False],
+            "collision": [False] * 4 + [True],
+            "distance_before": [1.0] * 5,
+            "distance_after": [0.8] * 5,
+        }
+    )
     s = episode_summary(steps, n_targets=3, max_actions=3)
     assert s["actions_per_target"] == pytest.approx((2 + 3 + 3) / 3)
     assert s["success_rate"] == pytest.approx(1 / 3) and s["collisions"] == 1

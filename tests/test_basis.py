@@ -12,7 +12,9 @@ def low_rank(M=20, K=150, r=3, noise=0.01, seed=0):
     rng = np.random.default_rng(seed)
     V = np.linalg.qr(rng.standard_normal((K, r)))[0].T  # (r, K) orthonormal
     intact = rng.standard_normal((K, 3))
-    shifts = np.stack([(rng.standard_normal((M, r)) * [5.0, 3.0, 2.0][:r]) @ V for _ in range(3)], axis=2)
+    shifts = np.stack(
+        [(rng.standard_normal((M, r)) * [5.0, 3.0, 2.0][:r]) @ V for _ in range(3)], axis=2
+    )
     outcomes = intact[None] + shifts + noise * rng.standard_normal((M, K, 3))
     return outcomes, intact, V
 

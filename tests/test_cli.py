@@ -6,7 +6,16 @@ import pytest
 
 from flows.cli import build_parser, main
 
-COMMANDS = ["run", "evolve", "recluster", "evaluate", "schedule", "validate-config", "render", "archive"]
+COMMANDS = [
+    "run",
+    "evolve",
+    "recluster",
+    "evaluate",
+    "schedule",
+    "validate-config",
+    "render",
+    "archive",
+]
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -43,10 +52,14 @@ def test_archive_rejection_keeps_the_archive(tmp_path, capsys):
 
     root = tmp_path / "archive"
     archive = ExperienceArchive(root, "rep", 10)
-    good = experience_frame("r0", "e0", [1, 2], np.zeros((2, 3)), np.zeros((2, 3)), [0.0, 4.0], "b0", "rep")
+    good = experience_frame(
+        "r0", "e0", [1, 2], np.zeros((2, 3)), np.zeros((2, 3)), [0.0, 4.0], "b0", "rep"
+    )
     archive.append(good, "b0")
     before = archive.checksum()
-    bad = experience_frame("r1", "e1", [1, 99], np.zeros((2, 3)), np.zeros((2, 3)), [0.0, 4.0], "b1", "rep")
+    bad = experience_frame(
+        "r1", "e1", [1, 99], np.zeros((2, 3)), np.zeros((2, 3)), [0.0, 4.0], "b1", "rep"
+    )
     path = tmp_path / "upload.parquet"
     bad.to_parquet(path)
     assert main(["archive", "ingest", str(path), "--root", str(root)]) == 2
@@ -63,5 +76,17 @@ def test_archive_needs_a_target(capsys):
 
 def test_render_writes_png(tmp_path, repo):
     out = tmp_path / "shot.png"
-    assert main(["render", str(repo / "configs/conditions/lf_missing_ice.yaml"), "--policy", "3", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(repo / "configs/conditions/lf_missing_ice.yaml"),
+                "--policy",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"

@@ -35,7 +35,11 @@ def test_paper_config_has_seed_scale(repo):
 def test_bad_config_names_file_and_key(repo, tmp_path, patch, key):
     data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
     for section, value in patch.items():
-        data[section] = {**data[section], **value} if isinstance(value, dict) and isinstance(data.get(section), dict) else value
+        data[section] = (
+            {**data[section], **value}
+            if isinstance(value, dict) and isinstance(data.get(section), dict)
+            else value
+        )
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
     (tmp_path / "conditions").symlink_to(repo / "configs/conditions")

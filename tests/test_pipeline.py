@@ -48,7 +48,12 @@ def test_pipeline_outputs(first_run):
     actions = pd.read_parquet(out / "actions.parquet")
     assert set(actions["test_set"]) == {"seen", "novel", "reference"}
     # Every method faced the same cases and targets.
-    targets = actions[actions["test_set"] != "reference"].groupby(["case", "method"])["target_x"].first().unstack()
+    targets = (
+        actions[actions["test_set"] != "reference"]
+        .groupby(["case", "method"])["target_x"]
+        .first()
+        .unstack()
+    )
     assert targets.nunique(axis=1).max() == 1
     for png in ("learning_curves.png", "prediction_error.png", "paths_seen.png"):
         assert (out / png).stat().st_size > 1000
@@ -75,7 +80,16 @@ def test_mlflow_runs_and_registered_model(first_run, smoke_config):
     exp = client.get_experiment_by_name("clusterte-smoke")
     runs = client.search_runs([exp.experiment_id])
     stages = {r.data.tags.get("stage") for r in runs}
-    assert {"pipeline", "evolve", "conditions", "basis", "fleet", "recluster", "evaluate", "method=proposed"} <= stages
+    assert {
+        "pipeline",
+        "evolve",
+        "conditions",
+        "basis",
+        "fleet",
+        "recluster",
+        "evaluate",
+        "method=proposed",
+    } <= stages
     child = next(r for r in runs if r.data.tags.get("stage") == "method=rte")
     assert "seen.actions_per_target" in child.data.metrics
     version = client.get_model_version_by_alias("clusterte-smoke-clusters", "current")
@@ -124,7 +138,14 @@ def test_scheduled_recluster_deployment_runs(first_run, smoke_config, repo):
     fr_id = asyncio.run(create())
     # What a worker does with a scheduled run: execute it in a fresh process.
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value()}
-    proc = subprocess.run([sys.executable, "-m", "prefect", "flow-run", "execute", str(fr_id)], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "prefect", "flow-run", "execute", str(fr_id)],
+        cwd=repo,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     state = asyncio.run(read(fr_id)).state
     assert state.is_completed(), state
@@ -135,7 +156,9 @@ def test_dask_runner_gives_identical_results(prefect_harness, repo, tmp_root, fi
     from flows.pipeline import pipeline
 
     cfg = smoke_copy(repo, tmp_root / "smoke-dask", "smoke")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, dashboard_address=None
+    ) as cluster:
         res = pipeline(cfg, cluster.scheduler_address, until="basis")
     local = first_run[0]
     assert res["repertoire"]["repertoire_id"] == local["repertoire"]["repertoire_id"]
@@ -149,7 +172,11 @@ def test_adding_a_condition_evaluates_only_that_one(first_run, smoke_config, mon
 
     calls = []
     real = tc.evaluate_batch
-    monkeypatch.setattr(tc, "evaluate_batch", lambda params, spec, *a, **k: calls.append(spec.name) or real(params, spec, *a, **k))
+    monkeypatch.setattr(
+        tc,
+        "evaluate_batch",
+        lambda params, spec, *a, **k: calls.append(spec.name) or real(params, spec, *a, **k),
+    )
     data = yaml.safe_load(Path(smoke_config).read_text())
     data["conditions"]["n_conditions"] += 1
     bigger = Path(smoke_config).with_name("smoke_plus_one.yaml")

@@ -9,7 +9,15 @@ from clusterte.config import RepertoireConfig
 from clusterte.qd.map_elites import PARAM_COLUMNS, arc_fitness
 from clusterte.qd.run import evolve, random_search
 
-REP = RepertoireConfig(niches=40, initial_random=40, batch_size=32, batches=25, descriptor_bounds=((-1, 1), (-1, 1)), checkpoint_every=5, cvt_samples=4000)
+REP = RepertoireConfig(
+    niches=40,
+    initial_random=40,
+    batch_size=32,
+    batches=25,
+    descriptor_bounds=((-1, 1), (-1, 1)),
+    checkpoint_every=5,
+    cvt_samples=4000,
+)
 
 
 def analytic(params: np.ndarray):
@@ -58,7 +66,18 @@ def test_resume_after_kill_gives_the_same_archive(tmp_path):
 
 def test_repertoire_schema():
     df = evolve(REP.model_copy(update={"batches": 2}), seed=2, evaluate=analytic).repertoire()
-    assert list(df.columns) == ["niche_id", *PARAM_COLUMNS, "dx", "dy", "dyaw", "fitness", "valid", "flipped", "body_contact", "nonfinite"]
+    assert list(df.columns) == [
+        "niche_id",
+        *PARAM_COLUMNS,
+        "dx",
+        "dy",
+        "dyaw",
+        "fitness",
+        "valid",
+        "flipped",
+        "body_contact",
+        "nonfinite",
+    ]
     assert df["niche_id"].is_monotonic_increasing and df["niche_id"].is_unique
     assert df[PARAM_COLUMNS].to_numpy().min() >= 0 and df[PARAM_COLUMNS].to_numpy().max() <= 1
     assert str(df["valid"].dtype) == "bool" and str(df["niche_id"].dtype) == "int64"

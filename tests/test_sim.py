@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clusterte.sim.conditions import ConditionSpec, ConfigFileError, load_condition, load_distribution
+from clusterte.sim.conditions import (
+    ConditionSpec,
+    ConfigFileError,
+    load_condition,
+    load_distribution,
+)
 from clusterte.sim.controller import HIP_SCALE, PITCH_SCALE, joint_table, sample_index, signals
 from clusterte.sim.evaluator import evaluate_batch, shutdown_pools
 from clusterte.sim.urdf import HexapodGeometry, hexapod_urdf
@@ -90,7 +95,9 @@ def test_distribution_sampling_is_seeded_and_prefix_stable(repo):
 
 
 def test_urdf_geometry_follows_condition():
-    spec = ConditionSpec(missing_legs=(2,), shortened_legs={3: 0.5}, payload={"mass": 1.0, "offset": (0.05, 0.0)})
+    spec = ConditionSpec(
+        missing_legs=(2,), shortened_legs={3: 0.5}, payload={"mass": 1.0, "offset": (0.05, 0.0)}
+    )
     text = hexapod_urdf(HexapodGeometry.for_condition(spec))
     assert "leg2_hip" not in text and "leg3_hip" in text and 'name="payload"' in text
     assert '<origin xyz="0 0 -0.07"/>' in text  # tibia 0.14 m scaled by 0.5
@@ -118,7 +125,13 @@ def test_forward_gait_walks_forward(world):
 
 @pytest.mark.parametrize(
     "spec",
-    [ConditionSpec(missing_legs=(2,)), ConditionSpec(missing_legs=(0, 3)), ConditionSpec(friction=0.1), ConditionSpec(motor_strength=0.02), ConditionSpec(blocked_legs=(1, 4))],
+    [
+        ConditionSpec(missing_legs=(2,)),
+        ConditionSpec(missing_legs=(0, 3)),
+        ConditionSpec(friction=0.1),
+        ConditionSpec(motor_strength=0.02),
+        ConditionSpec(blocked_legs=(1, 4)),
+    ],
     ids=["missing_one", "missing_two", "ice", "weak_motors", "blocked_two"],
 )
 def test_damage_and_low_friction_cut_forward_distance(world, spec):
@@ -133,7 +146,11 @@ def test_slope_shifts_forward_distance(world):
 
 def test_payload_and_passive_leg_change_outcome(world):
     intact = outcome(world, ConditionSpec()).outcome
-    for spec in (ConditionSpec(payload={"mass": 2.0, "offset": (0.1, 0.08)}), ConditionSpec(passive_legs=(2,)), ConditionSpec(shortened_legs={2: 0.3})):
+    for spec in (
+        ConditionSpec(payload={"mass": 2.0, "offset": (0.1, 0.08)}),
+        ConditionSpec(passive_legs=(2,)),
+        ConditionSpec(shortened_legs={2: 0.3}),
+    ):
         assert np.linalg.norm(outcome(world, spec).outcome[:2] - intact[:2]) > 0.01
 
 
@@ -177,6 +194,10 @@ def test_dask_backend_matches_process_pool():
     distributed = pytest.importorskip("distributed")
     params = np.random.default_rng(2).random((6, 36))
     local = evaluate_batch(params, ConditionSpec(), FAST, workers=1)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        remote = evaluate_batch(params, ConditionSpec(), FAST, dask_address=cluster.scheduler_address, chunk_size=2)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        remote = evaluate_batch(
+            params, ConditionSpec(), FAST, dask_address=cluster.scheduler_address, chunk_size=2
+        )
     np.testing.assert_array_equal(local.outcomes, remote.outcomes)

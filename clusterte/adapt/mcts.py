@@ -9,22 +9,33 @@ learned model predicts as the independent Gaussian ``N(mean[a], var[a])`` per di
 The search is Monte-Carlo tree search with UCT and *double progressive widening* (DPW):
 
 * a state node visited ``N`` times may have ``ceil(pw_action_k * N**pw_action_alpha)`` action
-  children; actions are added in a goal-directed order (policies whose predicted mean end point
-  is closest to the target first, mean end points that collide last, plus a few random
-  policies) taken from a per-node preselection of ``n_candidates + n_random`` policies, so
-  per-node work is ``O(n_candidates)`` once the ``O(K)`` vectorised ranking is done;
+  children.  They are added in a goal-directed order from per-node batches of
+  ``n_candidates`` policies whose predicted mean end points have the smallest distance-to-go
+  among those whose mean move is collision-free, with ``n_random`` random policies
+  interleaved; one ``O(K)`` vectorised ranking per batch, everything else per node is
+  ``O(n_candidates)``.
 * an action node tried ``n`` times may have ``ceil(pw_outcome_k * n**pw_outcome_alpha)``
-  sampled outcome children; otherwise an existing outcome is revisited with probability
-  proportional to its visit count.
+  continuing outcome children.  Outcomes are drawn from the Gaussian in vectorised batches of
+  ``outcome_samples``; the terminal ones (collision / reach) enter the action value in
+  expectation (their empirical frequency times their reward), the non-terminal ones become
+  the DPW outcome children (revisited least-visited first, i.e. uniformly, as they are i.i.d.
+  draws).  This keeps collision risk from being missed by a handful of outcome children.
 
 Rewards: ``reward_reach`` when the end point is within ``arena.target_radius`` of the target
 (terminal), ``penalty_collision`` when the straight segment of the move leaves the arena or
-hits an obstacle (terminal, checked for a disc of radius ``arena.robot_radius``), otherwise
-``-step_cost``.  Returns are discounted with ``gamma``; leaves are valued with a goal-directed
-epsilon-greedy rollout up to a total horizon of ``max_depth`` steps.
+touches an obstacle (terminal; the robot is a disc of radius ``arena.robot_radius``), otherwise
+``-step_cost``.  Returns are discounted with ``gamma`` over a horizon of ``max_depth`` steps
+(tree + rollout).  New outcome nodes are valued by a goal-directed epsilon-greedy rollout on
+mean outcomes (the collision-free move with the smallest distance-to-go among ~``rollout_actions``
+representative policies), ended by a leaf heuristic: the discounted return of walking the
+remaining distance-to-go in typical long steps.
+
+Distance-to-go is Euclidean in an empty arena and an obstacle-aware grid wavefront
+(:class:`DistanceField`, cached per (arena, target), ~30 ms to build at 100x100 cells) when
+there are obstacles, so the planner is not trapped behind them.
 
 Everything is pure numpy + Python; all randomness comes from the ``numpy.random.Generator``
-passed to :func:`plan`.
+passed to :func:`plan`, so a plan is a deterministic function of the Generator's state.
 """
 
 from __future__ import annotations
@@ -271,21 +282,28 @@ class DistanceField:
         elif not fin.all():
             D = np.where(fin, D, eu + D[fin].max())
         self.grid = D
+        self._inv = 1.0 / res
+        self._ox = self.x0 / res + 0.5
+        self._oy = self.y0 / res + 0.5
         self.flat = D.ravel()
         self.flat_l = self.flat.tolist()
 
     def __call__(self, px, py) -> np.ndarray:
         """Vectorised bilinear lookup."""
-        gx = (np.asarray(px, dtype=float) - self.x0) / self.res - 0.5
-        gy = (np.asarray(py, dtype=float) - self.y0) / self.res - 0.5
-        j0 = np.clip(np.floor(gx), 0, self.nx - 2).astype(np.intp)
-        i0 = np.clip(np.floor(gy), 0, self.ny - 2).astype(np.intp)
-        fx = np.clip(gx - j0, 0.0, 1.0)
-        fy = np.clip(gy - i0, 0.0, 1.0)
+        gx = np.asarray(px, dtype=float) * self._inv - self._ox
+        gy = np.asarray(py, dtype=float) * self._inv - self._oy
+        j0 = np.minimum(np.maximum(gx.astype(np.intp), 0), self.nx - 2)
+        i0 = np.minimum(np.maximum(gy.astype(np.intp), 0), self.ny - 2)
+        fx = np.minimum(np.maximum(gx - j0, 0.0), 1.0)
+        fy = np.minimum(np.maximum(gy - i0, 0.0), 1.0)
         k = i0 * self.nx + j0
         f = self.flat
-        top = f[k] + fx * (f[k + 1] - f[k])
-        bot = f[k + self.nx] + fx * (f[k + self.nx + 1] - f[k + self.nx])
+        f00 = f[k]
+        f01 = f[k + 1]
+        k += self.nx
+        f10 = f[k]
+        top = f00 + fx * (f01 - f00)
+        bot = f10 + fx * (f[k + 1] - f10)
         return top + fy * (bot - top)
 
     def at(self, x: float, y: float) -> float:
@@ -325,7 +343,7 @@ def distance_field(arena: Arena, target) -> DistanceField | None:
 class MCTSConfig:
     """Planner settings.  Defaults keep one decision at K = 2000 well under 0.3 s."""
 
-    iterations: int = 600
+    iterations: int = 400
     max_depth: int = 10  # total horizon (tree + rollout), in steps
     c_uct: float = 1.0
     gamma: float = 0.95
@@ -340,6 +358,7 @@ class MCTSConfig:
     n_random: int = 6  # extra random policies per batch (interleaved)
     outcome_samples: int = 32  # outcome draws per (node, action) batch, checked vectorised
     rollout_epsilon: float = 0.05  # rollout picks a random (free) policy with this prob.
+    rollout_actions: int = 256  # rollouts pick among ~this many representative policies
     rollout_noise: bool = False  # rollouts follow mean outcomes (tree nodes always sample)
     segment_samples: int = 4  # collision checks along a move
     geodesic: bool = True  # obstacle-aware distance-to-go (grid wavefront, cached per target)
@@ -464,23 +483,29 @@ class _Search:
         self.stream = _Stream(rng, 4096)
         self.n_pre = min(self.K, cfg.n_candidates)
         self.n_roll = min(self.K, 32)
+        self.roll_arr = _rollout_subset(mean, std, cfg.rollout_actions)
+        self.roll_ids = self.roll_arr.tolist()
+        self.roll_mxy = np.ascontiguousarray(self.mxy[self.roll_arr])
+        self.roll_m2 = self.m2[self.roll_arr]
         self.field = distance_field(arena, target) if cfg.geodesic else None
         self.step_len = max(float(np.percentile(np.sqrt(self.m2), 90)), 1e-3)
         self.rr = float(arena.robot_radius)
         self.tseg = np.arange(1, cfg.segment_samples + 1, dtype=float) / cfg.segment_samples
 
     # ---- geometry helpers ---------------------------------------------------------------
-    def _scores(self, x, y, yaw) -> np.ndarray:
+    def _scores(self, x, y, yaw, mxy=None, m2=None) -> np.ndarray:
         """Goal distance of every policy's mean end point (lower is better): obstacle-aware
         distance-to-go when the arena has obstacles, else squared Euclidean distance up to a
-        constant."""
+        constant.  ``mxy``/``m2`` select a subset (rollouts)."""
+        if mxy is None:
+            mxy, m2 = self.mxy, self.m2
         c, s = math.cos(yaw), math.sin(yaw)
         if self.field is not None:
-            mx, my = self.mxy[:, 0], self.mxy[:, 1]
+            mx, my = mxy[:, 0], mxy[:, 1]
             return self.field(x + c * mx - s * my, y + s * mx + c * my)
         ddx, ddy = self.tx - x, self.ty - y
         lx, ly = c * ddx + s * ddy, -s * ddx + c * ddy  # target in the robot frame
-        return self.m2 - self.mxy @ np.array((2.0 * lx, 2.0 * ly))
+        return m2 - mxy @ np.array((2.0 * lx, 2.0 * ly))
 
     def _mean_hits(self, x, y, yaw, a) -> bool:
         m = self.mean_l[a]
@@ -615,13 +640,14 @@ class _Search:
             a = min(int(st.uniform() * K), K - 1)
             if not self._mean_hits(x, y, yaw, a):
                 return a
-        sc = self._scores(x, y, yaw)
-        a = int(np.argmin(sc))
-        if not self._mean_hits(x, y, yaw, a):
-            return a
-        m = self.n_roll
-        idx = np.argpartition(sc, m - 1)[:m] if m < K else np.arange(K)
-        idx = idx[np.argsort(sc[idx])]
+        ids = self.roll_ids
+        sc = self._scores(x, y, yaw, self.roll_mxy, self.roll_m2)
+        j = int(np.argmin(sc))
+        if not self._mean_hits(x, y, yaw, ids[j]):
+            return ids[j]
+        m = min(self.n_roll, len(sc))
+        idx = np.argpartition(sc, m - 1)[:m] if m < len(sc) else np.arange(len(sc))
+        idx = self.roll_arr[idx[np.argsort(sc[idx])]]
         ok = self._free(x, y, yaw, idx)
         if ok.any():
             return int(idx[int(np.argmax(ok))])
@@ -667,8 +693,7 @@ class _Search:
         # progressive widening over actions
         limit = math.ceil(cfg.pw_action_k * node.n**cfg.pw_action_alpha)
         if len(node.actions) < limit and (
-            (node.cands is not None and node.ci < len(node.cands))
-            or self._extend_candidates(node)
+            (node.cands is not None and node.ci < len(node.cands)) or self._extend_candidates(node)
         ):
             a = node.cands[node.ci]
             node.ci += 1
@@ -692,7 +717,9 @@ class _Search:
         if n_cont == 0:
             v = q_term
         else:
-            olimit = 1 if act.det else math.ceil(cfg.pw_outcome_k * (act.n + 1) ** cfg.pw_outcome_alpha)
+            olimit = (
+                1 if act.det else math.ceil(cfg.pw_outcome_k * (act.n + 1) ** cfg.pw_outcome_alpha)
+            )
             if len(act.outcomes) < olimit and not act.pool:
                 self._draw(node, act)  # more draws (also refines the terminal estimates)
                 n_cont = act.ns - act.nc - act.nr
@@ -721,6 +748,24 @@ class _Search:
         act.n += 1
         act.w += v
         return v
+
+
+def _rollout_subset(mean: np.ndarray, std: np.ndarray, n: int) -> np.ndarray:
+    """Policies used by the rollout policy: one representative (lowest total std) per cell of
+    a grid over predicted (dx, dy) sized so the disc of moves holds about ``n`` cells."""
+    n_pol = mean.shape[0]
+    if n_pol <= n:
+        return np.arange(n_pol)
+    xy = mean[:, :2]
+    R = float(np.percentile(np.hypot(xy[:, 0], xy[:, 1]), 95))
+    b = max(R * math.sqrt(math.pi / n), 1e-6)
+    q = np.floor(xy / b).astype(np.int64)
+    keys = (q[:, 0] - q[:, 0].min()) * (int(q[:, 1].max() - q[:, 1].min()) + 1) + (
+        q[:, 1] - q[:, 1].min()
+    )
+    order = np.lexsort((std.sum(axis=1), keys))
+    _, first = np.unique(keys[order], return_index=True)
+    return np.sort(order[first])
 
 
 def _root_choice(root: _State) -> int:
@@ -803,34 +848,58 @@ def synthetic_repertoire(K: int, rng: np.random.Generator, radius: float = 0.5):
 
 
 def benchmark_decision(K: int = 2000, seeds: int = 5, cfg: MCTSConfig | None = None) -> dict:
-    """Time single decisions at ``cfg`` (default config) on synthetic repertoires in a 4 m x 4 m
-    arena with two obstacles, target ~1.8 m away (several steps)."""
+    """Time single decisions at ``cfg`` (default config) on synthetic repertoires (outcomes
+    spread over a disc of radius 0.5 m, see :func:`synthetic_repertoire`).
+
+    Per seed, three situations in a 4 m x 4 m arena: a target ~1.9 m away behind two
+    obstacles, the same in an empty arena, and a target 0.45 m ahead with the robot 0.25 m
+    from a wall.  Decision times exclude the one-off :class:`DistanceField` build per
+    (arena, target), reported separately as ``field_build_ms``."""
     cfg = MCTSConfig() if cfg is None else cfg
-    arena = Arena(-2.0, 2.0, -2.0, 2.0, obstacles=((0.0, 0.6, 0.3, 0.3), (-0.8, -0.6, 0.25, 0.4)))
-    pose = np.array([-1.2, 0.0, 0.3])
-    target = np.array([0.6, 1.2])
-    times, actions = [], []
-    # warm-up (imports, caches)
+    boxes = ((0.0, 0.6, 0.3, 0.3), (-0.8, -0.6, 0.25, 0.4))
+    scenarios = [
+        (Arena(-2.0, 2.0, -2.0, 2.0, obstacles=boxes), (-1.2, 0.0, 0.3), (0.6, 1.2)),
+        (Arena(-2.0, 2.0, -2.0, 2.0), (-1.2, 0.0, 0.3), (0.6, 1.2)),
+        (Arena(-2.0, 2.0, -2.0, 2.0, obstacles=boxes), (1.0, 1.75, 0.0), (1.45, 1.7)),
+    ]
+    builds = []
+    for arena, _, target in scenarios:
+        if arena.obstacles:
+            _cached_field.cache_clear()
+            t0 = time.perf_counter()
+            distance_field(arena, target)
+            builds.append(time.perf_counter() - t0)
+    _cached_field.cache_clear()
+    for arena, _, target in scenarios:
+        distance_field(arena, target)
+    field_ms = 1e3 * float(np.mean(builds)) if builds else 0.0
+    # warm-up (caches, first-call overheads)
     wm, wv = synthetic_repertoire(K, np.random.default_rng(12345))
-    plan(pose, target, wm, wv, arena, cfg, np.random.default_rng(0))
+    for arena, pose, target in scenarios:
+        plan(pose, target, wm, wv, arena, cfg, np.random.default_rng(0))
+    times, actions = [], []
     for sd in range(seeds):
         rng = np.random.default_rng(sd)
         mean, var = synthetic_repertoire(K, rng)
-        t0 = time.perf_counter()
-        a = plan(pose, target, mean, var, arena, cfg, rng)
-        times.append(time.perf_counter() - t0)
-        actions.append(a)
+        for arena, pose, target in scenarios:
+            t1 = time.perf_counter()
+            a = plan(pose, target, mean, var, arena, cfg, rng)
+            times.append(time.perf_counter() - t1)
+            actions.append(a)
     ms = 1e3 * np.asarray(times)
     return {
         "K": K,
         "seeds": seeds,
+        "decisions": len(times),
         "iterations": cfg.iterations,
         "max_depth": cfg.max_depth,
         "n_candidates": cfg.n_candidates,
         "ms_per_decision_median": float(np.median(ms)),
         "ms_per_decision_mean": float(ms.mean()),
+        "ms_per_decision_p90": float(np.percentile(ms, 90)),
         "ms_per_decision_max": float(ms.max()),
         "us_per_iteration_median": float(1e3 * np.median(ms) / cfg.iterations),
+        "field_build_ms": float(field_ms),
         "actions": actions,
     }
 

@@ -50,7 +50,9 @@ class ConditionSpec(BaseModel):
     shortened_legs: dict[int, float] = Field(default_factory=dict)
     blocked_legs: tuple[int, ...] = ()
     passive_legs: tuple[int, ...] = ()
-    motor_strength: float = Field(1.0, gt=0.0, le=2.0, description="scale of the 30 N m joint torque")
+    motor_strength: float = Field(
+        1.0, gt=0.0, le=2.0, description="scale of the 30 N m joint torque"
+    )
     friction: float = Field(1.0, gt=0.0, le=5.0)
     payload: Payload = Payload()
     slope_deg: float = Field(0.0, ge=-20.0, le=20.0)
@@ -134,19 +136,29 @@ class ConditionDistribution(BaseModel):
     def names(self) -> list[str]:
         return [c.spec.name for c in self.conditions]
 
-    def sample(self, n: int, seed: int, stream: int = 0) -> list[tuple[int, ConditionSpec]]:
+    def sample(
+        self, n: int, seed: int, stream: int = 0, stratified: bool = False
+    ) -> list[tuple[int, ConditionSpec]]:
         """Draw ``n`` jittered specs; returns (index of the source entry, spec) pairs.
 
         Draw ``k`` depends only on (seed, stream, k), so asking for one more draw keeps the
         first ``n`` unchanged (adding a condition to a config re-evaluates only that one).
+        ``stratified`` cycles through the entries in a seeded order (weights ignored), so
+        ``n >= len(entries)`` draws cover every entry.
         """
-        return [self.draw(seed, stream, k) for k in range(n)]
+        return [self.draw(seed, stream, k, stratified) for k in range(n)]
 
-    def draw(self, seed: int, stream: int, k: int) -> tuple[int, ConditionSpec]:
+    def draw(
+        self, seed: int, stream: int, k: int, stratified: bool = False
+    ) -> tuple[int, ConditionSpec]:
         """Draw number ``k`` of a stream: (index of the source entry, jittered spec)."""
         rng = np.random.default_rng([seed, stream, k])
-        w = np.array([c.weight for c in self.conditions])
-        i = int(rng.choice(len(w), p=w / w.sum()))
+        if stratified:
+            order = np.random.default_rng([seed, stream]).permutation(len(self.conditions))
+            i = int(order[k % len(order)])
+        else:
+            w = np.array([c.weight for c in self.conditions])
+            i = int(rng.choice(len(w), p=w / w.sum()))
         return i, jitter(self.conditions[i], rng, k)
 
 
