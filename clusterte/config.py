@@ -109,16 +109,19 @@ class FleetConfig(_Section):
 
 
 class ClusteringConfig(_Section):
-    features: Literal["descriptor", "svd"] = "descriptor"
+    # GP inputs of the cluster priors: the policies' SVD loadings (seed §2.3: the 2-D descriptor
+    # is an inadequate input space) or RTE's 2-D intact descriptor.
+    features: Literal["descriptor", "svd"] = "svd"
     p0: float = Field(0.005, gt=0, lt=1)
     n0: int = Field(1000, ge=2)
     sweeps: int = Field(10, ge=1)
     burn_in: int = Field(2, ge=0)
-    kernel: KernelConfig = KernelConfig()
+    kernel: KernelConfig = KernelConfig(lengthscale=1.0)
     mle_restarts: int = Field(1, ge=0)
-    # Below the spacing of neighbouring policies (about 0.04 m in the quick repertoire) a length
-    # scale makes the GP uninformative, and free MLE drifts there (seed §3.2): bound it.
-    lengthscale_bounds: tuple[float, float] = (0.05, 2.0)
+    # Free MLE drifts to length scales below the spacing of neighbouring policies, where the GP
+    # explains anything and says nothing (seed §3.2): bound it. SVD loadings have unit RMS; for
+    # the descriptor (metres) use about (0.05, 2.0).
+    lengthscale_bounds: tuple[float, float] = (0.3, 30.0)
     signal_var_bounds: tuple[float, float] = (1e-5, 1.0)
     noise_var_bounds: tuple[float, float] = (1e-6, 0.1)
     coefficient_prior_scale: float = Field(2.0, gt=0)

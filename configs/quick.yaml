@@ -18,4 +18,4 @@ arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}
-evaluation: {n_seen: 8, novel: conditions/novel.yaml, collab_fractions: [0.0, 0.5, 1.0]}
+evaluation: {n_seen: 20, novel: conditions/novel.yaml, collab_fractions: [0.0, 0.5, 1.0]}

@@ -78,8 +78,12 @@ def deploy_fleet(
         ctx_path, cfg.section_hash("seed", "sim", "arena", "mcts", "fleet"), model_dir
     )
     base = outputs_dir(cfg, "fleet", fleet_key)
+    # One archive per fleet experiment; later waves (agent "auto" with a newer model) add to it
+    # under new experience ids.
     archive_root = outputs_dir(
-        cfg, "archive", content_key(ctx_path, cfg.section_hash("seed", "fleet"))
+        cfg,
+        "archive",
+        content_key(ctx_path, cfg.section_hash("seed", "sim", "arena", "mcts", "fleet")),
     )
     archive = ExperienceArchive(archive_root, repertoire["repertoire_id"], repertoire["n_policies"])
     settings, tsk, mcts = cfg.sim.settings(), task_settings(cfg), mcts_settings(cfg)
@@ -91,7 +95,7 @@ def deploy_fleet(
             jobs = [
                 RobotJob(
                     r.robot_id,
-                    f"{r.robot_id}-ep0",
+                    f"{r.robot_id}-ep{fleet_key[:8]}",
                     r.spec,
                     cfg.seed * 100003 + int(r.robot_id.split("-")[1]),
                     agent,

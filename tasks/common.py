@@ -12,8 +12,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-# Bump when a change to the library alters a stage's outputs without touching the task source.
-CODE_VERSION = "2026-12-13.1"
+
+def _library_hash() -> str:
+    """Hash of the clusterte library's source: Prefect's TASK_SOURCE only sees a task's own
+    body, so a change in the library (a planner fix, say) must change the keys too."""
+    root = Path(__file__).resolve().parents[1] / "clusterte"
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+# Bump the date part by hand for changes outside clusterte/ that alter a stage's outputs.
+CODE_VERSION = f"2026-12-13.1+{_library_hash()}"
 
 
 def content_key(*parts: object) -> str:
