@@ -201,3 +201,27 @@ def test_dask_backend_matches_process_pool():
             params, ConditionSpec(), FAST, dask_address=cluster.scheduler_address, chunk_size=2
         )
     np.testing.assert_array_equal(local.outcomes, remote.outcomes)
+
+
+def test_every_shipped_condition_builds_a_loadable_urdf(repo):
+    """Regression: pybullet's URDF reader rejected some single-line files (jittered tibiae)."""
+    import os
+    import tempfile
+
+    import pybullet as pb
+
+    specs = []
+    for name in ("evaluation", "world"):
+        specs += [s for _, s in load_distribution(repo / f"configs/conditions/{name}.yaml").sample(60, seed=7)]
+    client = pb.connect(pb.DIRECT)
+    try:
+        for spec in specs:
+            fd, path = tempfile.mkstemp(suffix=".urdf")
+            os.write(fd, hexapod_urdf(HexapodGeometry.for_condition(spec)).encode())
+            os.close(fd)
+            try:
+                assert pb.loadURDF(path, physicsClientId=client) >= 0, spec
+            finally:
+                os.unlink(path)
+    finally:
+        pb.disconnect(client)

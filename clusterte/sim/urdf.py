@@ -171,4 +171,5 @@ def hexapod_urdf(g: HexapodGeometry) -> str:
             f'<origin xyz="{ox:.6g} {oy:.6g} {zt:.6g}"/></joint>'
         )
     parts.append("</robot>")
-    return "".join(parts)
+    # One element per line: pybullet's URDF reader fails on some long single-line files.
+    return "\n".join(parts)
