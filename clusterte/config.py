@@ -31,7 +31,7 @@ class _Section(BaseModel):
 
 class SimConfig(_Section):
     timestep: float = Field(1 / 240, ge=1 / 2000, le=1 / 50)
-    solver_iterations: int = Field(20, ge=1, le=500)
+    solver_iterations: int = Field(30, ge=1, le=500)
     policy_duration: float = Field(3.0, gt=0, le=10)
     settle_duration: float = Field(1.0, ge=0, le=5)
     servo_gain: float = Field(10.0, gt=0, le=200)

@@ -212,7 +212,12 @@ def test_every_shipped_condition_builds_a_loadable_urdf(repo):
 
     specs = []
     for name in ("evaluation", "world"):
-        specs += [s for _, s in load_distribution(repo / f"configs/conditions/{name}.yaml").sample(60, seed=7)]
+        specs += [
+            s
+            for _, s in load_distribution(repo / f"configs/conditions/{name}.yaml").sample(
+                60, seed=7
+            )
+        ]
     client = pb.connect(pb.DIRECT)
     try:
         for spec in specs:

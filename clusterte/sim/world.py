@@ -24,8 +24,10 @@ START_HEIGHT = 0.2
 
 @dataclass(frozen=True)
 class SimSettings:
+    # Chosen by benchmarks/sim.py: the fastest setting agreeing with the 1/240 s, 50-iteration
+    # reference at r >= 0.95 in dx and dy on 200 random policies (0.984 / 0.954, 1.28x faster).
     timestep: float = 1 / 240
-    solver_iterations: int = 20
+    solver_iterations: int = 30
     policy_duration: float = 3.0
     settle_duration: float = 1.0
     check_every: int = 10  # physics steps between flip / contact checks
