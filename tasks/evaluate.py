@@ -52,7 +52,7 @@ def fraction_model(
         return None
     cfg = load_config(config_path)
     ctx = AdaptationContext.load(context_path)
-    sim = np.where(np.isnan(ctx.sim_outcomes), ctx.intact[None], ctx.sim_outcomes)
+    sim = ctx.sim_outcomes_filled()
     model, _ = gibbs_cluster(
         experiences[:n],
         ctx.features(),

@@ -89,7 +89,7 @@ def recluster_task(
             rec.get("seconds", float("nan")),
         )
 
-    sim = np.nan_to_num(ctx.sim_outcomes, nan=0.0) + np.isnan(ctx.sim_outcomes) * ctx.intact[None]
+    sim = ctx.sim_outcomes_filled()
     model, trace = gibbs_cluster(
         experiences,
         ctx.features(),

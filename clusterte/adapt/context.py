@@ -34,6 +34,10 @@ class AdaptationContext:
     def K(self) -> int:
         return len(self.intact)
 
+    def sim_outcomes_filled(self) -> np.ndarray:
+        """(M, K, 3) simulated outcomes with invalid rollouts replaced by the intact outcome."""
+        return np.where(np.isnan(self.sim_outcomes), self.intact[None], self.sim_outcomes)
+
     def descriptor(self) -> np.ndarray:
         return self.intact[:, :2].copy()
 
