@@ -28,8 +28,11 @@ class ArenaTask:
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
-def arena_walls(arena: Arena, height: float = 0.15) -> Walls:
-    """The arena's four walls and its obstacles as static boxes (cx, cy, hx, hy)."""
+def arena_walls(arena: Arena, height: float = 0.5) -> Walls:
+    """The arena's four walls and its obstacles as static boxes (cx, cy, hx, hy).
+
+    Walls are 0.5 m high: at 0.15 m the 0.17 m tall robot climbed over them.
+    """
     t = WALL_THICKNESS
     cx, cy = (arena.xmin + arena.xmax) / 2, (arena.ymin + arena.ymax) / 2
     hx, hy = (arena.xmax - arena.xmin) / 2 + 2 * t, (arena.ymax - arena.ymin) / 2 + 2 * t
@@ -64,6 +67,14 @@ def sample_targets(
     return np.array(out).reshape(n, 2)
 
 
+def _inside(arena: Arena, pose) -> tuple[float, float, float]:
+    """``pose`` moved to the nearest point inside the walls (keeping its heading)."""
+    m = arena.robot_radius + 0.05
+    x = float(np.clip(pose[0], arena.xmin + m, arena.xmax - m))
+    y = float(np.clip(pose[1], arena.ymin + m, arena.ymax - m))
+    return (x, y, float(pose[2]))
+
+
 def run_episode(
     world: HexapodWorld,
     params: np.ndarray,
@@ -87,14 +98,17 @@ def run_episode(
             plan_s = time.perf_counter() - t0
             roll = world.rollout(params[a])
             end = np.array(roll.end_pose)
+            hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
             if roll.flipped or roll.nonfinite:
                 # Reset-free, but a flipped robot is put back on its feet where it lies.
                 safe = end if np.all(np.isfinite(end)) else pose
-                world.reset((float(safe[0]), float(safe[1]), float(safe[2])))
+                world.reset(_inside(task.arena, safe))
                 end = np.array(world.pose())
             else:
                 agent.observe(a, roll.outcome)
-            hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
+                if not task.arena.inside(end[None, :2], margin=task.arena.robot_radius)[0]:
+                    world.reset(_inside(task.arena, end))  # thrown out of the arena: put back in
+                    end = np.array(world.pose())
             d_before = float(np.linalg.norm(pose[:2] - target))
             d_after = float(np.linalg.norm(end[:2] - target))
             reached = d_after <= task.arena.target_radius
