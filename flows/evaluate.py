@@ -159,7 +159,14 @@ def evaluate(
             batches.append(
                 run_robot_batch.submit(
                     config_path,
-                    content_key(key, case.case),
+                    content_key(
+                        fleet["context"],
+                        clusters["model_dir"],
+                        case._asdict(),
+                        methods,
+                        cfg.evaluation.collab_fractions,
+                        cfg.section_hash("seed", "sim", "arena", "mcts"),
+                    ),
                     jobs,
                     str(base / "runs" / f"{case.case}.parquet"),
                     dask_address,

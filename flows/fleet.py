@@ -11,12 +11,21 @@ from clusterte.fleet import RobotJob, draw_situations, summarize
 from flows.tracking import mlflow_run
 from tasks.adapt import build_context, mcts_settings, outputs_dir, run_robot_batch, task_settings
 from tasks.common import content_key, write_parquet
+from tasks.recluster import latest_model_dir
 
 FLEET_STREAM = 10
 
 
 def context_for(config_path: str, cfg, repertoire: dict, conditions: dict, basis: dict) -> str:
-    key = content_key(basis["key"], cfg.section_hash("rte", "clustering", "evaluation"))
+    # Only what the context holds: the RTE kernel, the cluster prior inputs, the intact weight.
+    c = cfg.clustering
+    key = content_key(
+        basis["key"],
+        cfg.section_hash("rte"),
+        c.kernel.model_dump(mode="json"),
+        c.features,
+        cfg.evaluation.intact_prior_weight,
+    )
     out = outputs_dir(cfg, "context", key, "context.npz")
     return build_context(
         config_path,
@@ -68,7 +77,18 @@ def deploy_fleet(
     cfg = load_config(config_path)
     ctx_path = context_for(config_path, cfg, repertoire, conditions, basis)
     world = cfg.world_distribution()
+    # One archive per fleet experiment; later waves (agent "auto" with a newer model) add to it
+    # under new experience ids.
+    archive_root = outputs_dir(
+        cfg,
+        "archive",
+        content_key(ctx_path, cfg.section_hash("seed", "sim", "arena", "mcts", "fleet")),
+    )
     truth = draw_situations(world, cfg.fleet.n_robots, cfg.seed, stream=FLEET_STREAM)
+    if model_dir is None and cfg.fleet.agent != "rte":
+        # Only a model of this experiment's own archive (never one left by another config).
+        latest = latest_model_dir(archive_root.parent / (archive_root.name + "-models"))
+        model_dir = str(latest) if latest else None
     agent = cfg.fleet.agent if cfg.fleet.agent != "auto" else ("proposed" if model_dir else "rte")
     if agent == "proposed" and not model_dir:
         raise ValueError(
@@ -78,13 +98,6 @@ def deploy_fleet(
         ctx_path, cfg.section_hash("seed", "sim", "arena", "mcts", "fleet"), model_dir
     )
     base = outputs_dir(cfg, "fleet", fleet_key)
-    # One archive per fleet experiment; later waves (agent "auto" with a newer model) add to it
-    # under new experience ids.
-    archive_root = outputs_dir(
-        cfg,
-        "archive",
-        content_key(ctx_path, cfg.section_hash("seed", "sim", "arena", "mcts", "fleet")),
-    )
     archive = ExperienceArchive(archive_root, repertoire["repertoire_id"], repertoire["n_policies"])
     settings, tsk, mcts = cfg.sim.settings(), task_settings(cfg), mcts_settings(cfg)
     duration = settings.policy_duration + settings.settle_duration

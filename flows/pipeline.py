@@ -44,9 +44,8 @@ def pipeline(
             results["basis"] = basis = build_basis(config_path, cond, run.run_id)
         if last >= 3:
             previous = read_json(pointer_path(cfg)) if pointer_path(cfg).is_file() else {}
-            model_dir = previous.get("model_dir") if cfg.fleet.agent != "rte" else None
             results["fleet"] = fleet = deploy_fleet(
-                config_path, rep, cond, basis, model_dir, dask_address, run.run_id
+                config_path, rep, cond, basis, None, dask_address, run.run_id
             )
             # Recorded for the scheduled re-clustering deployment, which has no upstream results.
             write_json(

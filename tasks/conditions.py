@@ -104,9 +104,10 @@ def fit_basis_task(
             pd.DataFrame(curve, columns=list(DIMS)).rename_axis("rank").reset_index(),
             out / "heldout_error.parquet",
         )
-        summary["heldout_error_at_rank"] = {
-            d: float(curve[basis.rank, i]) for i, d in enumerate(DIMS)
-        }
+        # The curve uses the full-rank basis; the error at the chosen rank is the saved basis's own
+        # (its vectors differ where invalid rollouts were imputed at rank r).
+        at_rank = reconstruction_error(basis, H, hvalid)[basis.rank]
+        summary["heldout_error_at_rank"] = {d: float(at_rank[i]) for i, d in enumerate(DIMS)}
         summary["heldout_error_curve"] = curve.tolist()
         summary["heldout_rmse_intact"] = {
             d: float(np.sqrt(np.nanmean(((H - intact[None])[..., i])[hvalid] ** 2)))

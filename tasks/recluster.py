@@ -103,7 +103,13 @@ def recluster_task(
         feature_spec={"kind": ctx.features_kind},
     )
     version = 1 + (int(previous_dir.name[1:]) if previous_dir else 0)
-    out = Path(models_root) / f"v{version:04d}"
+    while True:  # claim the version directory atomically: a concurrent run takes the next one
+        out = Path(models_root) / f"v{version:04d}"
+        try:
+            out.mkdir(parents=True, exist_ok=False)
+            break
+        except FileExistsError:
+            version += 1
     model.save(out)
     write_parquet(pd.DataFrame(trace), out / "trace.parquet")
     (Path(models_root) / (LATEST + ".tmp")).write_text(out.name)

@@ -151,13 +151,30 @@ def test_a_robot_thrown_out_of_the_arena_is_put_back_inside(setup):
 
         def rollout(self, params):
             end = (self.p[0] + 2.0, self.p[1], self.p[2])
-            r = Rollout(2.0, 0.0, 0.0, self.p, end, flipped=len(params) % 2 == 0, body_contact=False, nonfinite=False, collision=True)
+            r = Rollout(
+                2.0,
+                0.0,
+                0.0,
+                self.p,
+                end,
+                flipped=len(params) % 2 == 0,
+                body_contact=False,
+                nonfinite=False,
+                collision=True,
+            )
             self.p = end
             return r
 
     arena = Arena(-1.0, 1.0, -1.0, 1.0)
     task = ArenaTask(arena, np.array([[0.5, 0.5]]), max_actions_per_target=4)
     agent = MixtureAgent("rte", [Component(a, kernels)], X)
-    steps = run_episode(FlyingWorld(), np.zeros((K, 36)), agent, task, MCTSConfig(iterations=10, max_depth=2), np.random.default_rng(0))
+    steps = run_episode(
+        FlyingWorld(),
+        np.zeros((K, 36)),
+        agent,
+        task,
+        MCTSConfig(iterations=10, max_depth=2),
+        np.random.default_rng(0),
+    )
     assert steps["collision"].all()
     assert arena.inside(steps[["end_x", "end_y"]].to_numpy(), margin=arena.robot_radius).all()

@@ -176,6 +176,8 @@ def archive_frame(archive: CVTArchive) -> pd.DataFrame:
     df["fitness"] = data["objective"][order].astype(np.float64)
     df["flipped"], df["body_contact"], df["nonfinite"] = flags[:, 0], flags[:, 1], flags[:, 2]
     df["valid"] = ~(df["flipped"] | df["nonfinite"])
+    # An invalid candidate told to the scheduler could still fill an empty niche: never keep it.
+    df = df[df["valid"]]
     return df[
         ["niche_id", *PARAM_COLUMNS, "dx", "dy", "dyaw", "fitness", *FLAG_COLUMNS]
     ].reset_index(drop=True)
