@@ -18,7 +18,6 @@ from clusterte.adapt.context import AdaptationContext
 from clusterte.adapt.episode import (
     ArenaTask,
     arena_walls,
-    episode_summary,
     run_episode,
     sample_targets,
 )
@@ -154,7 +153,3 @@ def draw_situations(
             }
         )
     return pd.DataFrame(rows)
-
-
-def summarize(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:
-    return episode_summary(steps, n_targets, max_actions)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import pandas as pd
 from prefect import flow
 
+from clusterte.adapt.episode import episode_summary
 from clusterte.archive import ExperienceArchive, experience_frame
 from clusterte.config import load_config
-from clusterte.fleet import RobotJob, draw_situations, summarize
+from clusterte.fleet import RobotJob, draw_situations
 from flows.tracking import mlflow_run
 from tasks.adapt import build_context, mcts_settings, outputs_dir, run_robot_batch, task_settings
 from tasks.common import content_key, write_parquet
@@ -145,7 +146,7 @@ def deploy_fleet(
             per_robot.append(
                 {
                     "robot_id": robot,
-                    **summarize(g, cfg.arena.n_targets, cfg.arena.max_actions_per_target),
+                    **episode_summary(g, cfg.arena.n_targets, cfg.arena.max_actions_per_target),
                 }
             )
         per_robot = pd.DataFrame(per_robot).merge(truth[["robot_id", "situation"]], on="robot_id")

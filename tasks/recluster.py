@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -181,7 +180,3 @@ def trace_plot(trace: list[dict], path: Path) -> Path:
     ax[1].set(xlabel="sweep", ylabel="clusters")
     fig.tight_layout()
     return save_figure(fig, path)
-
-
-def read_pointer(path: Path) -> dict:
-    return json.loads(Path(path).read_text())
