@@ -76,8 +76,7 @@ def evaluate_conditions(
         write_parquet(conds, out / "conditions.parquet")
         intact = pd.read_parquet(repertoire["repertoire"])[["dx", "dy", "dyaw"]].to_numpy()
         stats = []
-        for row in conds.itertuples():
-            part = table[table["condition_id"] == row.condition_id].sort_values("policy_id")
+        for row, part in zip(conds.itertuples(), parts, strict=True):  # parts are in policy order
             ok = ~(part["flipped"] | part["nonfinite"]).to_numpy()
             shift = (part[["dx", "dy"]].to_numpy() - intact[:, :2])[ok]
             dist_change = float(

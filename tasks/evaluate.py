@@ -83,11 +83,8 @@ def write_report(
     cap = report.capability_recovered(episodes)
     write_parquet(cap, out / "episodes.parquet")
     summary = report.summarize(cap, baselines, n_boot=n_boot, seed=seed)
-    write_json(summary, out / "summary.json")
     (out / "results.md").write_text(report.markdown_table(summary))
-    main = actions[actions["test_set"] != "reference"]
-    top = main["fleet_fraction"].astype(float).max() if len(main) else 1.0
-    main = main[main["fleet_fraction"].astype(float) == top]
+    main = report.main_fraction(actions[actions["test_set"] != "reference"])
     save_figure(report.plot_learning_curves(main, n_targets), out / "learning_curves.png")
     save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
     missing = main[(main["method"] == "rte") & main["condition"].str.contains("missing")]
@@ -98,7 +95,7 @@ def write_report(
         summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(
             missing
         ).to_dict("list")
-        write_json(summary, out / "summary.json")
+    write_json(summary, out / "summary.json")
     if (main["method"] == "proposed").any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
     for test_set in sorted(main["test_set"].unique()):

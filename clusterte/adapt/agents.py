@@ -125,8 +125,8 @@ def single_prior_agent(
 
 
 def condition_components(intact: np.ndarray, sim_outcomes: np.ndarray, kernels) -> list[Component]:
-    """The intact outcome and each simulated condition's outcomes, equally weighted."""
-    means = [intact] + [np.where(np.isfinite(o), o, intact) for o in sim_outcomes]
+    """The intact outcome and each simulated condition's outcomes (no NaN), equally weighted."""
+    means = [intact, *sim_outcomes]
     return [
         Component(m, tuple(kernels), 0.0, "intact" if i == 0 else f"sim{i - 1}")
         for i, m in enumerate(means)

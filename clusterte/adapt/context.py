@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,9 +37,13 @@ class AdaptationContext:
     def K(self) -> int:
         return len(self.intact)
 
+    def filled(self, outcomes: np.ndarray) -> np.ndarray:
+        """``outcomes`` (..., K, 3) with invalid rollouts (NaN) replaced by the intact outcome."""
+        return np.where(np.isfinite(outcomes), outcomes, self.intact)
+
     def sim_outcomes_filled(self) -> np.ndarray:
         """(M, K, 3) simulated outcomes with invalid rollouts replaced by the intact outcome."""
-        return np.where(np.isnan(self.sim_outcomes), self.intact[None], self.sim_outcomes)
+        return self.filled(self.sim_outcomes)
 
     def descriptor(self) -> np.ndarray:
         return self.intact[:, :2].copy()
@@ -53,10 +60,6 @@ class AdaptationContext:
         return kernels_from(k["kind"], k["lengthscale"], q, k["signal_var"], k["noise_var"])
 
     def save(self, path: Path | str) -> None:
-        import json
-        import os
-        import tempfile
-
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
@@ -79,8 +82,6 @@ class AdaptationContext:
 
     @classmethod
     def load(cls, path: Path | str) -> AdaptationContext:
-        import json
-
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
             return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta)
@@ -102,14 +103,14 @@ class AdaptationContext:
                 raise ValueError("the oracle needs the test condition's outcomes")
             return single_prior_agent(
                 method,
-                np.where(np.isfinite(oracle_outcomes), oracle_outcomes, self.intact),
+                self.filled(oracle_outcomes),
                 rte_k,
                 desc,
             )
         feats = self.features()
         if method in ("aprol", "sim_mixture"):
             comps = condition_components(
-                self.intact, self.sim_outcomes, self.kernels("cluster", feats.shape[1])
+                self.intact, self.sim_outcomes_filled(), self.kernels("cluster", feats.shape[1])
             )
             return MixtureAgent(
                 method, comps, feats, select="argmax" if method == "aprol" else "mixture"

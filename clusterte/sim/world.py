@@ -200,7 +200,6 @@ class HexapodWorld:
         pb.resetBaseVelocity(self._robot, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         for j in self._joints:
             pb.resetJointState(self._robot, j, 0.0, 0.0, physicsClientId=c)
-        self._settle_state = None
 
     def pose(self) -> tuple[float, float, float]:
         pos, orn = pb.getBasePositionAndOrientation(self._robot, physicsClientId=self.client)
