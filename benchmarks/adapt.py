@@ -5,7 +5,8 @@
     at every step.
 (b) Block-diagonal log marginal likelihood (+ gradient) on B blocks of 20 points, batched
     versus a per-block scipy loop, and a full fit_kernel.
-(c) Hook: clusterte.adapt.mcts.benchmark_decision(), if it exists.
+(c) One planner decision (clusterte.adapt.mcts.plan) at K = 2000 on synthetic
+    repertoires, in three situations.
 
 Usage: python benchmarks/adapt.py [--quick] [--out benchmarks/results/adapt.json]
 """
@@ -13,6 +14,7 @@ Usage: python benchmarks/adapt.py [--quick] [--out benchmarks/results/adapt.json
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import sys
@@ -31,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _results import write_json_atomic  # noqa: E402
 
+from clusterte.adapt.mcts import Arena, DistanceField, MCTSConfig, distance_field, plan  # noqa: E402
 from clusterte.gp import (  # noqa: E402
     GaussianProcess,
     Kernel,
@@ -193,18 +196,72 @@ def bench_lml(n_blocks: int, block_size: int, number: int, rng) -> dict:
 # --------------------------------------------------------------------------- (c)
 
 
-def bench_decision() -> dict | None:
-    # ---- HOOK: planner benchmark supplied by clusterte/adapt/mcts.py (written elsewhere) ----
-    try:
-        from clusterte.adapt import mcts
-    except ImportError:
-        return None
-    fn = getattr(mcts, "benchmark_decision", None)
-    if fn is None:
-        return None
-    result = fn()
-    return dict(result) if result is not None else None
-    # ---- end HOOK ----
+def synthetic_repertoire(K: int, rng: np.random.Generator, radius: float = 0.5):
+    """Synthetic (mean, var), each (K, 3): end points uniform over a disc of ``radius``, yaw
+    in ±0.6 rad, per-dim std between 1 and 8 cm (yaw 0.02–0.15 rad)."""
+    r = radius * np.sqrt(rng.random(K))
+    th = rng.uniform(-math.pi, math.pi, K)
+    mean = np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-0.6, 0.6, K)], axis=1)
+    std = np.stack(
+        [rng.uniform(0.01, 0.08, K), rng.uniform(0.01, 0.08, K), rng.uniform(0.02, 0.15, K)],
+        axis=1,
+    )
+    return mean, std**2
+
+
+def benchmark_decision(K: int = 2000, seeds: int = 5, cfg: MCTSConfig | None = None) -> dict:
+    """Time single decisions at ``cfg`` (default config) on synthetic repertoires (outcomes
+    spread over a disc of radius 0.5 m, see :func:`synthetic_repertoire`).
+
+    Per seed, three situations in a 4 m x 4 m arena: a target ~1.9 m away behind two
+    obstacles, the same in an empty arena, and a target 0.45 m ahead with the robot 0.25 m
+    from a wall.  Decision times exclude the one-off :class:`DistanceField` build per
+    (arena, target), reported separately as ``field_build_ms``."""
+    cfg = MCTSConfig() if cfg is None else cfg
+    boxes = ((0.0, 0.6, 0.3, 0.3), (-0.8, -0.6, 0.25, 0.4))
+    scenarios = [
+        (Arena(-2.0, 2.0, -2.0, 2.0, obstacles=boxes), (-1.2, 0.0, 0.3), (0.6, 1.2)),
+        (Arena(-2.0, 2.0, -2.0, 2.0), (-1.2, 0.0, 0.3), (0.6, 1.2)),
+        (Arena(-2.0, 2.0, -2.0, 2.0, obstacles=boxes), (1.0, 1.75, 0.0), (1.45, 1.7)),
+    ]
+    builds = []
+    for arena, _, target in scenarios:
+        if arena.obstacles:  # the build distance_field caches (same rounded target)
+            t0 = time.perf_counter()
+            DistanceField(arena, (round(float(target[0]), 9), round(float(target[1]), 9)))
+            builds.append(time.perf_counter() - t0)
+    for arena, _, target in scenarios:
+        distance_field(arena, target)  # fill the cache: decisions exclude the build
+    field_ms = 1e3 * float(np.mean(builds)) if builds else 0.0
+    # warm-up (caches, first-call overheads)
+    wm, wv = synthetic_repertoire(K, np.random.default_rng(12345))
+    for arena, pose, target in scenarios:
+        plan(pose, target, wm, wv, arena, cfg, np.random.default_rng(0))
+    times, actions = [], []
+    for sd in range(seeds):
+        rng = np.random.default_rng(sd)
+        mean, var = synthetic_repertoire(K, rng)
+        for arena, pose, target in scenarios:
+            t1 = time.perf_counter()
+            a = plan(pose, target, mean, var, arena, cfg, rng)
+            times.append(time.perf_counter() - t1)
+            actions.append(a)
+    ms = 1e3 * np.asarray(times)
+    return {
+        "K": K,
+        "seeds": seeds,
+        "decisions": len(times),
+        "iterations": cfg.iterations,
+        "max_depth": cfg.max_depth,
+        "n_candidates": cfg.n_candidates,
+        "ms_per_decision_median": float(np.median(ms)),
+        "ms_per_decision_mean": float(ms.mean()),
+        "ms_per_decision_p90": float(np.percentile(ms, 90)),
+        "ms_per_decision_max": float(ms.max()),
+        "us_per_iteration_median": float(1e3 * np.median(ms) / cfg.iterations),
+        "field_build_ms": float(field_ms),
+        "actions": actions,
+    }
 
 
 # --------------------------------------------------------------------------- main
@@ -275,8 +332,8 @@ def main(argv: list[str] | None = None) -> dict:
         "lml": bench_lml(**lml_cfg, rng=rng),
     }
     try:
-        res["decision"] = bench_decision()
-    except Exception as exc:  # the hook must never break the GP benchmark
+        res["decision"] = benchmark_decision()
+    except Exception as exc:  # the planner benchmark must never break the GP benchmark
         res["decision"] = {"error": f"{type(exc).__name__}: {exc}"}
     res["env"]["loadavg_1min_end"] = os.getloadavg()[0]
     print_report(res)

@@ -20,11 +20,17 @@
 
     python benchmarks/sim.py [--quick] [--policies 200] [--repeats 3] \
         [--out benchmarks/results/sim.json]
+
+Every part runs at ``SimSettings()`` (the defaults) unless the model is set on the command line:
+``--anchor`` (the anchor's five options, docs/anchor.md; or ``--anchor servo friction`` for some
+of them) and ``--set FIELD=VALUE`` (any SimSettings field but timestep / solver_iterations, which
+(1) varies). ``--parts 1`` runs only (1); ``--workers`` sets (1)'s pool (default 2).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import multiprocessing as mp
 import os
@@ -50,7 +56,7 @@ from clusterte.sim.evaluator import (  # noqa: E402
     process_pool,
     shutdown_pools,
 )
-from clusterte.sim.world import HexapodWorld, SimSettings  # noqa: E402
+from clusterte.sim.world import ANCHOR_OPTIONS, HexapodWorld, SimSettings  # noqa: E402
 
 REFERENCE = (1 / 240, 50)
 CANDIDATES = [
@@ -87,8 +93,30 @@ def _jsonable(x):
     return x
 
 
+# The model every part runs (set from the command line in main; default: SimSettings()).
+BASE = SimSettings()
+
+
 def settings_for(timestep: float, iterations: int) -> SimSettings:
-    return SimSettings(timestep=timestep, solver_iterations=iterations)
+    return dataclasses.replace(BASE, timestep=timestep, solver_iterations=iterations)
+
+
+def base_settings(anchor: list[str] | None, assignments: list[str]) -> SimSettings:
+    """SimSettings from ``--anchor [GROUP ...]`` and ``--set FIELD=VALUE`` options."""
+    fields: dict = {}
+    if anchor is not None:
+        for group in anchor or ANCHOR_OPTIONS:
+            if group not in ANCHOR_OPTIONS:
+                raise SystemExit(f"--anchor {group}: not one of {list(ANCHOR_OPTIONS)}")
+            fields |= ANCHOR_OPTIONS[group]
+    types = {f.name: f.type for f in dataclasses.fields(SimSettings)}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        if not sep or key not in types or key in ("timestep", "solver_iterations"):
+            raise SystemExit(f"--set {a}: expected FIELD=VALUE with FIELD in {sorted(types)}")
+        default = getattr(SimSettings(), key)
+        fields[key] = type(default)(value) if not isinstance(default, str) else value
+    return SimSettings(**fields)
 
 
 def label(timestep: float, iterations: int) -> str:
@@ -148,11 +176,23 @@ def perturbed_batch(settings: SimSettings, params: np.ndarray, pose: tuple, work
     return a[:, :3], a[:, 3].astype(bool), a[:, 4].astype(bool)
 
 
+def stand(world: HexapodWorld) -> None:
+    """Reset for bare steps: a robot whose motors hold the neutral pose.
+
+    The legacy rollout ends with the neutral hold, so its motors keep those targets (nothing to
+    send, as before); after a settle-then-act rollout they would hold the policy's last targets.
+    """
+    world.reset()
+    s = world.settings
+    if s.protocol == "settle_then_act" or s.servo == "velocity":
+        _motor_call(world)([0.0] * int(world._powered.sum()))
+
+
 def bare_worker(conn, settings: SimSettings, warm_params: np.ndarray) -> None:
     """A process holding one world; on ("run", n, times) it does ``times`` x (reset, n steps)."""
     world = HexapodWorld(ConditionSpec(), settings)
     world.rollout_from_reset(warm_params)  # same motor state as bare runs in this process's peers
-    world.reset()
+    stand(world)
     world.bare_steps(100)
     conn.send("ready")
     while True:
@@ -162,7 +202,7 @@ def bare_worker(conn, settings: SimSettings, warm_params: np.ndarray) -> None:
         _, n, times = msg
         t0 = time.perf_counter()
         for _ in range(times):
-            world.reset()
+            stand(world)
             world.bare_steps(n)
         conn.send(time.perf_counter() - t0)
     world.close()
@@ -179,7 +219,7 @@ def bench_selection(args, params: np.ndarray) -> dict:
         s = settings_for(dt, it)
         name = label(dt, it)
         t0 = time.perf_counter()
-        batch = evaluate_batch(params, spec, s, workers=2)
+        batch = evaluate_batch(params, spec, s, workers=args.workers)
         wall = time.perf_counter() - t0
         runs[name] = {
             "kind": kind,
@@ -191,7 +231,10 @@ def bench_selection(args, params: np.ndarray) -> dict:
             "valid": batch.valid,
             "wall_s_workers2": wall,
         }
-        print(f"  {name:<16} batch of {len(params)} at workers=2: {wall:.1f} s", flush=True)
+        print(
+            f"  {name:<16} batch of {len(params)} at workers={args.workers}: {wall:.1f} s",
+            flush=True,
+        )
     # Serial timing pass in this process, interleaved over the settings (policy i runs at every
     # setting, in an order rotated by i) so the machine's load drifts hit them alike; it also
     # checks that the pool's outcomes are identical to serial ones.
@@ -225,8 +268,11 @@ def bench_selection(args, params: np.ndarray) -> dict:
         )
     # Ceiling: reference vs itself, start moved 1 mm in x.
     t0 = time.perf_counter()
-    out, flipped, nonfinite = perturbed_batch(ref_s, params, CEILING_POSE, workers=2)
-    print(f"  ceiling (1 mm)   batch at workers=2: {time.perf_counter() - t0:.1f} s", flush=True)
+    out, flipped, nonfinite = perturbed_batch(ref_s, params, CEILING_POSE, workers=args.workers)
+    print(
+        f"  ceiling (1 mm)   batch at workers={args.workers}: {time.perf_counter() - t0:.1f} s",
+        flush=True,
+    )
     ref_name = label(*REFERENCE)
     runs["ceiling"] = {
         "kind": "ceiling",
@@ -307,59 +353,84 @@ def bench_selection(args, params: np.ndarray) -> dict:
 
 # --- (2) overhead vs bare physics --------------------------------------------------------------
 def replay_plan(world: HexapodWorld, params: np.ndarray) -> list[list[float] | None]:
-    """Per physics step: the motor targets to send before it (or None), as _run would send them."""
+    """Per physics step: the motor targets to send before it, or None when unchanged.
+
+    As _run sends them: follows the settings' protocol and smoothing.
+    """
     s = world.settings
-    table = joint_table(params)[world._rows]
+    table = joint_table(params, s.smoothing)[world._rows]
     table[world._blocked] = 0.0
     ptable = table[world._powered]
     n_policy = round(s.policy_duration / s.timestep)
+    n_settle = round(s.settle_duration / s.timestep)
+    hold = [0.0] * len(ptable)
+    phases = [(ptable, n_policy), (None, n_settle)]
+    if s.protocol == "settle_then_act":
+        phases.reverse()
     plan: list[list[float] | None] = []
-    last = -1
-    for step in range(n_steps(s)):
-        col = int(step * s.timestep * N_SAMPLES) % N_SAMPLES if step < n_policy else -2
-        if col != last:
-            tgt = ptable[:, col] if col >= 0 else np.zeros(len(ptable))
-            plan.append([float(v) for v in tgt])
-            last = col
-        else:
-            plan.append(None)
+    for tab, n in phases:
+        last = -1
+        for k in range(n):
+            col = int(k * s.timestep * N_SAMPLES) % N_SAMPLES if tab is not None else -2
+            if col != last:
+                plan.append([float(v) for v in tab[:, col]] if col >= 0 else hold)
+                last = col
+            else:
+                plan.append(None)
     return plan
 
 
-def replay(world: HexapodWorld, plan: list[list[float] | None]) -> None:
+def _motor_call(world: HexapodWorld):
+    """A function(targets) sending one motor command as HexapodWorld._drive does.
+
+    For the velocity servo it first sets the motors' velocity clamp (which persists).
+    """
     c, robot, s = world.client, world._robot, world.settings
     powered = [j for j, on in zip(world._joints, world._powered, strict=True) if on]
     forces = [float(f) for f in world._forces[world._powered]]
     gains = [s.servo_gain * s.timestep] * len(powered)
-    step, ctrl, pos = pb.stepSimulation, pb.setJointMotorControlArray, pb.POSITION_CONTROL
+    extra = {}
+    if s.servo == "velocity":
+        extra = {"velocityGains": [1.0] * len(powered)}
+        for j, f in zip(powered, forces, strict=True):
+            pb.setJointMotorControl2(robot, j, pb.POSITION_CONTROL, targetPosition=0.0, force=f,
+                positionGain=gains[0], velocityGain=1.0, maxVelocity=s.servo_max_velocity,
+                physicsClientId=c)  # fmt: skip
+    ctrl, pos = pb.setJointMotorControlArray, pb.POSITION_CONTROL
+
+    def send(targets):
+        ctrl(robot, powered, pos, targetPositions=targets, forces=forces,
+             positionGains=gains, physicsClientId=c, **extra)  # fmt: skip
+
+    return send
+
+
+def replay(world: HexapodWorld, plan: list[list[float] | None]) -> None:
+    c = world.client
+    send, step = _motor_call(world), pb.stepSimulation
     for targets in plan:
         if targets is not None:
-            ctrl(robot, powered, pos, targetPositions=targets, forces=forces,
-                 positionGains=gains, physicsClientId=c)  # fmt: skip
+            send(targets)
         step(physicsClientId=c)
 
 
 def mean_contacts(world: HexapodWorld, plan: list[list[float] | None] | None, n: int) -> float:
     """Mean contact points of the robot per step: replaying ``plan``, or ``n`` bare steps."""
-    c, robot, s = world.client, world._robot, world.settings
-    powered = [j for j, on in zip(world._joints, world._powered, strict=True) if on]
-    forces = [float(f) for f in world._forces[world._powered]]
-    gains = [s.servo_gain * s.timestep] * len(powered)
-    world.reset()
+    c, robot = world.client, world._robot
+    send = _motor_call(world)
+    stand(world)
     total = 0
     for step in range(n):
         targets = plan[step] if plan is not None else None
         if targets is not None:
-            pb.setJointMotorControlArray(robot, powered, pb.POSITION_CONTROL,
-                targetPositions=targets, forces=forces, positionGains=gains,
-                physicsClientId=c)  # fmt: skip
+            send(targets)
         pb.stepSimulation(physicsClientId=c)
         total += len(pb.getContactPoints(bodyA=robot, physicsClientId=c))
     return total / n
 
 
 def bench_overhead(args, params: np.ndarray) -> dict:
-    s = SimSettings()
+    s = BASE
     n = n_steps(s)
     world = HexapodWorld(ConditionSpec(), s)
     plans = [replay_plan(world, p) for p in params]
@@ -371,7 +442,7 @@ def bench_overhead(args, params: np.ndarray) -> dict:
             r = world.rollout_from_reset(p)
             t_roll.append(time.perf_counter() - t0)
 
-            world.reset()
+            stand(world)
             t0 = time.perf_counter()
             world.bare_steps(n)
             t_bare.append(time.perf_counter() - t0)
@@ -381,7 +452,7 @@ def bench_overhead(args, params: np.ndarray) -> dict:
             replay(world, plan)
             t_replay.append(time.perf_counter() - t0)
             x, y, _ = world.pose()
-            max_diff = max(max_diff, abs(x - r.dx), abs(y - r.dy))
+            max_diff = max(max_diff, abs(x - r.end_pose[0]), abs(y - r.end_pose[1]))
     # Untimed: how many contacts each loop has to solve (walking vs standing robot).
     contacts_walk = statistics.fmean(mean_contacts(world, plan, n) for plan in plans)
     contacts_stand = mean_contacts(world, None, n)
@@ -424,7 +495,7 @@ def bench_overhead(args, params: np.ndarray) -> dict:
 
 # --- (3) parallel speedup ----------------------------------------------------------------------
 def bench_parallel(args, params: np.ndarray) -> dict:
-    spec, s = ConditionSpec(), SimSettings()
+    spec, s = ConditionSpec(), BASE
     half = len(params) // 2  # rollouts per process; each = reset + n_steps bare steps
     ctx = mp.get_context("spawn")
     procs, conns = [], []
@@ -526,48 +597,7 @@ def machine_info() -> dict:
     return info
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=None, help="default benchmarks/results/sim.json")
-    ap.add_argument("--policies", type=int, default=200, help="policies for timestep selection")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--overhead-policies", type=int, default=30)
-    ap.add_argument("--batch", type=int, default=64, help="policies per batch in (3)")
-    ap.add_argument(
-        "--time-policies", type=int, default=0, help="policies timed serially in (1); 0 = all"
-    )
-    ap.add_argument(
-        "--quick", action="store_true", help="tiny run (writes to the temp dir unless --out)"
-    )
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.policies, args.repeats = min(args.policies, 16), 1
-        args.overhead_policies, args.batch = min(args.overhead_policies, 4), min(args.batch, 8)
-    if args.out is None:
-        args.out = (
-            Path(tempfile.gettempdir()) / "clusterte-sim-quick.json"
-            if args.quick
-            else Path("benchmarks/results/sim.json")
-        )
-
-    info = machine_info()
-    t_start = time.perf_counter()
-    try:
-        print(f"(1) timestep selection: {args.policies} policies", flush=True)
-        sel = bench_selection(args, np.random.default_rng(0).random((args.policies, 36)))
-        print(f"(2) overhead: {args.overhead_policies} policies x {args.repeats}", flush=True)
-        ovh = bench_overhead(args, np.random.default_rng(2).random((args.overhead_policies, 36)))
-        print(
-            f"(3) parallel: batch of {args.batch}, {args.repeats} repeats (ceiling: 2 x {args.batch // 2} bare runs)",
-            flush=True,
-        )
-        par = bench_parallel(args, np.random.default_rng(1).random((args.batch, 36)))
-    finally:
-        shutdown_pools()
-    if hasattr(os, "getloadavg"):
-        info["loadavg_end"] = list(os.getloadavg())
-    info["total_seconds"] = time.perf_counter() - t_start
-
+def print_selection(sel: dict) -> None:
     print()
     print(
         f"(1) timestep selection: {sel['policies']} random policies, intact, from reset; "
@@ -623,9 +653,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
 
+
+def print_overhead(ovh: dict) -> None:
     print()
     print(
-        f"(2) overhead at SimSettings() (dt=1/{round(1 / ovh['timestep'])}, "
+        f"(2) overhead at the model's settings (dt=1/{round(1 / ovh['timestep'])}, "
         f"it={ovh['solver_iterations']}, {ovh['steps_per_rollout']} steps), median of "
         f"{ovh['samples']} runs"
     )
@@ -653,6 +685,8 @@ def main(argv: list[str] | None = None) -> int:
         f"bare (standing) {ovh['mean_contact_points_bare']:.1f}"
     )
 
+
+def print_parallel(par: dict) -> None:
     print()
     print(f"(3) parallel: batch of {par['batch']}, median of {par['repeats']} repeats")
     print_table(
@@ -682,6 +716,76 @@ def main(argv: list[str] | None = None) -> int:
             f"{MIN_CONCLUSIVE_CEILING}x, no spare core was free (other load on the machine)"
         )
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None, help="default benchmarks/results/sim.json")
+    ap.add_argument("--policies", type=int, default=200, help="policies for timestep selection")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--overhead-policies", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=64, help="policies per batch in (3)")
+    ap.add_argument(
+        "--time-policies", type=int, default=0, help="policies timed serially in (1); 0 = all"
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="tiny run (writes to the temp dir unless --out)"
+    )
+    ap.add_argument(
+        "--anchor",
+        nargs="*",
+        default=None,
+        metavar="GROUP",
+        help=f"the anchor's options: all, or some of {list(ANCHOR_OPTIONS)}",
+    )
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--parts", default="1,2,3", help="which parts to run, e.g. 1 or 1,2")
+    ap.add_argument("--workers", type=int, default=2, help="pool size for (1)'s outcomes")
+    args = ap.parse_args(argv)
+    global BASE
+    BASE = base_settings(args.anchor, args.set)
+    parts = {int(p) for p in args.parts.split(",")}
+    if args.quick:
+        args.policies, args.repeats = min(args.policies, 16), 1
+        args.overhead_policies, args.batch = min(args.overhead_policies, 4), min(args.batch, 8)
+    if args.out is None:
+        args.out = (
+            Path(tempfile.gettempdir()) / "clusterte-sim-quick.json"
+            if args.quick
+            else Path("benchmarks/results/sim.json")
+        )
+
+    info = machine_info()
+    t_start = time.perf_counter()
+    try:
+        print(f"model: {BASE}", flush=True)
+        sel = ovh = par = None
+        if 1 in parts:
+            print(f"(1) timestep selection: {args.policies} policies", flush=True)
+            sel = bench_selection(args, np.random.default_rng(0).random((args.policies, 36)))
+        if 2 in parts:
+            print(f"(2) overhead: {args.overhead_policies} policies x {args.repeats}", flush=True)
+            ovh = bench_overhead(
+                args, np.random.default_rng(2).random((args.overhead_policies, 36))
+            )
+        if 3 in parts:
+            print(
+                f"(3) parallel: batch of {args.batch}, {args.repeats} repeats (ceiling: 2 x {args.batch // 2} bare runs)",
+                flush=True,
+            )
+            par = bench_parallel(args, np.random.default_rng(1).random((args.batch, 36)))
+    finally:
+        shutdown_pools()
+    if hasattr(os, "getloadavg"):
+        info["loadavg_end"] = list(os.getloadavg())
+    info["total_seconds"] = time.perf_counter() - t_start
+
+    if sel:
+        print_selection(sel)
+    if ovh:
+        print_overhead(ovh)
+    if par:
+        print_parallel(par)
     print(
         f"machine: {info['cpu_count']} CPUs, {info['platform']}, python {info['python']}, "
         f"pybullet {info['pybullet']}, load avg {info.get('loadavg_start', ['?'])[0]:.2f} -> "
@@ -693,6 +797,7 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick,
         "settings": vars(args) | {"out": str(args.out)},
         "machine": info,
+        "model": dataclasses.asdict(BASE),
         "timestep_selection": sel,
         "overhead": ovh,
         "parallel": par,

@@ -15,11 +15,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["DIMS", "Basis", "choose_rank", "fit_basis", "impute_low_rank", "reconstruction_error"]
+
 DIMS = ("dx", "dy", "dyaw")
 
 
 @dataclass(frozen=True)
 class Basis:
+    """SVD basis of the outcome shifts.
+
+    Parameters
+    ----------
+    vectors : array of shape (3, r, K)
+        First ``r`` right singular vectors per output dimension (unit norm; sign fixed so
+        the largest loading is positive).
+    singular_values : array of shape (3, min(M, K))
+        All singular values per output dimension.
+    intact : array of shape (K, 3)
+        The intact outcomes the shifts are taken from.
+    rank : int
+        ``r``.
+    """
+
     vectors: np.ndarray  # (3, r, K) right singular vectors per output dim
     singular_values: np.ndarray  # (3, min(M, K))
     intact: np.ndarray  # (K, 3)
@@ -36,6 +53,7 @@ class Basis:
         return np.concatenate([self.vectors[d].T for d in range(3)], axis=1)
 
     def save_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays for ``np.savez`` (read back with :meth:`from_arrays`)."""
         return {
             "vectors": self.vectors,
             "singular_values": self.singular_values,
@@ -45,13 +63,29 @@ class Basis:
 
     @classmethod
     def from_arrays(cls, a) -> Basis:
+        """Inverse of :meth:`save_arrays` (``a``: a mapping such as an ``np.load`` result)."""
         return cls(a["vectors"], a["singular_values"], a["intact"], int(a["rank"]))
 
 
 def impute_low_rank(
     A: np.ndarray, missing: np.ndarray, rank: int, rounds: int = 50, tol: float = 1e-6
 ) -> np.ndarray:
-    """Fill ``missing`` entries of A (M x K) by iterated rank-``rank`` reconstruction."""
+    """Fill missing entries of a matrix by iterated rank-``rank`` reconstruction.
+
+    Parameters
+    ----------
+    A : array of shape (M, K)
+    missing : bool array of shape (M, K)
+    rank : int
+    rounds : int, default=50
+    tol : float, default=1e-6
+        Stop once no filled entry changes by more than this.
+
+    Returns
+    -------
+    ndarray of shape (M, K)
+        ``A`` with the missing entries filled (zeros if ``rank`` is 0).
+    """
     X = np.where(missing, 0.0, A)
     if not missing.any() or rank == 0:
         return X
@@ -66,7 +100,18 @@ def impute_low_rank(
 
 
 def choose_rank(singular_values: np.ndarray, explained_variance: float) -> int:
-    """Smallest r whose first r vectors keep ``explained_variance`` of every dim's power."""
+    """Smallest r whose first r vectors keep ``explained_variance`` of every dim's power.
+
+    Parameters
+    ----------
+    singular_values : array of shape (3, s)
+    explained_variance : float
+        Fraction in (0, 1].
+
+    Returns
+    -------
+    int
+    """
     power = singular_values**2
     cum = np.cumsum(power, axis=1) / np.maximum(power.sum(axis=1, keepdims=True), 1e-300)
     return int(
@@ -81,7 +126,22 @@ def fit_basis(
     rank: int | None = None,
     explained_variance: float = 0.9,
 ) -> Basis:
-    """Basis from condition outcomes (M, K, 3) with validity mask (M, K) and intact (K, 3)."""
+    """Basis from the outcomes of the simulated conditions (rules in the module docstring).
+
+    Parameters
+    ----------
+    outcomes : array of shape (M, K, 3)
+    valid : bool array of shape (M, K)
+        False (or a non-finite outcome) marks a missing entry.
+    intact : array of shape (K, 3)
+    rank : int, optional
+        Default: :func:`choose_rank` with ``explained_variance``; capped at min(M, K).
+    explained_variance : float, default=0.9
+
+    Returns
+    -------
+    Basis
+    """
     outcomes, valid, intact = (
         np.asarray(outcomes, float),
         np.asarray(valid, bool),
@@ -114,8 +174,21 @@ def reconstruction_error(
 ) -> np.ndarray:
     """Relative squared error of held-out shifts projected on the first r vectors, r = 0..R.
 
-    Returns (R + 1, 3): row r, dim d = ||s - P_r s||^2 / ||s||^2 averaged over the held-out
-    conditions (valid entries only); row 0 is the intact outcome alone (= 1 by definition).
+    Row r, dim d = ||s - P_r s||^2 / ||s||^2 averaged over the held-out conditions (valid
+    entries only); row 0 is the intact outcome alone (= 1 by definition).
+
+    Parameters
+    ----------
+    basis : Basis
+    outcomes : array of shape (H, K, 3)
+        Held-out conditions' outcomes.
+    valid : bool array of shape (H, K)
+    max_rank : int, optional
+        R; default the basis rank (at most it).
+
+    Returns
+    -------
+    ndarray of shape (R + 1, 3)
     """
     shifts = np.asarray(outcomes, float) - basis.intact[None]
     R = basis.rank if max_rank is None else max_rank

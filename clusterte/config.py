@@ -13,6 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from clusterte.methods import METHODS, Method
 from clusterte.sim.conditions import (
     ConditionDistribution,
     ConditionSpec,
@@ -35,6 +36,16 @@ class SimConfig(_Section):
     policy_duration: float = Field(3.0, gt=0, le=10)
     settle_duration: float = Field(1.0, ge=0, le=5)
     servo_gain: float = Field(10.0, gt=0, le=200)
+    # The anchor's model, one difference per field (SimSettings documents them; defaults are
+    # the legacy robot; the anchor: servo velocity, servo_gain 31.83, link_friction 0.5,
+    # geometry pexod, protocol settle_then_act, smoothing centred21; docs/anchor.md).
+    servo: Literal["position", "velocity"] = "position"
+    servo_max_velocity: float = Field(7.0, gt=0, le=100)
+    link_friction: float = Field(1.0, gt=0, le=5)
+    geometry: Literal["legacy", "pexod"] = "legacy"
+    protocol: Literal["act_then_settle", "settle_then_act"] = "act_then_settle"
+    smoothing: Literal["legacy", "centred21"] = "legacy"
+    gravity: float = Field(9.81, gt=0, le=20)
 
     def settings(self) -> SimSettings:
         return SimSettings(**self.model_dump())
@@ -141,16 +152,7 @@ class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
     novel_seeds: int = Field(2, ge=1, description="test cases (seeds) per novel condition")
-    methods: tuple[
-        Literal["no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle"], ...
-    ] = (
-        "no_adapt",
-        "rte",
-        "aprol",
-        "sim_mixture",
-        "proposed",
-        "oracle",
-    )
+    methods: tuple[Method, ...] = METHODS
     collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
     intact_prior_weight: float = Field(0.05, ge=0, lt=1)
     bootstrap: int = Field(2000, ge=100)
@@ -172,6 +174,10 @@ class ExperimentConfig(_Section):
     evaluation: EvaluationConfig = EvaluationConfig()
     output_dir: str = "outputs"
     source: str = Field("", exclude=True, description="the file this config was read from")
+
+    def stage_dir(self, stage: str, *parts: str) -> Path:
+        """``<output_dir>/<stage>/<parts...>``: where a stage writes its artifacts."""
+        return Path(self.output_dir).joinpath(stage, *parts)
 
     def resolve(self, relative: str) -> Path:
         return (Path(self.source).parent / relative).resolve() if self.source else Path(relative)

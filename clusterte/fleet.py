@@ -23,6 +23,7 @@ from clusterte.adapt.episode import (
 )
 from clusterte.adapt.mcts import Arena, MCTSConfig
 from clusterte.priors import ClusterModel
+from clusterte.seeding import FLEET_SITUATIONS, episode_rng, fleet_robot_seed, targets_rng
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.world import HexapodWorld, SimSettings
 
@@ -38,6 +39,18 @@ class TaskSettings:
 
     def arena(self) -> Arena:
         return Arena(*self.bounds, obstacles=self.obstacles, target_radius=self.target_radius)
+
+    @classmethod
+    def from_config(cls, arena) -> TaskSettings:
+        """From an ``ArenaConfig`` (the ``arena:`` section of an experiment config)."""
+        return cls(
+            tuple(arena.bounds),
+            tuple(tuple(o) for o in arena.obstacles),
+            arena.target_radius,
+            arena.n_targets,
+            arena.max_actions_per_target,
+            arena.target_min_distance,
+        )
 
 
 @dataclass(frozen=True)
@@ -68,7 +81,7 @@ def _model(path: str) -> ClusterModel:
 
 def robot_task(job: RobotJob) -> ArenaTask:
     arena = job.task.arena()
-    rng = np.random.default_rng([job.seed, 7])
+    rng = targets_rng(job.seed)
     targets = sample_targets(arena, job.task.n_targets, job.task.target_min_distance, rng)
     return ArenaTask(arena, targets, job.task.max_actions_per_target)
 
@@ -89,7 +102,7 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
             agent,
             task,
             MCTSConfig(**job.mcts),
-            np.random.default_rng([job.seed, 11]),
+            episode_rng(job.seed),
         )
     steps.insert(0, "method", job.method)
     steps.insert(0, "experience_id", job.experience_id)
@@ -139,9 +152,19 @@ def run_robots(
 
 
 def draw_situations(
-    world: ConditionDistribution, n: int, seed: int, start: int = 0, stream: int = 10
+    world: ConditionDistribution,
+    n: int,
+    seed: int,
+    start: int = 0,
+    stream: int = FLEET_SITUATIONS,
 ) -> pd.DataFrame:
-    """Hidden situations of robots ``start .. start+n-1`` (ground truth: evaluation only)."""
+    """Hidden situations of robots ``start .. start+n-1`` (ground truth: evaluation only).
+
+    Returns
+    -------
+    One row per robot: robot_id (``robot-00000``), situation (the world entry's name), spec
+    (the jittered condition as JSON).
+    """
     rows = []
     for k in range(start, start + n):
         src, spec = world.draw(seed, stream, k)
@@ -153,3 +176,36 @@ def draw_situations(
             }
         )
     return pd.DataFrame(rows)
+
+
+def fleet_jobs(
+    situations: pd.DataFrame,
+    method: str,
+    context_path: str,
+    settings: SimSettings,
+    task: TaskSettings,
+    mcts: dict,
+    seed: int,
+    wave_tag: str,
+    model_dir: str | None = None,
+) -> list[RobotJob]:
+    """One job per fleet robot of ``situations`` (see :func:`draw_situations`).
+
+    A robot's experience id is ``<robot_id>-ep<wave_tag>``: unique per deployment wave, so a
+    later wave of the same robots adds new experiences instead of colliding with old ones.
+    """
+    return [
+        RobotJob(
+            r.robot_id,
+            f"{r.robot_id}-ep{wave_tag}",
+            r.spec,
+            fleet_robot_seed(seed, int(r.robot_id.split("-")[1])),
+            method,
+            context_path,
+            settings,
+            task,
+            mcts,
+            model_dir,
+        )
+        for r in situations.itertuples()
+    ]

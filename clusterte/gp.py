@@ -261,6 +261,13 @@ class GaussianProcess:
 
         The same index may be observed any number of times.
 
+        Parameters
+        ----------
+        i : int
+            Candidate index in ``[0, K)``.
+        y : float
+            Observed value (latent function plus noise).
+
         Raises
         ------
         IndexError
@@ -375,8 +382,18 @@ class Blocks:
     Build with :func:`pack_blocks` once and pass in place of ``X_blocks`` (with
     ``r_blocks=None``) to :func:`log_marginal_likelihood` / :func:`fit_kernel` when
     evaluating many ``theta`` on the same data; packing costs about a third of one
-    evaluation. Attributes: ``q``, ``n_blocks`` (non-empty blocks), ``n_total`` (points),
-    ``theta0`` (:func:`default_theta` of the data). Not thread-safe (holds scratch buffers).
+    evaluation. Not thread-safe (holds scratch buffers).
+
+    Attributes
+    ----------
+    q : int
+        Input dimension.
+    n_blocks : int
+        Non-empty blocks.
+    n_total : int
+        Points over all blocks.
+    theta0 : ndarray of shape (q + 2,)
+        :func:`default_theta` of the data.
     """
 
     def __init__(self, groups: list[_Group], q: int, n_total: int, theta0: np.ndarray):
@@ -593,9 +610,20 @@ def default_bounds(
     signal_var: tuple[float, float] = (1e-6, 1e2),
     noise_var: tuple[float, float] = (1e-8, 1e1),
 ) -> np.ndarray:
-    """Log-space box bounds, shape (q + 2, 2), rows ordered like ``Kernel.theta``.
+    """Log-space box bounds, rows ordered like ``Kernel.theta``.
 
     Defaults suit inputs scaled to roughly unit range and outputs of O(0.01-1) magnitude.
+
+    Parameters
+    ----------
+    q : int
+        Input dimension (>= 1).
+    lengthscale, signal_var, noise_var : tuple of 2 float
+        ``(low, high)`` in natural units, positive.
+
+    Returns
+    -------
+    ndarray of shape (q + 2, 2)
     """
     if int(q) < 1:
         raise ValueError(f"q must be >= 1; got {q}")
@@ -606,10 +634,20 @@ def default_bounds(
 
 
 def default_theta(X_blocks: list[np.ndarray], r_blocks: list[np.ndarray]) -> np.ndarray:
-    """Data-driven starting point, shape (q + 2,).
+    """Data-driven starting point of the hyperparameter fit.
 
     Length scales = per-feature standard deviation of the pooled inputs, signal variance =
     mean squared residual, noise variance = 1 % of that (zero statistics fall back to 1).
+
+    Parameters
+    ----------
+    X_blocks : list of arrays of shape (n_e, q)
+    r_blocks : list of arrays of shape (n_e,)
+
+    Returns
+    -------
+    ndarray of shape (q + 2,)
+        Log-space ``theta``.
     """
     X = np.concatenate([np.asarray(x, dtype=float) for x in X_blocks], axis=0)
     r = np.concatenate([np.asarray(v, dtype=float).reshape(-1) for v in r_blocks])

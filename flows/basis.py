@@ -2,30 +2,23 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from prefect import flow
 
-from clusterte.config import load_config
+from clusterte.config import ExperimentConfig
 from flows.tracking import mlflow_run
-from tasks.common import content_key
-from tasks.conditions import fit_basis_task
+from tasks.artifacts import BasisArtifact, ConditionOutcomes
+from tasks.basis import fit_basis_task
+from tasks.caching import stage_key
 
 
 @flow(name="fit-basis", log_prints=True)
-def build_basis(config_path: str, conditions: dict, parent_run_id: str | None = None) -> dict:
-    cfg = load_config(config_path)
-    key = content_key(conditions["key"], cfg.section_hash("basis"))
-    out = Path(cfg.output_dir) / "basis" / key
+def build_basis(
+    cfg: ExperimentConfig, conditions: ConditionOutcomes, parent_run_id: str | None = None
+) -> BasisArtifact:
+    out = cfg.stage_dir("basis", stage_key("tasks.basis", conditions, cfg.basis))
     with mlflow_run(cfg, "basis", parent_run_id, sections=("basis",)) as run:
-        s = fit_basis_task(
-            conditions["outcomes"],
-            conditions["conditions"],
-            conditions["repertoire"],
-            cfg.basis.rank,
-            cfg.basis.explained_variance,
-            str(out),
-        )
+        basis = fit_basis_task(conditions, cfg.basis, out)
+        s = basis.summary
         run.metrics({"rank": s["rank"], "invalid_fraction": s["invalid_fraction"]})
         run.metrics({f"explained_variance.{d}": v for d, v in s["explained_variance"].items()})
         run.metrics(
@@ -45,4 +38,4 @@ def build_basis(config_path: str, conditions: dict, parent_run_id: str | None = 
     print(
         f"basis rank {s['rank']}, held-out relative error at r: {s.get('heldout_error_at_rank')} (r = 0 gives 1.0)"
     )
-    return {**s, "key": key}
+    return basis

@@ -30,9 +30,26 @@ def cmd_run(args) -> int:
     from flows.pipeline import pipeline
 
     res = pipeline(args.config, args.address if args.runner == "dask" else None, until=args.until)
-    if "evaluation" in res:
-        print(f"\nresults: {res['evaluation']['out_dir']}/results.md")
+    if res.evaluation is not None:
+        print(f"\nresults: {res.evaluation.results_md}")
     return 0
+
+
+def _stage_report(res, stage: str) -> dict:
+    """The few facts of a stage's artifact a user wants to see after running it."""
+    if stage == "evolve":
+        r = res.repertoire
+        return {"repertoire": r.table, "repertoire_id": r.repertoire_id, "final": r.final}
+    if stage == "recluster":
+        c = res.clusters
+        return {
+            "model_dir": c.model_dir,
+            "version": c.version,
+            "skipped": c.skipped,
+            "n_clusters": c.n_clusters,
+            "scores": c.scores,
+        }
+    return {"out_dir": res.evaluation.out_dir, "results": res.evaluation.results_md}
 
 
 def cmd_stage(stage: str):
@@ -48,19 +65,7 @@ def cmd_stage(stage: str):
 
                 load_condition_list(args.test_conditions)
         res = pipeline(args.config, args.address, until=stage, **kwargs)
-        key = {"evolve": "repertoire", "recluster": "clusters", "evaluate": "evaluation"}[stage]
-        out = res[key]
-        print(
-            json.dumps(
-                {
-                    k: v
-                    for k, v in out.items()
-                    if k in ("repertoire", "final", "model_dir", "n_clusters", "scores", "out_dir")
-                },
-                indent=2,
-                default=str,
-            )
-        )
+        print(json.dumps(_stage_report(res, stage), indent=2, default=str))
         return 0
 
     return run
@@ -110,14 +115,14 @@ def _archive_target(args) -> tuple[str, str, int]:
     root = args.root
     if root is None and args.config:
         from flows.recluster import pointer_path
-        from tasks.common import read_json
+        from tasks.artifacts import load_pointer
 
         pointer = pointer_path(_check_config(args.config))
         if not pointer.is_file():
             raise SystemExit(
                 f"{pointer} not found: run `clusterte run {args.config}` first, or pass --root"
             )
-        root = read_json(pointer)["archive"]
+        root = str(load_pointer(pointer).archive_root)
     if root is None:
         raise SystemExit("name the archive with --root DIR or --config CONFIG")
     manifest = Path(root) / "manifest.json"
@@ -132,19 +137,39 @@ def _archive_target(args) -> tuple[str, str, int]:
     return root, rep_id, int(n)
 
 
+def _archive_bounds(args, rep_id: str, n: int):
+    """Plausibility bounds from --repertoire (recorded by a new archive's first upload)."""
+    if not args.repertoire:
+        return None
+    import pandas as pd
+
+    from clusterte.archive import OutcomeBounds
+
+    repertoire = pd.read_parquet(args.repertoire)
+    if len(repertoire) != n:
+        raise SystemExit(
+            f"--repertoire {args.repertoire} has {len(repertoire)} policies, the archive {n}"
+        )
+    return OutcomeBounds.from_repertoire(repertoire, rep_id)
+
+
 def cmd_archive(args) -> int:
     from clusterte.archive import ArchiveValidationError, ExperienceArchive, validate_file
 
     root, rep_id, n = _archive_target(args)
     try:
+        archive = ExperienceArchive(root, rep_id, n, bounds=_archive_bounds(args, rep_id, n))
         if args.action == "ingest":
-            print(ExperienceArchive(root, rep_id, n).ingest_file(args.file))
+            print(archive.ingest_file(args.file))
         elif args.action == "validate":
-            print(validate_file(args.file, rep_id, n))
+            print(validate_file(args.file, rep_id, n, archive=archive))
         else:
-            print(json.dumps(ExperienceArchive(root, rep_id, n).stats(), indent=2, default=str))
+            print(json.dumps(archive.stats(), indent=2, default=str))
     except ArchiveValidationError as err:
         print(f"rejected, the archive is unchanged: {err}", file=sys.stderr)
+        return 2
+    except ValueError as err:  # another repertoire's archive, or other bounds than recorded
+        print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
 
@@ -244,6 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument(
         "--n-policies", type=int, help="repertoire size K (default: the archive's manifest)"
+    )
+    a.add_argument(
+        "--repertoire",
+        help="the archive's repertoire.parquet: a new archive records plausibility bounds from it",
     )
     a.set_defaults(func=cmd_archive)
     return p

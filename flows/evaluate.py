@@ -1,7 +1,9 @@
 """Stage 6: every method on the same held-out test cases; paired statistics and plots.
 
 Test cases are (a) new draws of the fleet's hidden situations and (b) novel conditions that no
-fleet robot saw. Every method faces the same conditions, targets and seeds.
+fleet robot saw. Every method faces the same conditions, targets and seeds. Episodes are cached
+on their content, so evaluating on extra conditions or writing the report elsewhere (``--out``)
+runs only the episodes that are new.
 """
 
 from __future__ import annotations
@@ -11,16 +13,19 @@ from pathlib import Path
 import pandas as pd
 from prefect import flow
 
-from clusterte.config import load_config
-from clusterte.fleet import RobotJob
-from clusterte.sim.conditions import ConditionSpec, load_condition_list
+from clusterte.cases import case_jobs, sample_test_cases
+from clusterte.config import ExperimentConfig
+from clusterte.fleet import TaskSettings
+from clusterte.sim.conditions import load_condition_list
+from flows.conditions import submit_condition
+from flows.provenance import compare_with_committed, provenance
 from flows.tracking import mlflow_run
-from tasks.adapt import mcts_settings, outputs_dir, run_robot_batch, task_settings
-from tasks.common import content_key, write_parquet
-from tasks.conditions import evaluate_condition
+from tasks.adapt import run_robot_batch
+from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact
+from tasks.caching import stage_key
+from tasks.common import write_json, write_parquet
 from tasks.evaluate import fraction_model, oracle_outcomes, write_report
 
-TEST_STREAM = 20
 METRICS = (
     "actions_per_target",
     "success_rate",
@@ -30,162 +35,88 @@ METRICS = (
 )
 
 
-def test_cases(cfg, test_conditions: str | None) -> pd.DataFrame:
-    world = cfg.world_distribution()
-    rows = []
-    for k in range(cfg.evaluation.n_seen):
-        src, spec = world.draw(cfg.seed, TEST_STREAM, k)
-        rows.append(
-            {
-                "case": f"seen-{k:03d}",
-                "test_set": "seen",
-                "condition": world.names[src],
-                "spec": spec.model_dump_json(),
-            }
+def oracle_tables(cfg: ExperimentConfig, fleet: FleetArtifact, specs, dask_address) -> dict:
+    """Each test condition's own outcomes (the oracle prior): spec JSON -> ``.npy`` path."""
+    futures = {s: submit_condition(cfg, fleet.repertoire, s, dask_address) for s in specs}
+    out = {}
+    for spec_json, fut in futures.items():
+        table = fut.result()
+        path = cfg.stage_dir("oracle", fleet.repertoire.repertoire_id) / (
+            stage_key("tasks.evaluate", table.stem) + ".npy"
         )
-    novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
-    for i, spec in enumerate(novel):
-        for s in range(cfg.evaluation.novel_seeds):
-            rows.append(
-                {
-                    "case": f"novel-{i:02d}-{s}",
-                    "test_set": "novel",
-                    "condition": spec.name,
-                    "spec": spec.model_dump_json(),
-                }
-            )
-    cases = pd.DataFrame(rows)
-    cases["seed"] = [cfg.seed * 1_000_003 + 7919 * (i + 1) for i in range(len(cases))]
-    return cases
+        out[spec_json] = str(oracle_outcomes(table, path))
+    return out
+
+
+def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: ClusterArtifact):
+    """Cluster model directory per fleet fraction (1.0: the re-clustering stage's model)."""
+    models: dict[float, str | None] = {1.0: str(clusters.model_dir)}
+    for f in cfg.evaluation.collab_fractions:
+        if f < 1.0:
+            inputs = (fleet, cfg.clustering, cfg.seed, f)
+            out = cfg.stage_dir("models", "fractions", stage_key("tasks.evaluate", *inputs))
+            path = fraction_model(*inputs, out)
+            models[f] = str(path) if path else None
+    return models
 
 
 @flow(name="evaluate", log_prints=True)
 def evaluate(
-    config_path: str,
-    repertoire: dict,
-    fleet: dict,
-    clusters: dict,
+    cfg: ExperimentConfig,
+    fleet: FleetArtifact,
+    clusters: ClusterArtifact,
     test_conditions: str | None = None,
     out_dir: str | None = None,
     dask_address: str | None = None,
     parent_run_id: str | None = None,
-) -> dict:
-    cfg = load_config(config_path)
-    cases = test_cases(cfg, test_conditions)
-    methods = list(cfg.evaluation.methods)
-    settings, tsk, mcts = cfg.sim.settings(), task_settings(cfg), mcts_settings(cfg)
-    sim_key = cfg.section_hash("sim")
-    rep_id = repertoire["repertoire_id"]
-    key = content_key(
-        fleet["context"],
-        clusters["model_dir"],
-        cases.to_dict("list"),
+) -> EvaluationArtifact:
+    ev = cfg.evaluation
+    novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
+    cases = sample_test_cases(cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.seed)
+    methods = list(ev.methods)
+    settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
+    key = stage_key(
+        "tasks.evaluate",
+        fleet.context,
+        clusters,
+        cases,
         methods,
         cfg.section_hash("seed", "sim", "arena", "mcts", "evaluation"),
     )
-    base = Path(out_dir) if out_dir else outputs_dir(cfg, "evaluation", key)
+    base = Path(out_dir) if out_dir else cfg.stage_dir("evaluation", key)
     with mlflow_run(
         cfg, "evaluate", parent_run_id, sections=("evaluation", "arena", "mcts")
     ) as run:
-        oracle = {}
-        if "oracle" in methods:
-            futures = {}
-            for spec_json in cases["spec"].unique():
-                ck = content_key(sim_key, rep_id, spec_json)
-                path = str(outputs_dir(cfg, "conditions", rep_id, f"{ck}.parquet"))
-                futures[spec_json] = (
-                    ck,
-                    evaluate_condition.submit(
-                        config_path,
-                        sim_key,
-                        repertoire["repertoire"],
-                        rep_id,
-                        spec_json,
-                        path,
-                        dask_address,
-                    ),
-                )
-            for spec_json, (ck, fut) in futures.items():
-                oracle[spec_json] = oracle_outcomes(
-                    fut.result(), str(outputs_dir(cfg, "oracle", rep_id, f"{ck}.npy"))
-                )
-        models = {1.0: clusters["model_dir"]}
-        models_root = Path(clusters["model_dir"]).parent
-        for f in cfg.evaluation.collab_fractions:
-            if f < 1.0 and "proposed" in methods:
-                models[f] = fraction_model(
-                    config_path,
-                    fleet["archive"],
-                    rep_id,
-                    fleet["n_policies"],
-                    fleet["context"],
-                    f,
-                    str(models_root / f"fraction-{f:.2f}-{Path(clusters['model_dir']).name}"),
-                )
-
-        def job(case, method, test_set, spec_json, fraction=1.0):
-            tags = (
-                ("test_set", test_set),
-                ("condition", case.condition if test_set != "reference" else "intact"),
-                ("case", case.case),
-                ("fleet_fraction", f"{fraction:.2f}"),
-            )
-            return RobotJob(
-                f"test-{case.case}",
-                f"{case.case}-{method}-{fraction:.2f}",
-                spec_json,
-                int(case.seed),
-                method,
-                fleet["context"],
-                settings,
-                tsk,
-                mcts,
-                models.get(fraction) if method == "proposed" else None,
-                oracle.get(spec_json) if method == "oracle" else None,
-                tags,
-            )
-
-        intact = ConditionSpec().model_dump_json()
+        oracle = (
+            oracle_tables(cfg, fleet, cases["spec"].unique(), dask_address)
+            if "oracle" in methods
+            else {}
+        )
+        models = fraction_models(cfg, fleet, clusters) if "proposed" in methods else {}
         batches = []
         for case in cases.itertuples():
-            jobs = [job(case, m, case.test_set, case.spec) for m in methods]
-            jobs.append(job(case, "no_adapt", "reference", intact))
-            if case.test_set == "seen" and "proposed" in methods:
-                jobs += [
-                    job(case, "proposed", "seen", case.spec, f)
-                    for f in cfg.evaluation.collab_fractions
-                    if f < 1.0
-                ]
-            batches.append(
-                run_robot_batch.submit(
-                    config_path,
-                    content_key(
-                        fleet["context"],
-                        clusters["model_dir"],
-                        case._asdict(),
-                        methods,
-                        cfg.evaluation.collab_fractions,
-                        cfg.section_hash("seed", "sim", "arena", "mcts"),
-                    ),
-                    jobs,
-                    str(base / "runs" / f"{case.case}.parquet"),
-                    dask_address,
-                )
+            jobs = case_jobs(
+                case,
+                methods,
+                str(fleet.context.path),
+                settings,
+                task,
+                mcts.model_dump(),
+                models,
+                oracle.get(case.spec),
+                ev.collab_fractions,
             )
+            runs = cfg.stage_dir("runs", stage_key("tasks.adapt", jobs) + ".parquet")
+            batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         write_parquet(actions, base / "actions.parquet")
         write_parquet(cases, base / "cases.parquet")
         baselines = [m for m in methods if m != "proposed"]
         summary = write_report(
-            str(base / "actions.parquet"),
-            cfg.arena.n_targets,
-            cfg.arena.max_actions_per_target,
-            baselines,
-            list(cfg.arena.bounds),
-            cfg.evaluation.bootstrap,
-            cfg.seed,
-            str(base),
+            base / "actions.parquet", cfg.arena, baselines, ev.bootstrap, cfg.seed, base
         )
+        summary = {**summary, "provenance": provenance(cfg)}
+        write_json(summary, base / "summary.json")
         for name in (
             "summary.json",
             "results.md",
@@ -211,5 +142,7 @@ def evaluate(
                         for m, t in per_metric.items()
                     }
                 )
+        run.tags(summary["provenance"])
     print((base / "results.md").read_text())
-    return {"summary": summary, "out_dir": str(base)}
+    print(compare_with_committed(summary, cfg.name))
+    return EvaluationArtifact(base, summary)

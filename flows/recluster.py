@@ -1,7 +1,7 @@
 """Stage 5: re-cluster every archived experience (Dirichlet process), version and register it.
 
 Runs inside the pipeline and as a scheduled deployment (prefect.yaml): with no new experiences
-since the newest model it logs a skip and exits.
+since the newest model of the same archive and clustering settings it logs a skip and exits.
 """
 
 from __future__ import annotations
@@ -9,36 +9,62 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
+from filelock import FileLock
 from mlflow.exceptions import MlflowException
 from prefect import flow
 
-from clusterte.config import load_config
+from clusterte.config import ExperimentConfig, load_config
 from flows.tracking import mlflow_run
-from tasks.common import read_json, write_json
-from tasks.recluster import recluster_task, score_clusters, trace_plot
+from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
+from tasks.caching import stage_key
+from tasks.recluster import recluster_task, score_clusters
+
+CURRENT = "current"
 
 
-def pointer_path(cfg) -> Path:
-    """Where the pipeline records the current archive and context for scheduled runs."""
+def pointer_path(cfg: ExperimentConfig) -> Path:
+    """Where the pipeline records the current archive and model for scheduled runs."""
     return Path(cfg.output_dir) / f"{cfg.name}-current.json"
 
 
-def register(run, model_dir: str, name: str) -> str:
-    """Log the model directory and register it as a new version; alias 'current' -> newest."""
-    run.artifact(model_dir, "cluster_model")
+def model_store_root(cfg: ExperimentConfig, fleet: FleetArtifact) -> Path:
+    """One model store per archive and clustering setting (and the code that clusters)."""
+    return fleet.models_root / stage_key(
+        "tasks.recluster", fleet.archive_root.name, fleet.context, cfg.clustering, cfg.seed
+    )
+
+
+def register(run, model: ClusterArtifact, name: str) -> str:
+    """Log the model directory and register it; alias ``current`` -> the newest complete version.
+
+    Two re-clusterings may register at once (from the CLI, outside the scheduled deployment's
+    concurrency limit): under a lock, the alias goes to the registered version with the highest
+    model-store version of this store, so a slower older run never takes it back.
+    """
+    run.artifact(model.model_dir, "cluster_model")
     client = run.client
     with contextlib.suppress(MlflowException):  # already registered
         client.create_registered_model(name)
     source = f"{client.get_run(run.run_id).info.artifact_uri}/cluster_model"
-    version = client.create_model_version(name, source, run_id=run.run_id)
-    client.set_registered_model_alias(name, "current", version.version)
+    store = str(model.model_dir.parent)
+    tags = {"store": store, "store_version": str(model.version)}
+    version = client.create_model_version(name, source, run_id=run.run_id, tags=tags)
+    with FileLock(str(model.model_dir.parent / ".registry.lock")):
+        # The newest complete version of this store, whoever registered it and in what order.
+        same_store = [
+            v
+            for v in client.search_model_versions(f"name='{name}'")
+            if v.tags.get("store") == store
+        ]
+        newest = max(same_store, key=lambda v: int(v.tags.get("store_version", 0)))
+        client.set_registered_model_alias(name, CURRENT, newest.version)
     return version.version
 
 
 @flow(name="recluster", log_prints=True)
 def recluster(
-    config_path: str, fleet: dict | None = None, parent_run_id: str | None = None
-) -> dict:
+    config_path: str, fleet: FleetArtifact | None = None, parent_run_id: str | None = None
+) -> ClusterArtifact:
     cfg = load_config(config_path)
     if fleet is None:
         pointer = pointer_path(cfg)
@@ -46,28 +72,22 @@ def recluster(
             raise FileNotFoundError(
                 f"{pointer} not found: run the pipeline once (`clusterte run {config_path}`) so there is an archive to cluster"
             )
-        fleet = read_json(pointer)
-    models_root = Path(fleet["archive"]).parent / (Path(fleet["archive"]).name + "-models")
+        fleet = load_pointer(pointer)
     with mlflow_run(cfg, "recluster", parent_run_id, sections=("clustering",)) as run:
-        result = recluster_task(
-            config_path,
-            fleet["archive"],
-            fleet["repertoire_id"],
-            fleet["n_policies"],
-            fleet["context"],
-            str(models_root),
+        model, trace, seconds = recluster_task(
+            fleet, cfg.clustering, cfg.seed, model_store_root(cfg, fleet)
         )
         run.metrics(
             {
-                "n_experiences": result["n_experiences"],
-                "n_clusters": result["n_clusters"],
-                "skipped": int(result["skipped"]),
+                "n_experiences": model.n_experiences,
+                "n_clusters": model.n_clusters,
+                "skipped": int(model.skipped),
             }
         )
-        if result["skipped"]:
-            print(f"no new experiences: model {result['model_dir']} is current")
-            return result
-        for rec in result["trace"]:
+        if model.skipped:
+            print(f"no new experiences: model {model.model_dir} is current")
+            return model
+        for rec in trace:
             run.metrics(
                 {
                     "log_prob": rec.get("log_prob"),
@@ -76,16 +96,20 @@ def recluster(
                 },
                 step=int(rec["sweep"]),
             )
-        run.artifact(trace_plot(result["trace"], Path(result["model_dir"]) / "trace.png"))
-        scores = score_clusters(
-            result["model_dir"], fleet["ground_truth"], str(Path(result["model_dir"]) / "scores")
-        )
-        run.metrics({"ari": scores["ari"], "nmi": scores["nmi"], "seconds": result["seconds"]})
-        run.artifact(Path(result["model_dir"]) / "scores")
-        version = register(run, result["model_dir"], f"clusterte-{cfg.name}-clusters")
+        run.artifact(model.model_dir / "trace.png")
+        scores = score_clusters(model.model_dir, fleet.ground_truth, model.model_dir / "scores")
+        run.metrics({"ari": scores["ari"], "nmi": scores["nmi"], "seconds": seconds})
+        run.artifact(model.model_dir / "scores")
+        version = register(run, model, f"clusterte-{cfg.name}-clusters")
         run.tags({"model_version": version})
-    write_json({**fleet, "model_dir": result["model_dir"]}, pointer_path(cfg))
     print(
-        f"model v{result['version']}: {result['n_clusters']} clusters over {result['n_experiences']} experiences; ARI {scores['ari']:.3f}, NMI {scores['nmi']:.3f}; merged: {scores['merged']}"
+        f"model v{model.version}: {model.n_clusters} clusters over {model.n_experiences} experiences; ARI {scores['ari']:.3f}, NMI {scores['nmi']:.3f}; merged: {scores['merged']}"
     )
-    return {**result, "scores": scores, "registered_version": version}
+    return ClusterArtifact(
+        model.model_dir,
+        model.version,
+        False,
+        model.n_experiences,
+        model.n_clusters,
+        {**scores, "registered_version": version},
+    )

@@ -1,82 +1,61 @@
-"""Tasks of the re-clustering stage: Gibbs sampling, model versions, clustering scores."""
+"""Tasks of the re-clustering stage: Gibbs sampling into a new model version, its scores."""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
-from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
 from clusterte.adapt.context import AdaptationContext
 from clusterte.archive import ExperienceArchive
-from clusterte.config import load_config
-from clusterte.dp import DPConfig, gibbs_cluster
+from clusterte.model_store import ModelStore
 from clusterte.plotting import plt
 from clusterte.priors import ClusterModel
+from clusterte.reclustering import cluster_experiences, cluster_scores
+from tasks.artifacts import ClusterArtifact, FleetArtifact
 from tasks.common import save_figure, write_json, write_parquet
 
-LATEST = "LATEST"
+if TYPE_CHECKING:
+    from clusterte.config import ClusteringConfig
 
 
-def latest_model_dir(models_root: Path) -> Path | None:
-    pointer = Path(models_root) / LATEST
-    if not pointer.is_file():
-        return None
-    path = Path(models_root) / pointer.read_text().strip()
-    return path if (path / ClusterModel.JSON_NAME).is_file() else None
-
-
-def dp_config(cfg, ctx: AdaptationContext) -> DPConfig:
-    c = cfg.clustering
-    q = ctx.features().shape[1]
-    return DPConfig(
-        sweeps=c.sweeps,
-        burn_in=c.burn_in,
-        p0=c.p0,
-        n0=c.n0,
-        kernel_kind=c.kernel.kind,
-        default_kernels=ctx.kernels("cluster", q),
-        mle_restarts=c.mle_restarts,
-        lengthscale_bounds=tuple(c.lengthscale_bounds),
-        signal_var_bounds=tuple(c.signal_var_bounds),
-        noise_var_bounds=tuple(c.noise_var_bounds),
-        mle_max_experiences=c.mle_max_experiences,
-        coef_prior_scale=c.coefficient_prior_scale,
-        seed=cfg.seed,
+def open_archive(fleet: FleetArtifact) -> ExperienceArchive:
+    return ExperienceArchive(
+        fleet.archive_root, fleet.repertoire.repertoire_id, fleet.repertoire.n_policies
     )
 
 
 @task(name="gibbs-recluster")
 def recluster_task(
-    config_path: str,
-    archive_root: str,
-    repertoire_id: str,
-    n_policies: int,
-    context_path: str,
-    models_root: str,
-) -> dict:
-    """Cluster every archived experience; warm-starts from the newest model; skips if nothing is new."""
-    cfg = load_config(config_path)
+    fleet: FleetArtifact, clustering: ClusteringConfig, seed: int, store_root: Path
+) -> tuple[ClusterArtifact, list[dict], float]:
+    """Cluster every archived experience into a new version of the store at ``store_root``.
+
+    Warm-starts from the store's newest model; skips (returns that model) if no experience
+    arrived since. A store holds the models of one archive and one clustering setting, so a
+    changed setting starts a new store instead of reusing a stale model.
+    """
     logger = get_run_logger()
-    archive = ExperienceArchive(archive_root, repertoire_id, n_policies)
-    experiences = archive.experiences()
-    previous_dir = latest_model_dir(Path(models_root))
+    store = ModelStore(store_root)
+    experiences = open_archive(fleet).experiences()
+    previous_dir = store.latest()
     previous = ClusterModel.load(previous_dir) if previous_dir else None
     ids = [e[0] for e in experiences]
     if previous is not None and set(previous.experience_ids) == set(ids):
         logger.info("no new experiences since %s: skipping", previous_dir.name)
-        return {
-            "skipped": True,
-            "model_dir": str(previous_dir),
-            "n_experiences": len(ids),
-            "n_clusters": previous.n_clusters,
-        }
+        artifact = ClusterArtifact(
+            previous_dir, store.version_of(previous_dir), True, len(ids), previous.n_clusters
+        )
+        return artifact, [], 0.0
     if not experiences:
-        raise ValueError(f"the archive {archive_root} holds no experiences: deploy the fleet first")
-    ctx = AdaptationContext.load(context_path)
+        raise ValueError(
+            f"the archive {fleet.archive_root} holds no experiences: deploy the fleet first"
+        )
+    ctx = AdaptationContext.load(fleet.context.path)
     t0 = time.perf_counter()
 
     def progress(rec: dict) -> None:
@@ -88,56 +67,38 @@ def recluster_task(
             rec.get("seconds", float("nan")),
         )
 
-    sim = ctx.sim_outcomes_filled()
-    model, trace = gibbs_cluster(
+    model, trace = cluster_experiences(
         experiences,
-        ctx.features(),
-        ctx.intact,
-        ctx.vectors,
-        sim,
-        dp_config(cfg, ctx),
+        ctx,
+        clustering,
+        seed,
         init=previous,
         progress=progress,
-        repertoire_id=repertoire_id,
+        repertoire_id=fleet.repertoire.repertoire_id,
         feature_spec={"kind": ctx.features_kind},
     )
-    version = 1 + (int(previous_dir.name[1:]) if previous_dir else 0)
-    while True:  # claim the version directory atomically: a concurrent run takes the next one
-        out = Path(models_root) / f"v{version:04d}"
-        try:
-            out.mkdir(parents=True, exist_ok=False)
-            break
-        except FileExistsError:
-            version += 1
-    model.save(out)
-    write_parquet(pd.DataFrame(trace), out / "trace.parquet")
-    (Path(models_root) / (LATEST + ".tmp")).write_text(out.name)
-    (Path(models_root) / (LATEST + ".tmp")).replace(Path(models_root) / LATEST)
-    return {
-        "skipped": False,
-        "model_dir": str(out),
-        "version": version,
-        "n_experiences": len(ids),
-        "n_clusters": model.n_clusters,
-        "warm_start": previous_dir.name if previous_dir else None,
-        "seconds": time.perf_counter() - t0,
-        "trace": [
-            {k: v for k, v in t.items() if isinstance(v, int | float | str | None)} for t in trace
-        ],
-    }
+
+    def write(directory: Path) -> None:
+        model.save(directory)
+        write_parquet(pd.DataFrame(trace), directory / "trace.parquet")
+        trace_plot(trace, directory / "trace.png")
+
+    version, out = store.save(write)
+    seconds = time.perf_counter() - t0
+    scalar_trace = [
+        {k: v for k, v in t.items() if isinstance(v, int | float | str | None)} for t in trace
+    ]
+    return (
+        ClusterArtifact(out, version, False, len(ids), model.n_clusters),
+        scalar_trace,
+        seconds,
+    )
 
 
 @task(name="score-clusters")
-def score_clusters(model_dir: str, ground_truth_path: str, out_dir: str) -> dict:
+def score_clusters(model_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
     """ARI / NMI against the hidden situations (evaluation only: never an input to adaptation)."""
-    model = ClusterModel.load(model_dir)
-    truth = pd.read_parquet(ground_truth_path)
-    robot_of = {e: e.rsplit("-ep", 1)[0] for e in model.experience_ids}
-    labels = model.assignment()
-    situation = truth.set_index("robot_id")["situation"]
-    df = pd.DataFrame({"experience_id": model.experience_ids, "cluster": labels})
-    df["situation"] = [situation.get(robot_of[e], "unknown") for e in model.experience_ids]
-    table = pd.crosstab(df["situation"], df["cluster"])
+    df, table, scores = cluster_scores(ClusterModel.load(model_dir), pd.read_parquet(ground_truth))
     out = Path(out_dir)
     write_parquet(df, out / "assignments.parquet")
     write_parquet(table.reset_index(), out / "contingency.parquet")
@@ -154,18 +115,6 @@ def score_clusters(model_dir: str, ground_truth_path: str, out_dir: str) -> dict
         title="hidden situation x cluster",
     )
     save_figure(fig, out / "contingency.png")
-    merges = {
-        int(c): sorted(table.index[table[c] > 0].tolist())
-        for c in table.columns
-        if (table[c] > 0).sum() > 1
-    }
-    scores = {
-        "ari": float(adjusted_rand_score(df["situation"], df["cluster"])),
-        "nmi": float(normalized_mutual_info_score(df["situation"], df["cluster"])),
-        "n_clusters": int(model.n_clusters),
-        "n_situations": int(df["situation"].nunique()),
-        "merged": merges,
-    }
     write_json(scores, out / "scores.json")
     (out / "contingency.txt").write_text(table.to_string())
     return scores

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from clusterte.adapt import Agent
 from clusterte.adapt.agents import Component, MixtureAgent, kernels_from, proposed_components
 from clusterte.adapt.episode import episode_summary, sample_targets
 from clusterte.adapt.mcts import Arena
@@ -100,6 +101,24 @@ def test_no_adapt_never_learns(setup):
     agent = MixtureAgent("no_adapt", [Component(a, kernels)], X, learn=False)
     agent.observe(0, b[0])
     np.testing.assert_array_equal(agent.predict()[0], a)
+
+
+def test_agents_implement_the_agent_protocol(setup):
+    X, a, b, kernels = setup
+    agent = MixtureAgent("rte", [Component(a, kernels)], X)
+    assert isinstance(agent, Agent) and agent.name == "rte"
+    assert not isinstance(object(), Agent)
+
+    class Constant:  # any object with the members is an agent (structural typing)
+        name = "constant"
+
+        def predict(self):
+            return a, np.ones_like(a)
+
+        def observe(self, policy_id, outcome):
+            pass
+
+    assert isinstance(Constant(), Agent)
 
 
 def test_targets_respect_arena_and_spacing():

@@ -1,7 +1,10 @@
-"""Tests for clusterte.archive: validation matrix, atomicity, idempotence, round trips, scale."""
+"""Tests for clusterte.archive: validation matrix, plausibility bounds, atomicity, idempotence,
+round trips, the fleet upload, scale. (Concurrency and crashes: test_archive_concurrency.py.)"""
 
 from __future__ import annotations
 
+import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -15,20 +18,30 @@ _ROOT = Path(__file__).resolve().parents[1]
 if str(_ROOT) not in sys.path:  # allow running without an installed package
     sys.path.insert(0, str(_ROOT))
 
-from clusterte import archive as archive_mod  # noqa: E402
 from clusterte.archive import (  # noqa: E402
     COLUMNS,
+    DEFAULT_BOUNDS_MULTIPLE,
     FLOAT_COLUMNS,
     SCHEMA,
     ArchiveValidationError,
     ExperienceArchive,
+    OutcomeBounds,
     experience_frame,
+    upload_fleet_steps,
     validate_file,
     validate_frame,
 )
+from clusterte.archive import _store as archive_store  # noqa: E402
 
 REP = "rep-abc123"
 K = 16
+
+
+def wrap_yaw(outcomes: np.ndarray) -> np.ndarray:
+    """(n, 3) outcomes with dyaw wrapped into [-pi, pi), as every valid upload has it."""
+    out = outcomes.copy()
+    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return out
 
 
 def make_upload(
@@ -45,7 +58,7 @@ def make_upload(
             robot_id=f"robot-{i % 3}",
             experience_id=f"{prefix}-{i:03d}",
             policy_ids=rng.integers(0, K, n_steps),
-            outcomes=rng.normal(size=(n_steps, 3)),
+            outcomes=wrap_yaw(rng.normal(size=(n_steps, 3))),
             start_poses=rng.normal(size=(n_steps, 3)),
             times=np.arange(n_steps) * 2.5,
             upload_batch=batch,
@@ -312,7 +325,7 @@ def test_failure_while_committing_leaves_archive_byte_identical(archived, upload
     def boom(root, manifest):
         raise OSError("disk full")
 
-    monkeypatch.setattr(archive_mod, "_write_manifest", boom)
+    monkeypatch.setattr(archive_store, "_write_manifest", boom)
     with pytest.raises(OSError, match="disk full"):
         arch.append(upload, "b2")
     assert arch.checksum() == before
@@ -410,7 +423,7 @@ def test_experiences_in_step_order(tmp_path):
     arch = ExperienceArchive(tmp_path / "a", REP, K)
     rng = np.random.default_rng(5)
     pids = {f"e{i}": rng.integers(0, K, 4 + i) for i in range(4)}
-    outs = {e: rng.normal(size=(len(p), 3)) for e, p in pids.items()}
+    outs = {e: wrap_yaw(rng.normal(size=(len(p), 3))) for e, p in pids.items()}
     df = pd.concat(
         [
             experience_frame(
@@ -458,6 +471,8 @@ def test_million_row_upload(tmp_path):
             "step": np.tile(np.arange(n_steps, dtype=np.int32), n_exp),
             "policy_id": rng.integers(0, K, n).astype(np.int32),
             **{c: rng.normal(size=n) for c in FLOAT_COLUMNS},
+            "dyaw": rng.uniform(-np.pi, np.pi, n),
+            "time": np.tile(np.arange(n_steps) * 2.0, n_exp),
             "upload_batch": "big",
             "repertoire_id": REP,
         }
@@ -479,3 +494,283 @@ def test_million_row_upload(tmp_path):
     print(f"1e6-row experiences(): {time.perf_counter() - t0:.2f} s")
     assert len(exps) == n_exp and exps[7][0] == "sim-000007"
     np.testing.assert_array_equal(exps[7][1], df["policy_id"].to_numpy()[140:160])
+
+
+# --------------------------------------------------------------------------------------------
+# Plausibility bounds: one case per bound, each rejected with an unchanged archive checksum
+# --------------------------------------------------------------------------------------------
+
+REACH = 0.2  # metres: the largest |dx|, |dy| of the synthetic repertoire below
+
+
+def synthetic_repertoire(k: int = K) -> pd.DataFrame:
+    """(K, 3) intact outcomes whose largest |dx|, |dy| is REACH (policy 3's dy)."""
+    rng = np.random.default_rng(11)
+    rep = pd.DataFrame(
+        {
+            "dx": rng.uniform(-0.15, 0.15, k),
+            "dy": rng.uniform(-0.1, 0.1, k),
+            "dyaw": rng.uniform(-1, 1, k),
+        }
+    )
+    rep.loc[3, "dy"] = -REACH
+    rep.loc[5, "dx"] = np.nan  # a non-finite intact outcome is ignored
+    return rep
+
+
+@pytest.fixture
+def bounded(tmp_path: Path) -> tuple[ExperienceArchive, OutcomeBounds]:
+    """An archive created with bounds (3 x REACH = 0.6 m), holding one upload."""
+    bounds = OutcomeBounds.from_repertoire(synthetic_repertoire(), REP)
+    arch = ExperienceArchive(tmp_path / "bounded", REP, K, bounds=bounds)
+    arch.append(plausible_upload(3, 4, "b1", "old", seed=1), "b1")
+    return arch, bounds
+
+
+def plausible_upload(n_exp: int, n_steps: int, batch: str, prefix: str, seed: int = 0):
+    """Like make_upload, with displacements well within the synthetic repertoire's reach."""
+    df = make_upload(n_exp, n_steps, batch, prefix, seed)
+    df[["dx", "dy"]] *= 0.05
+    return df
+
+
+def test_bounds_come_from_the_repertoire():
+    bounds = OutcomeBounds.from_repertoire(synthetic_repertoire(), REP)
+    assert bounds.reach == REACH and bounds.multiple == DEFAULT_BOUNDS_MULTIPLE == 3.0
+    assert bounds.max_abs_displacement == pytest.approx(0.6)
+    assert OutcomeBounds.from_json(bounds.to_json()) == bounds
+    assert OutcomeBounds.from_repertoire(synthetic_repertoire(), REP, multiple=5).multiple == 5
+    with pytest.raises(ValueError, match=r"no column\(s\) \['dy'\]"):
+        OutcomeBounds.from_repertoire(pd.DataFrame({"dx": [0.1]}), REP)
+    with pytest.raises(ValueError, match="no finite intact outcome"):
+        OutcomeBounds.from_repertoire(pd.DataFrame({"dx": [np.nan], "dy": [np.inf]}), REP)
+    with pytest.raises(ValueError, match="multiple must be"):
+        OutcomeBounds(REP, 0.2, multiple=0.5)
+
+
+def _big_dx(df):
+    df = df.copy()
+    df.loc[6, "dx"] = 1e6  # broken odometry
+    return df
+
+
+def _dy_in_millimetres(df):
+    df = df.copy()
+    df.loc[df["experience_id"] == "new-001", "dy"] *= 1000.0
+    return df
+
+
+def _dyaw_in_degrees(df):
+    df = df.copy()
+    df.loc[4, "dyaw"] = 200.0  # degrees, not radians
+    return df
+
+
+def _time_goes_back(df):
+    df = df.copy()
+    df.loc[8, "time"] = df.loc[7, "time"] - 1.0  # new-001 step 3 before its step 2
+    return df
+
+
+def _steps_start_at_one(df):
+    df = df.copy()
+    df.loc[df["experience_id"] == "new-002", "step"] += 1
+    return df
+
+
+BOUND_CASES = {
+    "abs_dx": (
+        _big_dx,
+        r"row 6 \(experience 'new-001', step 1\): column 'dx' is 1000000\.0 m, beyond the "
+        r"plausibility bound \|dx\|, \|dy\| <= 0\.6 m = 3 x 0\.2 m, the largest \|dx\|, \|dy\| of "
+        rf"the intact simulated outcomes of repertoire '{REP}' \(recorded in .*manifest\.json\)\. "
+        r".*units \(metres, not millimetres\)",
+    ),
+    "abs_dy": (
+        _dy_in_millimetres,
+        r"row \d+ \(experience 'new-001', step \d\): column 'dy' is -?\d+\.\d+ m, beyond the "
+        r"plausibility bound \|dx\|, \|dy\| <= 0\.6 m",
+    ),
+    "dyaw_range": (
+        _dyaw_in_degrees,
+        r"row 4 \(experience 'new-000', step 4\): column 'dyaw' is 200\.0 rad, outside the "
+        r"plausibility bound -pi <= dyaw <= pi .*radians, not degrees",
+    ),
+    "time_non_decreasing": (
+        _time_goes_back,
+        r"experience 'new-001' goes back in time at row 8 \(experience 'new-001', step 3\): "
+        r"column 'time' is 4\.0 s but step 2 started at 5\.0 s",
+    ),
+    "steps_contiguous": (
+        _steps_start_at_one,
+        r"experience 'new-002' has a gap in its steps: expected step 0 but the next step is 1",
+    ),
+}
+
+
+@pytest.mark.parametrize("via", ["append", "ingest_file", "cli"])
+@pytest.mark.parametrize("case", list(BOUND_CASES))
+def test_implausible_upload_rejected_and_archive_unchanged(bounded, tmp_path, case, via, capsys):
+    arch, _ = bounded
+    mutate, fragment = BOUND_CASES[case]
+    bad = mutate(plausible_upload(3, 5, "b2", "new", seed=2))
+    before = arch.checksum()
+    path = tmp_path / f"{case}.parquet"
+    bad.to_parquet(path, index=False)
+    if via == "cli":  # `clusterte archive ingest` applies the bounds recorded in the manifest
+        from flows.cli import main
+
+        assert main(["archive", "ingest", str(path), "--root", str(arch.root)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("rejected, the archive is unchanged: ")
+        assert re.search(fragment, err), err
+    else:
+        with pytest.raises(ArchiveValidationError, match=fragment) as exc:
+            if via == "append":
+                arch.append(bad, "b2")
+            else:
+                arch.ingest_file(path)
+        assert exc.value.column in ("dx", "dy", "dyaw", "time", "step")
+        assert exc.value.row is not None and exc.value.experience_id is not None
+    assert arch.checksum() == before
+    assert arch.n_experiences == 3
+
+
+def test_bounds_are_recorded_and_apply_without_the_repertoire(bounded, tmp_path):
+    arch, bounds = bounded
+    manifest = json.loads((arch.root / "manifest.json").read_text())
+    assert manifest["bounds"]["reach"] == REACH and manifest["bounds"]["multiple"] == 3.0
+    assert arch.stats()["bounds"]["max_abs_dx_dy"] == pytest.approx(0.6)
+    reopened = ExperienceArchive(arch.root, REP, K)  # no bounds given: the recorded ones apply
+    assert reopened.bounds == bounds
+    with pytest.raises(ArchiveValidationError, match="beyond the plausibility bound"):
+        reopened.append(_big_dx(plausible_upload(3, 5, "b2", "new", seed=2)), "b2")
+    # validate_file with the archive applies them too (clusterte archive validate).
+    path = tmp_path / "up.parquet"
+    _big_dx(plausible_upload(3, 5, "b2", "new", seed=2)).to_parquet(path, index=False)
+    with pytest.raises(ArchiveValidationError, match="beyond the plausibility bound"):
+        validate_file(path, REP, K, archive=reopened)
+    validate_file(path, REP, K)  # without the archive there are no displacement bounds
+    # Other bounds than the recorded ones are refused; the same ones are fine.
+    ExperienceArchive(arch.root, REP, K, bounds=bounds)
+    with pytest.raises(ValueError, match="records the plausibility bounds"):
+        ExperienceArchive(arch.root, REP, K, bounds=OutcomeBounds(REP, REACH, multiple=10))
+    with pytest.raises(ValueError, match="bounds come from repertoire"):
+        ExperienceArchive(tmp_path / "x", REP, K, bounds=OutcomeBounds("rep-other", REACH))
+
+
+def test_archive_without_recorded_bounds_still_opens_and_records_them(archived):
+    """An archive made before bounds existed opens; given bounds are recorded by the next upload."""
+    arch, _ = archived
+    assert "bounds" not in json.loads((arch.root / "manifest.json").read_text())
+    assert ExperienceArchive(arch.root, REP, K).bounds is None
+    bounds = OutcomeBounds.from_repertoire(synthetic_repertoire(), REP)
+    arch = ExperienceArchive(arch.root, REP, K, bounds=bounds)
+    arch.append(plausible_upload(2, 3, "b5", "later", seed=5), "b5")
+    assert ExperienceArchive(arch.root, REP, K).bounds == bounds
+    assert arch.verify() == []
+
+
+def test_validate_frame_with_bounds_and_valid_extremes():
+    bounds = OutcomeBounds.from_repertoire(synthetic_repertoire(), REP)
+    df = plausible_upload(2, 4, "b", "e")
+    df.loc[0, "dx"] = bounds.max_abs_displacement  # on the bound: accepted
+    df.loc[1, "dyaw"] = -np.pi  # what the simulator's wrap gives: accepted
+    df.loc[2, "dyaw"] = np.pi
+    df.loc[3, "time"] = df.loc[2, "time"]  # equal times: accepted
+    validate_frame(df, REP, K, bounds=bounds)
+    df.loc[0, "dx"] = np.nextafter(bounds.max_abs_displacement, 1.0)
+    with pytest.raises(ArchiveValidationError, match="column 'dx'"):
+        validate_frame(df, REP, K, bounds=bounds)
+
+
+# --------------------------------------------------------------------------------------------
+# The fleet's upload
+# --------------------------------------------------------------------------------------------
+
+
+def fleet_steps(seed: int = 3) -> pd.DataFrame:
+    """A step log like run_robot_batch's: 3 robots, shuffled rows, some invalid steps."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for r in range(3):
+        n = 5 + r
+        for s in range(n):
+            rows.append(
+                {
+                    "robot_id": f"robot-{r:05d}",
+                    "experience_id": f"robot-{r:05d}-epabc",
+                    "method": "rte",
+                    "step": s,
+                    "policy_id": int(rng.integers(0, K)),
+                    "dx": rng.normal(0, 0.05),
+                    "dy": rng.normal(0, 0.05),
+                    "dyaw": rng.uniform(-1, 1),
+                    "start_x": rng.normal(),
+                    "start_y": rng.normal(),
+                    "start_yaw": rng.uniform(-np.pi, np.pi),
+                    "valid": bool(r == 2 or s != 1),  # robot 2 all valid, others lose step 1
+                    "time": 2.0 * (s + 1),
+                }
+            )
+    rows.append({**rows[0], "robot_id": "robot-00009", "experience_id": "robot-00009-epabc"})
+    rows[-1]["valid"] = False  # an episode with no valid step is left out
+    return pd.DataFrame(rows).sample(frac=1.0, random_state=0).reset_index(drop=True)
+
+
+def reference_fleet_upload(archive, steps, batch, duration) -> dict:
+    """flows/fleet.py's upload() before it moved to the library (kept verbatim as the oracle)."""
+    added = skipped = 0
+    frames = []
+    for (robot, exp), g in steps.groupby(["robot_id", "experience_id"], sort=True):
+        g = g[g["valid"]].sort_values("step")
+        if g.empty:
+            continue
+        frames.append(
+            experience_frame(
+                robot,
+                exp,
+                g["policy_id"].to_numpy(),
+                g[["dx", "dy", "dyaw"]].to_numpy(),
+                g[["start_x", "start_y", "start_yaw"]].to_numpy(),
+                (g["time"] - duration).to_numpy(),
+                batch,
+                archive.repertoire_id,
+            )
+        )
+    if frames:
+        report = archive.append(pd.concat(frames, ignore_index=True), batch)
+        added, skipped = report.n_added, report.n_skipped
+    return {"added": added, "skipped": skipped}
+
+
+def test_upload_fleet_steps_matches_the_fleet_stage_bit_for_bit(tmp_path):
+    steps = fleet_steps()
+    ours = ExperienceArchive(tmp_path / "ours", REP, K)
+    theirs = ExperienceArchive(tmp_path / "theirs", REP, K)
+    report = upload_fleet_steps(ours, steps, "fleet-batch0000", 2.0)
+    expected = reference_fleet_upload(theirs, steps, "fleet-batch0000", 2.0)
+    assert (
+        {"added": report.n_added, "skipped": report.n_skipped}
+        == expected
+        == {
+            "added": 3,
+            "skipped": 0,
+        }
+    )
+    assert (
+        report.file is not None
+        and (ours.root / report.file).read_bytes()
+        == (theirs.root / theirs.stats()["last_upload"]["file"]).read_bytes()
+    )
+    got = ours.read()
+    assert got.groupby("experience_id")["step"].apply(list).tolist() == [
+        [0, 1, 2, 3],
+        [0, 1, 2, 3, 4],
+        [0, 1, 2, 3, 4, 5, 6],
+    ]
+    assert got["time"].iloc[0] == 0.0  # start times: end time minus the action's duration
+    again = upload_fleet_steps(ours, steps, "fleet-batch0001", 2.0)
+    assert again.n_added == 0 and again.n_skipped == 3
+    nothing = upload_fleet_steps(ours, steps.assign(valid=False), "fleet-batch0002", 2.0)
+    assert (nothing.n_rows, nothing.file, nothing.added) == (0, None, ())

@@ -56,3 +56,12 @@ def test_missing_condition_file_is_reported(repo, tmp_path):
     (tmp_path / "conditions").symlink_to(repo / "configs/conditions")
     with pytest.raises(ConfigFileError, match="nowhere.yaml: file not found"):
         load_config(path)
+
+
+def test_one_list_of_methods():
+    from typing import get_args
+
+    from clusterte.config import EvaluationConfig
+    from clusterte.methods import METHODS, Method
+
+    assert get_args(Method) == METHODS == EvaluationConfig().methods

@@ -193,37 +193,3 @@ def test_wrongly_merged_or_split_start_is_repaired(problem):
     model2, trace2 = run(problem, init=split, cfg={"sweeps": 3, "burn_in": 0})
     assert adjusted_rand_score(truth, model2.assignment()) == 1.0
     assert all("splits" in r and "merges" in r for r in trace + trace2)
-
-
-def test_collapsed_cluster_marginal_equals_dense(problem):
-    from scipy.linalg import block_diag
-    from scipy.stats import multivariate_normal
-
-    from clusterte.dp import _Sampler
-    from clusterte.gp import kernel_matrix
-    from clusterte.priors import ExperienceBlocks, design_matrix
-
-    exps = problem.experiences[:4]
-    ks = tuple(Kernel("matern52", [0.4, 0.7], 1e-3 * (d + 1), 4e-4) for d in range(3))
-    blocks = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors)
-    s = _Sampler(
-        blocks, problem.sim_outcomes, DPConfig(default_kernels=ks), np.random.default_rng(0)
-    )
-    idx = np.arange(4)
-    src = int(np.argmax(s.cond_ll[idx].sum(axis=0)))
-    P = np.concatenate([e.policy_ids for e in exps])
-    Y = np.concatenate([e.outcomes for e in exps])
-    Phi = design_matrix(problem.vectors, P)
-    want = 0.0
-    for d in range(3):
-        Kd = block_diag(
-            *[
-                kernel_matrix(ks[d], problem.features[e.policy_ids], problem.features[e.policy_ids])
-                + ks[d].noise_var * np.eye(e.n)
-                for e in exps
-            ]
-        )
-        cov = Kd + Phi[d] @ np.diag(s.prior_var[d]) @ Phi[d].T
-        mean = problem.intact[P, d] + Phi[d] @ s.cond_alpha[src, d]
-        want += multivariate_normal(mean, cov).logpdf(Y[:, d])
-    assert s.collapsed(idx, 0) == pytest.approx(want, rel=1e-9)

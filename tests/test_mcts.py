@@ -12,14 +12,24 @@ from clusterte.adapt.mcts import (
     Arena,
     DistanceField,
     MCTSConfig,
-    benchmark_decision,
     compose,
     distance_field,
     greedy_action,
     plan,
-    synthetic_repertoire,
     wrap_angle,
 )
+
+
+def synthetic_repertoire(K: int, rng: np.random.Generator, radius: float = 0.5):
+    """(mean, var) (K, 3): end points uniform over a disc, yaw in ±0.6 rad, std 1-8 cm."""
+    r = radius * np.sqrt(rng.random(K))
+    th = rng.uniform(-math.pi, math.pi, K)
+    mean = np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-0.6, 0.6, K)], axis=1)
+    std = np.stack(
+        [rng.uniform(0.01, 0.08, K), rng.uniform(0.01, 0.08, K), rng.uniform(0.02, 0.15, K)],
+        axis=1,
+    )
+    return mean, std**2
 
 
 def grid_repertoire(rmax: float = 0.4, step: float = 0.05, std: float = 0.0, seed: int = 0):
@@ -237,10 +247,3 @@ def test_config_validation_and_time_budget():
     _, st = plan([0, 0, 0], [1.5, 0.5], mean, var, Arena(-2, 2, -2, 2), cfg,
                  np.random.default_rng(0), return_stats=True)  # fmt: skip
     assert st["iterations"] < 10**6 and st["seconds"] < 1.0
-
-
-def test_benchmark_decision_reports_timing():
-    out = benchmark_decision(K=2000, seeds=1)
-    assert out["iterations"] == MCTSConfig().iterations and out["K"] == 2000
-    assert out["decisions"] == 3
-    assert 0.0 < out["ms_per_decision_median"] < 1000.0  # ~30-90 ms here; budget 300 ms

@@ -41,7 +41,7 @@ def first_run(prefect_harness, smoke_config):
 
 def test_pipeline_outputs(first_run):
     results, _ = first_run
-    out = Path(results["evaluation"]["out_dir"])
+    out = results.evaluation.out_dir
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) >= {"methods", "tests"}
     assert {"rte", "proposed", "oracle"} <= set(summary["methods"]["seen"])
@@ -63,11 +63,12 @@ def test_pipeline_outputs(first_run):
 def test_fleet_archive_and_ground_truth_are_separate(first_run):
     from clusterte.archive import SCHEMA, ExperienceArchive
 
-    fleet = first_run[0]["fleet"]
-    archive = ExperienceArchive(fleet["archive"], fleet["repertoire_id"], fleet["n_policies"])
+    fleet = first_run[0].fleet
+    rep = fleet.repertoire
+    archive = ExperienceArchive(fleet.archive_root, rep.repertoire_id, rep.n_policies)
     df = archive.read()
     assert list(df.columns) == SCHEMA.names and "situation" not in df.columns
-    truth = pd.read_parquet(fleet["ground_truth"])
+    truth = pd.read_parquet(fleet.ground_truth)
     assert set(df["robot_id"]) <= set(truth["robot_id"])
 
 
@@ -103,9 +104,10 @@ def test_second_run_is_cached_and_identical(first_run, smoke_config):
     t0 = time.perf_counter()
     again = pipeline(smoke_config)
     t_second = time.perf_counter() - t0
-    assert again["repertoire"]["repertoire_id"] == results["repertoire"]["repertoire_id"]
-    assert again["evaluation"]["summary"] == results["evaluation"]["summary"]
-    assert again["clusters"]["skipped"]  # no new experiences: the re-clustering skipped
+    assert again.repertoire.repertoire_id == results.repertoire.repertoire_id
+    assert again.evaluation.summary == results.evaluation.summary
+    assert again.clusters.skipped  # no new experiences: the re-clustering skipped
+    assert again.clusters.model_dir == results.clusters.model_dir
     print(f"first run {t_first:.1f} s, cached rerun {t_second:.1f} s ({t_second / t_first:.0%})")
     assert t_second < 0.5 * t_first
 
@@ -161,13 +163,14 @@ def test_dask_runner_gives_identical_results(prefect_harness, repo, tmp_root, fi
     ) as cluster:
         res = pipeline(cfg, cluster.scheduler_address, until="basis")
     local = first_run[0]
-    assert res["repertoire"]["repertoire_id"] == local["repertoire"]["repertoire_id"]
-    with np.load(res["basis"]["basis"]) as a, np.load(local["basis"]["basis"]) as b:
+    assert res.repertoire.repertoire_id == local.repertoire.repertoire_id
+    with np.load(res.basis.path) as a, np.load(local.basis.path) as b:
         np.testing.assert_array_equal(a["vectors"], b["vectors"])
 
 
 def test_adding_a_condition_evaluates_only_that_one(first_run, smoke_config, monkeypatch):
     import tasks.conditions as tc
+    from clusterte.config import load_config
     from flows.conditions import evaluate_conditions
 
     calls = []
@@ -181,7 +184,59 @@ def test_adding_a_condition_evaluates_only_that_one(first_run, smoke_config, mon
     data["conditions"]["n_conditions"] += 1
     bigger = Path(smoke_config).with_name("smoke_plus_one.yaml")
     bigger.write_text(yaml.safe_dump(data))
-    out = evaluate_conditions(str(bigger), first_run[0]["repertoire"])
-    conds = pd.read_parquet(out["conditions"])
+    out = evaluate_conditions(load_config(bigger), first_run[0].repertoire)
+    conds = pd.read_parquet(out.conditions)
     assert len(conds[conds["split"] == "train"]) == data["conditions"]["n_conditions"]
     assert calls == [conds[conds["split"] == "train"]["name"].iloc[-1]]
+
+
+def variant(smoke_config: str, name: str, **changes) -> str:
+    """A copy of the smoke config with some sections changed (same output directory)."""
+    data = yaml.safe_load(Path(smoke_config).read_text())
+    for section, values in changes.items():
+        data[section] = {**data.get(section, {}), **values}
+    path = Path(smoke_config).with_name(f"{name}.yaml")
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_clustering_settings_change_makes_a_new_model(first_run, smoke_config):
+    """Regression: the model store was keyed by the archive only, so new settings kept the old model."""
+    from flows.recluster import recluster
+
+    results = first_run[0]
+    sweeps = yaml.safe_load(Path(smoke_config).read_text())["clustering"]["sweeps"]
+    changed = variant(smoke_config, "smoke_more_sweeps", clustering={"sweeps": sweeps + 1})
+    fresh = recluster(changed, results.fleet)
+    assert not fresh.skipped
+    assert fresh.model_dir.parent != results.clusters.model_dir.parent
+    # Same settings, no new experience (what a scheduled run sees): skip, for either setting.
+    assert recluster(changed, results.fleet).skipped
+    same = recluster(smoke_config, results.fleet)
+    assert same.skipped and same.model_dir == results.clusters.model_dir
+
+
+def test_evaluate_elsewhere_reuses_every_episode(first_run, smoke_config, tmp_path, monkeypatch):
+    """Regression: `clusterte evaluate --out DIR` recomputed every episode."""
+    import tasks.adapt as ta
+    from flows.pipeline import pipeline
+
+    calls = []
+    real = ta.run_robots
+    monkeypatch.setattr(
+        ta, "run_robots", lambda jobs, **k: calls.append(len(jobs)) or real(jobs, **k)
+    )
+    res = pipeline(smoke_config, out_dir=str(tmp_path / "report"))
+    assert calls == []
+    assert res.evaluation.out_dir == tmp_path / "report"
+    assert (tmp_path / "report" / "summary.json").is_file()
+    assert res.evaluation.summary["methods"] == first_run[0].evaluation.summary["methods"]
+
+
+def test_summary_records_its_provenance(first_run, smoke_config):
+    from clusterte.config import load_config
+
+    prov = first_run[0].evaluation.summary["provenance"]
+    cfg = load_config(smoke_config)
+    assert prov["config"] == "smoke" and len(prov["commit"]) >= 7
+    assert prov["config_hash"] == cfg.section_hash(*type(cfg).model_fields.keys() - {"source"})

@@ -1,4 +1,4 @@
-"""Tests for clusterte.priors: GLS coefficients, statistics, new-cluster prior, persistence."""
+"""Tests for clusterte.priors: GLS coefficients, statistics, condition priors, persistence."""
 
 import json
 
@@ -10,21 +10,18 @@ from scipy.stats import multivariate_normal
 from clusterte.dp import synthetic_problem
 from clusterte.gp import Kernel, kernel_matrix, log_marginal_likelihood
 from clusterte.priors import (
-    BlockStats,
     ClusterModel,
     ClusterPrior,
     CoefficientFit,
     Experience,
     ExperienceBlocks,
-    _gram_batched,
     as_experiences,
     coefficient_prior_variance,
+    collapsed_loglik,
     condition_coefficients,
     condition_logliks,
     design_matrix,
-    fit_coefficients,
     loglik_from_stats,
-    new_cluster_prior,
     prior_mean,
     solve_coefficients,
 )
@@ -53,6 +50,23 @@ def random_experiences(rng, K, lengths):
     return exps
 
 
+def gls_coefficients(exps, problem, kernels, prior_var, prior_mean=None):
+    """GLS / MAP coefficients (3, R) of pooled experiences through the public API."""
+    st = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors).stats(kernels)
+    return solve_coefficients(st.A.sum(0), st.b.sum(0), prior_var, prior_mean)
+
+
+def residual_blocks(exps, problem, alpha, d):
+    """Inputs and residuals ``y - mu`` (dimension ``d``) of each non-empty experience."""
+    X_blocks, r_blocks = [], []
+    for e in exps:
+        if e.n:
+            phi = design_matrix(problem.vectors, e.policy_ids)[d]  # (n, R)
+            X_blocks.append(problem.features[e.policy_ids])
+            r_blocks.append(e.outcomes[:, d] - problem.intact[e.policy_ids, d] - phi @ alpha[d])
+    return X_blocks, r_blocks
+
+
 def dense_block_cov(kernel, features, exps):
     return block_diag(
         *[
@@ -64,30 +78,39 @@ def dense_block_cov(kernel, features, exps):
 
 
 @pytest.mark.parametrize("kind", ["matern52", "se"])
-def test_batched_gram_matches_gp_kernel_matrix(kind):
+def test_block_stats_equal_dense_gls_quantities(problem, kind):
     rng = np.random.default_rng(0)
-    X = rng.normal(size=(4, 7, 3))
-    D2 = (X[:, :, None, :] - X[:, None, :, :]) ** 2
-    k = Kernel(kind, np.array([0.4, 1.0, 2.5]), 0.7, 0.05)
-    G = _gram_batched(k, D2)
-    for b in range(4):
-        np.testing.assert_allclose(
-            G[b], kernel_matrix(k, X[b], X[b]) + k.noise_var * np.eye(7), rtol=1e-12, atol=1e-14
-        )
+    exps = random_experiences(rng, 120, [7, 7, 4])
+    blocks = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors)
+    ks = kernels3(kind)
+    st = blocks.stats(ks)
+    assert st.A.shape == (3, 3, blocks.R, blocks.R) and st.s.shape == (3, 3)
+    for i, e in enumerate(exps):
+        Phi = design_matrix(problem.vectors, e.policy_ids)
+        for d in range(3):
+            Kd = dense_block_cov(ks[d], problem.features, [e])
+            Ki = np.linalg.inv(Kd)
+            r = e.outcomes[:, d] - problem.intact[e.policy_ids, d]
+            np.testing.assert_allclose(st.A[i, d], Phi[d].T @ Ki @ Phi[d], rtol=1e-8, atol=1e-8)
+            np.testing.assert_allclose(st.b[i, d], Phi[d].T @ Ki @ r, rtol=1e-8, atol=1e-8)
+            assert st.s[i, d] == pytest.approx(r @ Ki @ r, rel=1e-8)
+            want_c = np.linalg.slogdet(Kd)[1] + e.n * np.log(2 * np.pi)
+            assert st.c[i, d] == pytest.approx(want_c, rel=1e-10)
 
 
-def test_stats_loglik_matches_gp_log_marginal(problem):
+@pytest.mark.parametrize("kind", ["matern52", "se"])
+def test_stats_loglik_matches_gp_log_marginal(problem, kind):
     rng = np.random.default_rng(1)
     exps = random_experiences(rng, 120, [5, 9, 9, 12, 1])
     blocks = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors)
-    ks = kernels3()
+    ks = kernels3(kind)
     st = blocks.stats(ks)
     alpha = rng.normal(0, 0.1, size=(3, blocks.R))
     ll = loglik_from_stats(st.A, st.b, st.s, st.c, alpha)  # (E,)
     for i in range(len(exps)):
         want = 0.0
         for d in range(3):
-            Xb, rb = blocks.residual_blocks([i], alpha, d)
+            Xb, rb = residual_blocks([exps[i]], problem, alpha, d)
             want += log_marginal_likelihood(ks[d].theta, ks[d].kind, Xb, rb, eval_gradient=False)
         assert ll[i] == pytest.approx(want, rel=1e-9, abs=1e-8)
 
@@ -99,9 +122,7 @@ def test_gls_coefficients_equal_dense_formula(problem):
     R = problem.vectors.shape[1] + 1
     lam = rng.uniform(0.01, 0.2, size=(3, R))
     m0 = rng.normal(0, 0.05, size=(3, R))
-    got = fit_coefficients(
-        exps, problem.features, problem.intact, problem.vectors, ks, lam, prior_mean=m0
-    )
+    got = gls_coefficients(exps, problem, ks, lam, prior_mean=m0)
     P = np.concatenate([e.policy_ids for e in exps])
     Y = np.concatenate([e.outcomes for e in exps])
     Phi = design_matrix(problem.vectors, P)  # (3, N, R)
@@ -113,7 +134,7 @@ def test_gls_coefficients_equal_dense_formula(problem):
         want = np.linalg.solve(prec, Phi[d].T @ Si @ r + m0[d] / lam[d])
         np.testing.assert_allclose(got[d], want, rtol=1e-8, atol=1e-10)
     # zero prior mean is the default
-    got0 = fit_coefficients(exps, problem.features, problem.intact, problem.vectors, ks, lam)
+    got0 = gls_coefficients(exps, problem, ks, lam)
     assert not np.allclose(got0, got)
 
 
@@ -132,9 +153,7 @@ def test_incremental_add_remove_equals_refit(problem):
     fit.add(1)
     members = sorted(fit.members)
     assert members == [1, 2, 3, 4, 5]
-    want = fit_coefficients(
-        [exps[i] for i in members], problem.features, problem.intact, problem.vectors, ks, lam
-    )
+    want = gls_coefficients([exps[i] for i in members], problem, ks, lam)
     np.testing.assert_allclose(fit.alpha, want, rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError):
         fit.add(2)
@@ -203,40 +222,52 @@ def test_marginal_condition_loglik_equals_dense(problem):
 
 
 @pytest.mark.parametrize("rule", [None, "marginal"])
-def test_new_cluster_prior_picks_matching_condition(problem, rule):
+def test_best_condition_prior_picks_matching_condition(problem, rule):
+    # the DP's new-cluster rule: the condition with the highest (plug-in or marginal) GP log
+    # marginal of the experience under the default kernels
     rng = np.random.default_rng(5)
     m = 5  # sim condition index 5 -> source 6
     p = rng.integers(0, 120, size=18)
     y = problem.sim_outcomes[m, p] + rng.normal(0, 0.01, size=(18, 3))
+    y0 = problem.intact[p] + rng.normal(0, 0.01, size=(18, 3))  # an intact robot
     ks = kernels3()
     lam = (
         None
         if rule is None
         else coefficient_prior_variance(problem.intact, problem.vectors, problem.sim_outcomes)
     )
-    prior, ll = new_cluster_prior(
-        Experience("x", p, y),
-        problem.features,
-        problem.intact,
-        problem.vectors,
-        problem.sim_outcomes,
-        ks,
-        prior_var=lam,
+    blocks = ExperienceBlocks(
+        [Experience("x", p, y), (p, y0)], problem.features, problem.intact, problem.vectors
     )
-    assert prior.source == m + 1
-    assert prior.kernels == ks
-    assert prior.members == ("x",)
+    cond = condition_coefficients(problem.intact, problem.vectors, problem.sim_outcomes)
+    ll = condition_logliks(blocks.stats(ks), cond, lam)
+    assert ll.shape == (2, problem.sim_outcomes.shape[0] + 1) and np.all(np.isfinite(ll))
+    source = int(np.argmax(ll[0]))
+    assert source == m + 1
+    prior = ClusterPrior(cond[source], ks, 1.0, ("x",), source)
     np.testing.assert_allclose(
         prior.mean(problem.intact, problem.vectors), problem.sim_outcomes[m], atol=1e-10
     )
-    assert np.isfinite(ll)
-    # an experience of the intact robot picks condition 0
-    y0 = problem.intact[p] + rng.normal(0, 0.01, size=(18, 3))
-    prior0, _ = new_cluster_prior(
-        (p, y0), problem.features, problem.intact, problem.vectors, problem.sim_outcomes, ks
-    )
-    assert prior0.source == 0
-    np.testing.assert_array_equal(prior0.alpha, 0.0)
+    assert int(np.argmax(ll[1])) == 0
+    np.testing.assert_array_equal(cond[0], 0.0)
+
+
+def test_collapsed_loglik_equals_dense(problem):
+    rng = np.random.default_rng(8)
+    exps = random_experiences(rng, 120, [6, 9, 9, 4])
+    ks = kernels3()
+    blocks = ExperienceBlocks(exps, problem.features, problem.intact, problem.vectors)
+    lam = coefficient_prior_variance(problem.intact, problem.vectors, problem.sim_outcomes)
+    center = condition_coefficients(problem.intact, problem.vectors, problem.sim_outcomes)[3]
+    P = np.concatenate([e.policy_ids for e in exps])
+    Y = np.concatenate([e.outcomes for e in exps])
+    Phi = design_matrix(problem.vectors, P)
+    want = 0.0
+    for d in range(3):
+        cov = dense_block_cov(ks[d], problem.features, exps) + Phi[d] @ np.diag(lam[d]) @ Phi[d].T
+        mean = problem.intact[P, d] + Phi[d] @ center[d]
+        want += multivariate_normal(mean, cov).logpdf(Y[:, d])
+    assert collapsed_loglik(blocks.stats(ks), lam, center) == pytest.approx(want, rel=1e-9)
 
 
 def make_model(problem):
@@ -320,4 +351,3 @@ def test_solve_coefficients_batched():
             np.testing.assert_allclose(
                 got[i, d], np.linalg.solve(A[i, d] + np.diag(1 / lam[d]), b[i, d]), rtol=1e-10
             )
-    assert isinstance(BlockStats(A[0], b[0], b[0, :, 0], b[0, :, 0]).subset([0]), BlockStats)

@@ -308,3 +308,18 @@ def test_plots_return_figures():
     for fig in figs:
         assert isinstance(fig, Figure)
         fig.canvas.draw()
+
+
+def test_plot_paths_draws_targets_with_the_callers_radius():
+    from matplotlib.patches import Circle
+
+    actions = study(n_seen=1, n_novel=0)
+
+    def radii(fig):
+        return {p.radius for ax in fig.axes for p in ax.patches if isinstance(p, Circle)}
+
+    bounds = (-1.5, 1.5, -1.5, 1.5)
+    default = report.plot_paths(actions, "seen-000", bounds)
+    wide = report.plot_paths(actions, "seen-000", bounds, target_radius=0.4)
+    assert radii(default) == {0.25} and radii(wide) == {0.4}
+    assert report.METHOD_ORDER[0] == "no_adapt" and "proposed" in report.METHOD_ORDER

@@ -14,9 +14,12 @@ from clusterte.sim.conditions import (
 from clusterte.sim.controller import HIP_SCALE, PITCH_SCALE, joint_table, sample_index, signals
 from clusterte.sim.evaluator import evaluate_batch, shutdown_pools
 from clusterte.sim.urdf import HexapodGeometry, hexapod_urdf
-from clusterte.sim.world import HexapodWorld, SimSettings
+from clusterte.sim.world import ANCHOR_OPTIONS, HexapodWorld, SimSettings
 
 FAST = SimSettings(timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5)
+FAST_ANCHOR = SimSettings.anchor(
+    timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5
+)
 
 
 def forward_gait() -> np.ndarray:
@@ -52,6 +55,25 @@ def test_controller_duty_and_phase():
     mostly_up = signals(np.array([1.0]), np.array([0.0]), np.array([0.8]))[0]
     assert mostly_up.mean() > 0.5
     np.testing.assert_array_equal(sample_index(np.array([0.0, 0.999, 1.0, 2.345])), [0, 99, 0, 34])
+
+
+def test_centred21_smoothing_is_centred_and_uses_the_anchors_duty_rule():
+    sq = signals(np.array([1.0]), np.array([0.0]), np.array([0.5]), "centred21")[0]
+    # Up for samples 0..49, centred kernel: symmetric about 24.5 and about 74.5.
+    np.testing.assert_allclose(sq[:50], sq[49::-1], atol=1e-12)
+    np.testing.assert_allclose(sq[50:], -sq[:50], atol=1e-12)
+    legacy = signals(np.array([1.0]), np.array([0.0]), np.array([0.5]))[0]
+    assert abs(legacy[0] - legacy[49]) > 1e-3  # the legacy kernel is shifted half a sample
+    # duty 0.555: "up" while j < 55.5 (56 samples) vs j < floor(55.5) (55 samples).
+    square = signals(np.array([1.0]), np.array([0.0]), np.array([0.555]), "centred21")[0]
+    same = signals(np.array([1.0]), np.array([0.0]), np.array([0.5599]), "centred21")[0]
+    np.testing.assert_array_equal(square, same)  # both: j < 55.5 or 55.99, 56 samples up
+    fewer = signals(np.array([1.0]), np.array([0.0]), np.array([0.5499]), "centred21")[0]
+    assert square.sum() > fewer.sum()
+    t = joint_table(np.random.default_rng(0).random(36), "centred21")
+    assert np.all(np.abs(t[1::3]) <= PITCH_SCALE + 1e-12)
+    with pytest.raises(ValueError, match="smoothing"):
+        signals(np.array([1.0]), np.array([0.0]), np.array([0.5]), "box")
 
 
 def test_controller_rejects_bad_params():
@@ -101,6 +123,47 @@ def test_urdf_geometry_follows_condition():
     text = hexapod_urdf(HexapodGeometry.for_condition(spec))
     assert "leg2_hip" not in text and "leg3_hip" in text and 'name="payload"' in text
     assert '<origin xyz="0 0 -0.07"/>' in text  # tibia 0.14 m scaled by 0.5
+
+
+def test_pexod_geometry_follows_the_published_shapes():
+    text = hexapod_urdf(HexapodGeometry.for_condition(ConditionSpec(), "pexod"))
+    assert '<origin xyz="0.0125 0 -0.1275"/><geometry><sphere' in text  # foot sphere centre
+    assert '<box size="0.025 0.025 0.14"/>' in text and '<origin xyz="0.01 0.03 0"/>' in text
+    short = hexapod_urdf(
+        HexapodGeometry.for_condition(ConditionSpec(shortened_legs={3: 0.5}), "pexod")
+    )
+    assert '<origin xyz="0.0125 0 -0.06375"/>' in short  # the foot moves with the tibia
+    legacy = hexapod_urdf(HexapodGeometry.for_condition(ConditionSpec()))
+    assert "0.0125" not in legacy and '<origin xyz="0 0 -0.14"/>' in legacy
+    with pytest.raises(ValueError, match="geometry"):
+        HexapodGeometry.variant("hexapod")
+
+
+def test_sim_settings_anchor_options_and_validation():
+    assert SimSettings.anchor("friction") == SimSettings(link_friction=0.5)
+    full = SimSettings.anchor()
+    for group in ANCHOR_OPTIONS.values():
+        for k, v in group.items():
+            assert getattr(full, k) == v
+    assert full.servo_gain == pytest.approx(31.83, abs=0.01)
+    for bad in ({"servo": "torque"}, {"protocol": "later"}, {"link_friction": 0.0}):
+        with pytest.raises(ValueError):
+            SimSettings(**bad)
+    with pytest.raises(ValueError, match="unknown anchor"):
+        SimSettings.anchor("gravity")
+
+
+def test_sim_config_mirrors_sim_settings():
+    import dataclasses
+
+    from clusterte.config import SimConfig
+
+    fields = {f.name for f in dataclasses.fields(SimSettings)} - {"check_every"}
+    assert set(SimConfig.model_fields) == fields
+    assert SimConfig().settings() == SimSettings()
+    assert SimConfig(**{k: getattr(SimSettings.anchor(), k) for k in fields}).settings() == (
+        SimSettings.anchor()
+    )
 
 
 # --- rollouts -----------------------------------------------------------------------------
@@ -174,6 +237,47 @@ def test_rollout_from_reset_is_bit_identical_after_other_rollouts(world):
     np.testing.assert_array_equal(world.rollout_from_reset(p[0]).outcome, a)
 
 
+@pytest.fixture(scope="module")
+def anchor_world():
+    w = HexapodWorld(settings=FAST_ANCHOR)
+    yield w
+    w.close()
+
+
+def test_anchor_model_walks_forward_and_holds_still_at_zero(anchor_world):
+    r = outcome(anchor_world, ConditionSpec())
+    assert r.valid and r.dx > 0.1 and abs(r.dy) < r.dx
+    with HexapodWorld(settings=SimSettings.anchor(policy_duration=1.0)) as w:  # default physics
+        still = w.rollout_from_reset(np.zeros(36))
+    assert abs(still.dx) < 2e-3 and abs(still.dy) < 2e-3  # measured after the settle
+
+
+def test_settle_then_act_measures_from_the_policys_start(anchor_world):
+    anchor_world.set_condition(ConditionSpec())
+    anchor_world.reset()
+    r = anchor_world.rollout(forward_gait())
+    assert r.start_pose != pytest.approx((0.0, 0.0, 0.0), abs=1e-9)  # the robot has landed
+    assert np.hypot(*r.start_pose[:2]) < 0.01
+    second = anchor_world.rollout(forward_gait())  # reset-free: settle, then act, again
+    assert (
+        np.hypot(second.start_pose[0] - r.end_pose[0], second.start_pose[1] - r.end_pose[1]) < 0.05
+    )
+    assert second.start_pose != r.end_pose
+
+
+def test_anchor_options_run_every_damage_condition(anchor_world):
+    intact = outcome(anchor_world, ConditionSpec()).dx
+    for spec in (
+        ConditionSpec(missing_legs=(2,)),
+        ConditionSpec(blocked_legs=(1, 4)),
+        ConditionSpec(passive_legs=(2,)),
+        ConditionSpec(shortened_legs={2: 0.3}, payload={"mass": 1.0, "offset": (0.05, 0.0)}),
+        ConditionSpec(slope_deg=10.0),
+    ):
+        r = outcome(anchor_world, spec)
+        assert np.isfinite(r.dx) and r.dx != intact, spec
+
+
 def test_batch_evaluator_identical_for_any_worker_count_and_order():
     params = np.random.default_rng(1).random((12, 36))
     spec = ConditionSpec(friction=0.6)
@@ -221,12 +325,13 @@ def test_every_shipped_condition_builds_a_loadable_urdf(repo):
     client = pb.connect(pb.DIRECT)
     try:
         for spec in specs:
-            fd, path = tempfile.mkstemp(suffix=".urdf")
-            os.write(fd, hexapod_urdf(HexapodGeometry.for_condition(spec)).encode())
-            os.close(fd)
-            try:
-                assert pb.loadURDF(path, physicsClientId=client) >= 0, spec
-            finally:
-                os.unlink(path)
+            for variant in ("legacy", "pexod"):
+                fd, path = tempfile.mkstemp(suffix=".urdf")
+                os.write(fd, hexapod_urdf(HexapodGeometry.for_condition(spec, variant)).encode())
+                os.close(fd)
+                try:
+                    assert pb.loadURDF(path, physicsClientId=client) >= 0, spec
+                finally:
+                    os.unlink(path)
     finally:
         pb.disconnect(client)

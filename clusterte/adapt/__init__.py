@@ -1,0 +1,18 @@
+"""Adaptation: an agent (outcome model) and the MCTS planner walking the robot to targets.
+
+* :class:`Agent` -- the protocol :func:`clusterte.adapt.episode.run_episode` needs
+  (``name``, ``predict() -> (mean (K, 3), var (K, 3))``, ``observe(policy_id, outcome (3,))``).
+* :mod:`clusterte.adapt.agents` -- :class:`MixtureAgent` (every method's agent) and the
+  component builders.
+* :mod:`clusterte.adapt.mcts` -- :class:`Arena`, :class:`MCTSConfig`, :func:`plan`.
+* :mod:`clusterte.adapt.episode` -- the arena task and the episode loop (imports the
+  simulator, so it is not imported here).
+* :mod:`clusterte.adapt.context` -- the picklable bundle of everything an agent needs, and
+  the factory of each method's agent (the methods: :data:`clusterte.methods.METHODS`).
+"""
+
+from clusterte.adapt._agent import Agent
+from clusterte.adapt.agents import Component, MixtureAgent
+from clusterte.adapt.mcts import Arena, MCTSConfig, plan
+
+__all__ = ["Agent", "Arena", "Component", "MCTSConfig", "MixtureAgent", "plan"]

@@ -13,6 +13,10 @@ the policies' features; a single-component mixture is RTE's GP.
 - ``proposed``: one component per fleet cluster (prior mean and kernel from the cluster model),
   weights p(D | c) N_c / N (seed eqs. 26-28), plus the intact prior as one more component.
 - ``oracle``: prior = the test condition's own outcomes (an upper bound).
+
+:class:`MixtureAgent` implements :class:`~clusterte.adapt.Agent`; the factory that builds
+each method's agent is :meth:`clusterte.adapt.context.AdaptationContext.make_agent`.
+Shapes: ``K`` policies, ``q`` GP input features, ``C`` components.
 """
 
 from __future__ import annotations
@@ -23,12 +27,32 @@ import numpy as np
 
 from clusterte.gp import GaussianProcess, Kernel
 
+__all__ = [
+    "Component",
+    "MixtureAgent",
+    "condition_components",
+    "kernels_from",
+    "proposed_components",
+    "single_prior_agent",
+]
+
 D_OUT = 3
 
 
 @dataclass(frozen=True)
 class Component:
-    """One prior: mean over all policies (K, 3), a kernel per dim, a prior log weight."""
+    """One prior of a mixture.
+
+    Parameters
+    ----------
+    mean : array of shape (K, 3)
+        Prior mean of the outcome of every policy.
+    kernels : tuple of 3 Kernel
+        One per output dimension.
+    log_weight : float, default=0.0
+        Prior log weight (unnormalised).
+    label : str, default=""
+    """
 
     mean: np.ndarray
     kernels: tuple[Kernel, ...]
@@ -37,7 +61,22 @@ class Component:
 
 
 class MixtureAgent:
-    """A mixture of GP posteriors; ``select="argmax"`` uses the most likely component alone."""
+    """A mixture of GP posteriors; ``select="argmax"`` uses the most likely component alone.
+
+    Implements :class:`~clusterte.adapt.Agent` (and its optional ``weights``).
+
+    Parameters
+    ----------
+    name : str
+        The method's name.
+    components : list of C Component
+        At least one.
+    features : array of shape (K, q)
+        GP inputs of the policies (``q`` = the kernels' input dimension).
+    select : {"mixture", "argmax"}, default="mixture"
+    learn : bool, default=True
+        False: :meth:`observe` is a no-op (the prior stays the prediction).
+    """
 
     def __init__(
         self,
@@ -64,7 +103,7 @@ class MixtureAgent:
         self.n_obs = 0
 
     def log_evidence(self) -> np.ndarray:
-        """(C,) log p(D | c) of the robot's own observations under each component."""
+        """Log evidence ``log p(D | c)`` of the robot's own observations, shape (C,)."""
         return (
             np.array([sum(gp.log_marginal() for gp in gps) for gps in self.gps])
             if self.n_obs
@@ -72,7 +111,8 @@ class MixtureAgent:
         )
 
     def weights(self) -> np.ndarray:
-        """(C,) posterior component probabilities (seed eq. 26)."""
+        """Posterior component probabilities (seed eq. 26), shape (C,); one-hot for
+        ``select="argmax"``."""
         logp = self.log_prior + self.log_evidence()
         if self.select == "argmax":
             w = np.zeros(len(logp))
@@ -82,7 +122,14 @@ class MixtureAgent:
         return w / w.sum()
 
     def predict(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mixture predictive (seed eq. 25): mean (K, 3) and variance (K, 3) of the outcome."""
+        """Mixture predictive of every policy's outcome (seed eq. 25).
+
+        Returns
+        -------
+        mean : ndarray of shape (K, 3)
+        var : ndarray of shape (K, 3)
+            Including each component's observation noise; at least 1e-12.
+        """
         w = self.weights()
         mean = np.zeros_like(self.components[0].mean)
         second = np.zeros_like(mean)
@@ -97,6 +144,10 @@ class MixtureAgent:
         return mean, np.maximum(second - mean**2, 1e-12)
 
     def observe(self, policy_id: int, outcome: np.ndarray) -> None:
+        """Condition every component's GPs on ``outcome`` (3,) of policy ``policy_id``.
+
+        A no-op if ``learn`` is False or ``outcome`` is not 3 finite numbers.
+        """
         if not self.learn:
             return
         outcome = np.asarray(outcome, dtype=float)
@@ -111,6 +162,20 @@ class MixtureAgent:
 def kernels_from(
     kind: str, lengthscale: float, q: int, signal_var, noise_var
 ) -> tuple[Kernel, ...]:
+    """Three isotropic kernels, one per output dimension.
+
+    Parameters
+    ----------
+    kind : {"matern52", "se"}
+    lengthscale : float
+        The same length scale for all ``q`` features.
+    q : int
+    signal_var, noise_var : float or array-like of shape (3,)
+
+    Returns
+    -------
+    tuple of 3 Kernel
+    """
     sv = np.broadcast_to(np.asarray(signal_var, float), (D_OUT,))
     nv = np.broadcast_to(np.asarray(noise_var, float), (D_OUT,))
     return tuple(
@@ -121,11 +186,27 @@ def kernels_from(
 def single_prior_agent(
     name: str, mean: np.ndarray, kernels, features, learn: bool = True
 ) -> MixtureAgent:
+    """A one-component agent (RTE's GP): prior ``mean`` (K, 3), 3 ``kernels``, ``features``
+    (K, q)."""
     return MixtureAgent(name, [Component(mean, tuple(kernels), 0.0, name)], features, learn=learn)
 
 
 def condition_components(intact: np.ndarray, sim_outcomes: np.ndarray, kernels) -> list[Component]:
-    """The intact outcome and each simulated condition's outcomes (no NaN), equally weighted."""
+    """The intact outcome and each simulated condition's outcomes, equally weighted.
+
+    Parameters
+    ----------
+    intact : array of shape (K, 3)
+    sim_outcomes : array of shape (M, K, 3)
+        No NaN (fill invalid rollouts first).
+    kernels : sequence of 3 Kernel
+        Shared by every component.
+
+    Returns
+    -------
+    list of M + 1 Component
+        Labels ``"intact"``, ``"sim0"``, ...
+    """
     means = [intact, *sim_outcomes]
     return [
         Component(m, tuple(kernels), 0.0, "intact" if i == 0 else f"sim{i - 1}")
@@ -144,6 +225,22 @@ def proposed_components(
     """Fleet clusters (weights N_c / N scaled by 1 - w0) plus the intact prior with weight w0.
 
     The intact component lets a robot whose situation no cluster explains fall back to RTE.
+
+    Parameters
+    ----------
+    cluster_means : array of shape (C, K, 3)
+    cluster_kernels : sequence of C sequences of 3 Kernel
+    cluster_weights : array of shape (C,)
+        ``N_c / N`` (renormalised here).
+    intact : array of shape (K, 3)
+    intact_kernels : sequence of 3 Kernel
+    intact_weight : float
+        ``w0``; the intact component is left out if 0 and there are clusters.
+
+    Returns
+    -------
+    list of Component
+        ``"cluster<c>"`` components, then ``"intact"``.
     """
     w = np.asarray(cluster_weights, float)
     w = (1.0 - intact_weight) * w / w.sum() if len(w) else w

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from clusterte._io import atomic_write
 from clusterte.adapt.agents import (
     MixtureAgent,
     condition_components,
@@ -17,9 +16,8 @@ from clusterte.adapt.agents import (
     proposed_components,
     single_prior_agent,
 )
+from clusterte.methods import METHODS
 from clusterte.priors import ClusterModel
-
-METHODS = ("no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle")
 
 
 @dataclass
@@ -68,17 +66,17 @@ class AdaptationContext:
             "features_kind": self.features_kind,
             "intact_prior_weight": self.intact_prior_weight,
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            np.savez(
-                f,
+        atomic_write(
+            path,
+            lambda fh: np.savez(
+                fh,
                 params=self.params,
                 intact=self.intact,
                 sim_outcomes=self.sim_outcomes,
                 vectors=self.vectors,
                 meta=json.dumps(meta),
-            )
-        os.replace(tmp, path)
+            ),
+        )
 
     @classmethod
     def load(cls, path: Path | str) -> AdaptationContext:

@@ -1,7 +1,8 @@
 """RTE's arena task: reach a sequence of targets, reset-free, one repertoire policy per action.
 
 Every executed action is recorded (policy, predicted and observed outcome, poses, events);
-that record is the robot's *experience*.
+that record is the robot's *experience*. Shapes: ``K`` policies, ``P`` policy parameters,
+``T`` targets.
 """
 
 from __future__ import annotations
@@ -14,14 +15,29 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from clusterte.adapt._agent import Agent
 from clusterte.adapt.mcts import Arena, MCTSConfig, plan
 from clusterte.sim.world import HexapodWorld, Walls
+
+__all__ = ["ArenaTask", "arena_walls", "episode_summary", "run_episode", "sample_targets"]
 
 WALL_THICKNESS = 0.05
 
 
 @dataclass(frozen=True)
 class ArenaTask:
+    """One episode's task.
+
+    Parameters
+    ----------
+    arena : Arena
+    targets : array of shape (T, 2)
+        Reached in order.
+    max_actions_per_target : int
+        Action budget per target.
+    start_pose : tuple of 3 float, default=(0, 0, 0)
+    """
+
     arena: Arena
     targets: np.ndarray  # (T, 2)
     max_actions_per_target: int
@@ -32,6 +48,16 @@ def arena_walls(arena: Arena, height: float = 0.5) -> Walls:
     """The arena's four walls and its obstacles as static boxes (cx, cy, hx, hy).
 
     Walls are 0.5 m high: at 0.15 m the 0.17 m tall robot climbed over them.
+
+    Parameters
+    ----------
+    arena : Arena
+    height : float, default=0.5
+
+    Returns
+    -------
+    Walls
+        ``4 + n_obstacles`` boxes.
     """
     t = WALL_THICKNESS
     cx, cy = (arena.xmin + arena.xmax) / 2, (arena.ymin + arena.ymax) / 2
@@ -49,7 +75,23 @@ def arena_walls(arena: Arena, height: float = 0.5) -> Walls:
 def sample_targets(
     arena: Arena, n: int, min_distance: float, rng: np.random.Generator, start=(0.0, 0.0)
 ) -> np.ndarray:
-    """``n`` free targets, each at least ``min_distance`` from the previous one (or the start)."""
+    """``n`` free targets, each at least ``min_distance`` from the previous one (or the start).
+
+    Each target is drawn uniformly inside the walls (margin ``robot_radius + 0.1``) until it
+    is far enough and collision-free (at most 1000 tries; then the last draw is kept).
+
+    Parameters
+    ----------
+    arena : Arena
+    n : int
+    min_distance : float
+    rng : numpy.random.Generator
+    start : array-like of shape (2,), default=(0, 0)
+
+    Returns
+    -------
+    ndarray of shape (n, 2)
+    """
     margin = arena.robot_radius + 0.1
     out, prev = [], np.asarray(start, float)
     for _ in range(n):
@@ -78,13 +120,44 @@ def _inside(arena: Arena, pose) -> tuple[float, float, float]:
 def run_episode(
     world: HexapodWorld,
     params: np.ndarray,
-    agent,
+    agent: Agent,
     task: ArenaTask,
     mcts: MCTSConfig,
     rng: np.random.Generator,
     on_step: Callable[[dict], None] | None = None,
 ) -> pd.DataFrame:
-    """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action."""
+    """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action.
+
+    Before each action the agent predicts every policy's outcome and :func:`plan` picks one;
+    the rollout's outcome is observed unless the robot flipped (then it is put back on its
+    feet where it lies). A target is reached when the robot ends within
+    ``task.arena.target_radius`` of it; a target gets at most ``max_actions_per_target``
+    actions.
+
+    Parameters
+    ----------
+    world : HexapodWorld
+    params : array of shape (K, P)
+        Repertoire policies (the rows :func:`plan` indexes).
+    agent : Agent
+        Its optional ``weights()`` are logged.
+    task : ArenaTask
+    mcts : MCTSConfig
+    rng : numpy.random.Generator
+        The planner's randomness.
+    on_step : callable, optional
+        Called with each row (a dict) as it is recorded.
+
+    Returns
+    -------
+    DataFrame
+        One row per action: ``step``, ``target_index``, ``target_x``, ``target_y``,
+        ``policy_id``, ``pred_dx``, ``pred_dy``, ``pred_dyaw``, ``pred_sd_dx``,
+        ``pred_sd_dy``, ``dx``, ``dy``, ``dyaw``, ``start_x``, ``start_y``, ``start_yaw``,
+        ``end_x``, ``end_y``, ``end_yaw``, ``distance_before``, ``distance_after``,
+        ``reached``, ``collision``, ``flipped``, ``valid``, ``time`` (simulated seconds),
+        ``plan_seconds``, ``top_weight``, ``top_component``, ``weights`` (comma-separated).
+    """
     world.reset(task.start_pose)
     rows: list[dict] = []
     step, sim_time = 0, 0.0
@@ -156,7 +229,22 @@ def run_episode(
 
 
 def episode_summary(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:
-    """Actions per target (a missed target costs the budget), success rate, collisions."""
+    """Actions per target (a missed target costs the budget), success rate, collisions.
+
+    Parameters
+    ----------
+    steps : DataFrame
+        Output of :func:`run_episode`.
+    n_targets : int
+    max_actions : int
+        Cost of a missed target.
+
+    Returns
+    -------
+    dict
+        ``actions_per_target``, ``success_rate``, ``collisions``, ``n_actions`` and (if there
+        are steps) ``progress_per_action``.
+    """
     if steps.empty:
         return {
             "actions_per_target": float(max_actions),

@@ -7,9 +7,7 @@ state (archive, emitter and its random generator) pickles, so a checkpoint resum
 
 from __future__ import annotations
 
-import os
 import pickle
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +17,8 @@ from ribs.archives import CVTArchive
 from ribs.emitters import IsoLineEmitter
 from ribs.schedulers import Scheduler
 
+from clusterte._angles import wrap_angle
+from clusterte._io import atomic_write
 from clusterte.sim.controller import N_PARAMS
 
 QD_OFFSET = np.pi  # fitness lies in [-pi, 0]; the QD score sums fitness + pi over elites
@@ -26,14 +26,10 @@ PARAM_COLUMNS = [f"p{i:02d}" for i in range(N_PARAMS)]
 FLAG_COLUMNS = ["valid", "flipped", "body_contact", "nonfinite"]
 
 
-def wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 def arc_fitness(outcomes: np.ndarray) -> np.ndarray:
-    """-|wrap(dyaw - 2 atan2(dy, dx))|: 0 when the robot ends tangent to the arc it walked."""
+    """-|wrap_angle(dyaw - 2 atan2(dy, dx))|: 0 when the robot ends tangent to the arc it walked."""
     o = np.asarray(outcomes, dtype=float).reshape(-1, 3)
-    return -np.abs(wrap(o[:, 2] - 2 * np.arctan2(o[:, 1], o[:, 0])))
+    return -np.abs(wrap_angle(o[:, 2] - 2 * np.arctan2(o[:, 1], o[:, 0])))
 
 
 @dataclass
@@ -148,10 +144,7 @@ class MapElites:
         """Atomically pickle the whole optimiser state."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(self, f)
-        os.replace(tmp, path)
+        atomic_write(path, lambda fh: pickle.dump(self, fh))
 
     @staticmethod
     def load(path: Path | str) -> MapElites:

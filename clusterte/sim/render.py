@@ -33,27 +33,28 @@ def render_rollout(
     size=(480, 360),
     frames: int = 24,
 ) -> dict:
-    """Run one policy from a reset; write the final frame (PNG) and optionally a GIF."""
+    """Run one policy from a reset; write the final frame (PNG) and optionally a GIF.
+
+    The GIF's frames are evenly spaced over the whole action (with the settings' protocol: the
+    policy then the neutral hold, or the settle then the policy), the camera following the body.
+    """
     settings = settings or SimSettings()
     with HexapodWorld(spec, settings) as world:
         world.reset()
-        shots = []
+        shots: list[np.ndarray] = []
+        on_step = None
         if gif is not None:
-            short = SimSettings(
-                **{
-                    **settings.__dict__,
-                    "policy_duration": settings.policy_duration / frames,
-                    "settle_duration": 0.0,
-                }
+            n_total = round(settings.policy_duration / settings.timestep) + round(
+                settings.settle_duration / settings.timestep
             )
-            world.settings = short
-            for _ in range(frames):
-                world.rollout(params)
-                x, y, _ = world.pose()
-                shots.append(_frame(world, size, (x, y, 0.05)))
-            world.settings = settings
-            world.reset()
-        roll = world.rollout(params)
+            every = max(1, n_total // max(1, frames))
+
+            def on_step(step: int) -> None:
+                if step % every == every - 1:
+                    x, y, _ = world.pose()
+                    shots.append(_frame(world, size, (x, y, 0.05)))
+
+        roll = world.rollout(params, on_step)
         x, y, _ = world.pose()
         Image.fromarray(_frame(world, size, (x, y, 0.05))).save(png)
         if gif is not None and shots:

@@ -2,11 +2,21 @@
 
 A condition that changes the body (missing legs, shortened tibiae, payload) is a different URDF;
 everything else (friction, motors, slope, blocked and passive legs) is set on the loaded model.
+
+Two shape variants (``HexapodGeometry.variant``), same joints, masses and inertias of the same
+boxes:
+
+- ``"legacy"``: every segment a 0.02 m-wide box on the segment's axis; the foot sphere centred
+  at the tibia's end (0.14 m down).
+- ``"pexod"``: the published pexod model's shapes (the anchor's, docs/anchor.md): coxa and femur
+  boxes offset 0.01 m along the hip frame's x, the tibia a 0.025 m-wide box offset 0.0125 m, the
+  foot sphere centred 0.1275 m down the tibia (same offset); a shortened tibia scales both.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -15,6 +25,8 @@ from clusterte.sim.conditions import ConditionSpec
 # Hip positions in the body frame (x forward, y left), legs 0..5 as in DESIGN.md.
 HIP_XY = ((-0.13, 0.04), (-0.01, 0.08), (0.11, 0.04), (0.11, -0.04), (-0.01, -0.08), (-0.13, -0.04))
 HIP_OUTWARD_YAW = 0.3
+GEOMETRIES = ("legacy", "pexod")
+Geometry = Literal["legacy", "pexod"]
 
 
 @dataclass(frozen=True)
@@ -34,10 +46,26 @@ class HexapodGeometry:
     missing_legs: tuple[int, ...] = ()
     payload_mass: float = 0.0
     payload_offset: tuple[float, float] = (0.0, 0.0)
+    # Shape details (the "pexod" variant sets the published values; see the module docstring).
+    segment_offset: float = 0.0  # x offset of the coxa and femur boxes in their link frames
+    tibia_offset: float = 0.0  # x offset of the tibia box and the foot sphere
+    tibia_width: float = 0.02
+    foot_depth: float = 0.14  # foot sphere centre below the knee, unshortened tibia
 
     @classmethod
-    def for_condition(cls, spec: ConditionSpec) -> HexapodGeometry:
-        return cls(
+    def variant(cls, name: Geometry = "legacy", **kw) -> HexapodGeometry:
+        if name == "legacy":
+            return cls(**kw)
+        if name == "pexod":
+            return cls(
+                segment_offset=0.01, tibia_offset=0.0125, tibia_width=0.025, foot_depth=0.1275, **kw
+            )
+        raise ValueError(f"geometry must be one of {GEOMETRIES}, got {name!r}")
+
+    @classmethod
+    def for_condition(cls, spec: ConditionSpec, variant: Geometry = "legacy") -> HexapodGeometry:
+        return cls.variant(
+            variant,
             tibia_scale=dict(spec.shortened_legs),
             missing_legs=tuple(spec.missing_legs),
             payload_mass=spec.payload.mass,
@@ -113,15 +141,19 @@ def hexapod_urdf(g: HexapodGeometry) -> str:
         s = leg_side(leg)
         lc, mc = g.coxa
         lf, mf = g.femur
-        lt, mt = g.tibia[0] * g.tibia_scale.get(leg, 1.0), g.tibia[1]
-        parts.append(_link(f"leg{leg}_coxa", mc, (w, lc, w), (0, s * lc / 2, 0)))
-        parts.append(_link(f"leg{leg}_femur", mf, (w, lf, w), (0, s * lf / 2, 0)))
+        scale = g.tibia_scale.get(leg, 1.0)
+        lt, mt = g.tibia[0] * scale, g.tibia[1]
+        so, to, tw = g.segment_offset, g.tibia_offset, g.tibia_width
+        parts.append(_link(f"leg{leg}_coxa", mc, (w, lc, w), (so, s * lc / 2, 0)))
+        parts.append(_link(f"leg{leg}_femur", mf, (w, lf, w), (so, s * lf / 2, 0)))
         r = g.foot_radius
+        fz = g.foot_depth * scale  # legacy: foot_depth is the tibia's length, so fz == lt
+        at = f'<origin xyz="{to:.6g} 0 {-fz:.6g}"/>'
         foot = (
-            f'<collision><origin xyz="0 0 {-lt:.6g}"/><geometry><sphere radius="{r:g}"/></geometry></collision>'
-            f'<visual><origin xyz="0 0 {-lt:.6g}"/><geometry><sphere radius="{r:g}"/></geometry></visual>'
+            f'<collision>{at}<geometry><sphere radius="{r:g}"/></geometry></collision>'
+            f'<visual>{at}<geometry><sphere radius="{r:g}"/></geometry></visual>'
         )
-        parts.append(_link(f"leg{leg}_tibia", mt, (w, w, lt), (0, 0, -lt / 2), extra=foot))
+        parts.append(_link(f"leg{leg}_tibia", mt, (tw, tw, lt), (to, 0, -lt / 2), extra=foot))
         parts.append(
             _joint(
                 joint_name(leg, 0),

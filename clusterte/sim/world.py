@@ -1,8 +1,18 @@
 """A pybullet world holding one hexapod: reset-free or from-reset rollouts of one policy.
 
 The world is persistent: consecutive :meth:`HexapodWorld.rollout` calls continue from where the
-robot stopped (RTE's reset-free setting) unless :meth:`reset` is called. Each rollout runs the
-policy for ``policy_duration`` seconds, then holds the neutral pose for ``settle_duration``.
+robot stopped (RTE's reset-free setting) unless :meth:`reset` is called. A rollout is one action,
+with the same protocol from a reset and reset-free (``SimSettings.protocol``):
+
+- ``"act_then_settle"`` (legacy): run the policy for ``policy_duration`` seconds, then hold the
+  neutral pose for ``settle_duration``; measured from the action's start to the end of the hold.
+  From a reset the policy starts while the robot drops from 0.2 m.
+- ``"settle_then_act"`` (the anchor's): hold the neutral pose (zero parameters) for
+  ``settle_duration``, then run the policy for ``policy_duration``; measured from the pose at the
+  policy's start to its end, in the robot's frame at the policy's start.
+
+The anchor is APROL's pybullet pexod (docs/anchor.md); ``ANCHOR_OPTIONS`` lists the settings
+that make each of its differences, switchable one at a time. The defaults are the legacy model.
 """
 
 from __future__ import annotations
@@ -10,16 +20,22 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pybullet as pb
 
 from clusterte.sim.conditions import ConditionSpec
-from clusterte.sim.controller import N_SAMPLES, joint_table
-from clusterte.sim.urdf import HexapodGeometry, hexapod_urdf, joint_name
+from clusterte.sim.controller import N_SAMPLES, SMOOTHINGS, Smoothing, joint_table
+from clusterte.sim.urdf import GEOMETRIES, Geometry, HexapodGeometry, hexapod_urdf, joint_name
 
 START_HEIGHT = 0.2
+SERVOS = ("position", "velocity")
+PROTOCOLS = ("act_then_settle", "settle_then_act")
+# The anchor's velocity servo: 1 / (pi * its 0.01-s control step) per second.
+ANCHOR_SERVO_GAIN = 1 / (math.pi * 0.01)
 
 
 @dataclass(frozen=True)
@@ -32,10 +48,54 @@ class SimSettings:
     settle_duration: float = 1.0
     check_every: int = 10  # physics steps between flip / contact checks
     servo_gain: float = 10.0  # joint velocity per radian of position error (1/s)
+    # The anchor's model, one difference per field (defaults: legacy; ANCHOR_OPTIONS: anchor).
+    # Joint velocity servo of gain servo_gain (1/s) on the position error, every physics step:
+    # "position" (legacy): the motor's velocity uncapped, the joint's own velocity clamped at
+    # 7 rad/s; "velocity" (the anchor's): the motor's target velocity clipped at
+    # +/- servo_max_velocity, the joint's velocity not clamped. (See HexapodWorld._drive.)
+    servo: Literal["position", "velocity"] = "position"
+    servo_max_velocity: float = 7.0  # rad/s; the velocity servo's target clip
+    link_friction: float = 1.0  # the robot's links (Bullet multiplies it with the ground's)
+    geometry: Geometry = "legacy"  # segment shapes: see clusterte.sim.urdf
+    protocol: Literal["act_then_settle", "settle_then_act"] = "act_then_settle"
+    smoothing: Smoothing = "legacy"  # controller's square-wave smoothing: see controller
+    gravity: float = 9.81  # m/s^2
 
     def __post_init__(self) -> None:
         if not 1 / 2000 <= self.timestep <= 1 / 50:
             raise ValueError(f"timestep {self.timestep} s is outside [1/2000, 1/50]")
+        for name, allowed in (
+            ("servo", SERVOS),
+            ("geometry", GEOMETRIES),
+            ("protocol", PROTOCOLS),
+            ("smoothing", SMOOTHINGS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("servo_gain", "servo_max_velocity", "link_friction", "gravity"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+    @classmethod
+    def anchor(cls, *only: str, **overrides) -> SimSettings:
+        """Settings with the anchor's options (all of them, or the groups named in ``only``)."""
+        unknown = set(only) - set(ANCHOR_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown anchor options {sorted(unknown)}: {list(ANCHOR_OPTIONS)}")
+        fields: dict = {}
+        for group in only or ANCHOR_OPTIONS:
+            fields |= ANCHOR_OPTIONS[group]
+        return cls(**(fields | overrides))
+
+
+# Each difference of the legacy robot from the anchor's, as the settings that remove it.
+ANCHOR_OPTIONS: dict[str, dict] = {
+    "servo": {"servo": "velocity", "servo_gain": ANCHOR_SERVO_GAIN, "servo_max_velocity": 7.0},
+    "friction": {"link_friction": 0.5},
+    "geometry": {"geometry": "pexod"},
+    "protocol": {"protocol": "settle_then_act"},
+    "smoothing": {"smoothing": "centred21"},
+}
 
 
 @dataclass(frozen=True)
@@ -59,6 +119,13 @@ class Rollout:
     @property
     def outcome(self) -> np.ndarray:
         return np.array([self.dx, self.dy, self.dyaw])
+
+
+@dataclass
+class _Flags:
+    flipped: bool = False
+    body_contact: bool = False
+    collision: bool = False
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
@@ -95,7 +162,7 @@ class HexapodWorld:
     def _build_world(self, spec: ConditionSpec) -> None:
         c = self.client
         pb.resetSimulation(physicsClientId=c)
-        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setGravity(0, 0, -self.settings.gravity, physicsClientId=c)
         pb.setPhysicsEngineParameter(
             fixedTimeStep=self.settings.timestep,
             numSolverIterations=self.settings.solver_iterations,
@@ -121,7 +188,7 @@ class HexapodWorld:
 
     def _load_robot(self, spec: ConditionSpec) -> None:
         c = self.client
-        text = hexapod_urdf(HexapodGeometry.for_condition(spec))
+        text = hexapod_urdf(HexapodGeometry.for_condition(spec, self.settings.geometry))
         fd, path = tempfile.mkstemp(suffix=".urdf")
         try:
             with os.fdopen(fd, "w") as f:
@@ -146,11 +213,14 @@ class HexapodWorld:
         self._joints = joints
         self._leg_of_row = self._rows // 3
         for link in range(-1, pb.getNumJoints(self._robot, physicsClientId=c)):
-            pb.changeDynamics(self._robot, link, lateralFriction=1.0, physicsClientId=c)
-        for j in joints:
             pb.changeDynamics(
-                self._robot, j, maxJointVelocity=HexapodGeometry().velocity, physicsClientId=c
+                self._robot, link, lateralFriction=self.settings.link_friction, physicsClientId=c
             )
+        if self.settings.servo == "position":
+            for j in joints:
+                pb.changeDynamics(
+                    self._robot, j, maxJointVelocity=HexapodGeometry().velocity, physicsClientId=c
+                )
         # Disable the default velocity motors so passive legs really are unpowered.
         pb.setJointMotorControlArray(
             self._robot, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=c
@@ -211,11 +281,15 @@ class HexapodWorld:
         return pb.getMatrixFromQuaternion(orn)[8]
 
     # --- rollouts ----------------------------------------------------------------------------
-    def rollout(self, params: np.ndarray) -> Rollout:
-        """Run one policy (36 parameters) from the current state; returns its outcome."""
-        table = joint_table(params)[self._rows]
+    def rollout(self, params: np.ndarray, on_step: Callable[[int], None] | None = None) -> Rollout:
+        """Run one policy (36 parameters) from the current state; returns its outcome.
+
+        ``on_step(step)``, if given, is called after every physics step of the action (the
+        settle's and the policy's, numbered from 0), e.g. to take pictures.
+        """
+        table = joint_table(params, self.settings.smoothing)[self._rows]
         table[self._blocked] = 0.0
-        return self._run(table)
+        return self._run(table, on_step)
 
     def rollout_from_reset(
         self, params: np.ndarray, pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -223,22 +297,80 @@ class HexapodWorld:
         self.reset(pose)
         return self.rollout(params)
 
-    def _run(self, table: np.ndarray) -> Rollout:
-        c, s = self.client, self.settings
-        robot, joints = self._robot, self._joints
-        powered = [j for j, on in zip(joints, self._powered, strict=True) if on]
-        forces = list(self._forces[self._powered])
+    def _run(self, table: np.ndarray, on_step: Callable[[int], None] | None = None) -> Rollout:
+        s = self.settings
         ptable = table[self._powered]
-        start = self.pose()
         n_policy = round(s.policy_duration / s.timestep)
-        n_total = n_policy + round(s.settle_duration / s.timestep)
-        flipped = body_contact = collision = False
-        # pybullet's position motor drives the joint at kp * error / dt (clipped to the joint's
-        # maximum velocity), so kp = servo_gain * dt is a velocity servo independent of dt.
+        n_settle = round(s.settle_duration / s.timestep)
+        flags = _Flags()
+        if s.protocol == "settle_then_act":
+            self._drive(None, n_settle, 0, flags, on_step)
+            start = self.pose()
+            self._drive(ptable, n_policy, n_settle, flags, on_step)
+        else:
+            start = self.pose()
+            self._drive(ptable, n_policy, 0, flags, on_step)
+            self._drive(None, n_settle, n_policy, flags, on_step)
+        end = self.pose()
+        flipped = flags.flipped or self._up_z() < 0.0
+        nonfinite = not all(math.isfinite(v) for v in end)
+        if nonfinite:
+            dx = dy = dyaw = float("nan")
+        else:
+            wx, wy = end[0] - start[0], end[1] - start[1]
+            cy, sy = math.cos(start[2]), math.sin(start[2])
+            dx, dy = cy * wx + sy * wy, -sy * wx + cy * wy
+            dyaw = float(wrap_angle(end[2] - start[2]))
+        return Rollout(
+            dx, dy, dyaw, start, end, flipped, flags.body_contact, nonfinite, flags.collision
+        )
+
+    def _drive(
+        self,
+        ptable: np.ndarray | None,
+        n: int,
+        step0: int,
+        flags: _Flags,
+        on_step: Callable[[int], None] | None = None,
+    ) -> None:
+        """``n`` physics steps following ``ptable`` (powered rows; None: hold the neutral pose).
+
+        Column ``floor(100 t) mod 100`` of the table applies at time t since this phase's
+        start; ``step0`` (steps already run in this rollout) keeps the flip / contact checks
+        on one grid across phases.
+
+        Both servos use pybullet's position motor, which inside every physics step drives the
+        joint at velocity kp * error / dt (kd = 1): with kp = servo_gain * dt that is a velocity
+        servo of gain servo_gain, independent of dt. The "velocity" servo (the anchor's law,
+        clip(servo_gain * error, +/- servo_max_velocity), recomputed every step) also sets the
+        motor's velocity clamp; benchmarks/anchor.py (4) checks it against the anchor's own
+        way (velocity motors set from the joint positions before every step): the same outcomes
+        to the level of contact chaos, with two API calls per target change, not per step.
+        """
+        c, s = self.client, self.settings
+        robot = self._robot
+        powered = [j for j, on in zip(self._joints, self._powered, strict=True) if on]
+        forces = list(self._forces[self._powered])
         gains = [s.servo_gain * s.timestep] * len(powered)
+        extra = {}
+        if s.servo == "velocity" and powered:
+            extra = {"velocityGains": [1.0] * len(powered)}
+            for j, f in zip(powered, forces, strict=True):
+                # The clamp persists in the motor; later array calls keep it.
+                pb.setJointMotorControl2(
+                    robot,
+                    j,
+                    pb.POSITION_CONTROL,
+                    targetPosition=0.0,
+                    force=f,
+                    positionGain=gains[0],
+                    velocityGain=1.0,
+                    maxVelocity=s.servo_max_velocity,
+                    physicsClientId=c,
+                )
         last_col = -1
-        for step in range(n_total):
-            col = int(step * s.timestep * N_SAMPLES) % N_SAMPLES if step < n_policy else -2
+        for k in range(n):
+            col = int(k * s.timestep * N_SAMPLES) % N_SAMPLES if ptable is not None else -2
             if col != last_col and powered:
                 target = ptable[:, col] if col >= 0 else np.zeros(len(powered))
                 pb.setJointMotorControlArray(
@@ -249,31 +381,23 @@ class HexapodWorld:
                     forces=forces,
                     positionGains=gains,
                     physicsClientId=c,
+                    **extra,
                 )
                 last_col = col
             pb.stepSimulation(physicsClientId=c)
-            if step % s.check_every == 0:
+            if on_step is not None:
+                on_step(step0 + k)
+            if (step0 + k) % s.check_every == 0:
                 if self._up_z() < 0.0:
-                    flipped = True
-                if not body_contact and pb.getContactPoints(
+                    flags.flipped = True
+                if not flags.body_contact and pb.getContactPoints(
                     robot, self._ground, -1, -1, physicsClientId=c
                 ):
-                    body_contact = True
-                if self._wall_ids and not collision:
-                    collision = any(
+                    flags.body_contact = True
+                if self._wall_ids and not flags.collision:
+                    flags.collision = any(
                         pb.getContactPoints(robot, w, physicsClientId=c) for w in self._wall_ids
                     )
-        end = self.pose()
-        flipped = flipped or self._up_z() < 0.0
-        nonfinite = not all(math.isfinite(v) for v in end)
-        if nonfinite:
-            dx = dy = dyaw = float("nan")
-        else:
-            wx, wy = end[0] - start[0], end[1] - start[1]
-            cy, sy = math.cos(start[2]), math.sin(start[2])
-            dx, dy = cy * wx + sy * wy, -sy * wx + cy * wy
-            dyaw = float(wrap_angle(end[2] - start[2]))
-        return Rollout(dx, dy, dyaw, start, end, flipped, body_contact, nonfinite, collision)
 
     def bare_steps(self, n: int) -> None:
         """``n`` physics steps with no control calls (the benchmark's reference loop)."""

@@ -1,0 +1,141 @@
+"""Synthetic experiences from the seed's linear model (eq. 15), for tests and benchmarks."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clusterte.priors import D_OUT, Experience
+
+__all__ = ["SyntheticProblem", "synthetic_problem"]
+
+
+@dataclass
+class SyntheticProblem:
+    """Data from the seed's linear model (eq. 15), for tests and benchmarks.
+
+    Parameters
+    ----------
+    features : array of shape (K, 2)
+        Policy descriptors in [-1, 1]^2.
+    intact : array of shape (K, 3)
+        Intact outcomes.
+    vectors : array of shape (3, r, K)
+        SVD basis of the simulated shifts.
+    singular_values : array of shape (3, min(M, K))
+    sim_outcomes : array of shape (M, K, 3)
+    experiences : list of E Experience
+    labels : int array of shape (E,)
+        Hidden cluster of each experience.
+    cluster_outcomes : array of shape (C, K, 3)
+        Noise-free outcomes of the hidden situations.
+    """
+
+    features: np.ndarray
+    intact: np.ndarray
+    vectors: np.ndarray
+    singular_values: np.ndarray
+    sim_outcomes: np.ndarray
+    experiences: list[Experience] = field(default_factory=list)
+    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cluster_outcomes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+
+
+def synthetic_problem(
+    n_policies: int = 300,
+    n_sim: int = 12,
+    n_clusters: int = 4,
+    per_cluster: int | Sequence[int] = 15,
+    n_obs: tuple[int, int] = (15, 20),
+    env_dim: int = 4,
+    rank: int | None = None,
+    env_scale: float = 0.1,
+    noise: float = 0.02,
+    seed: int = 0,
+) -> SyntheticProblem:
+    """Generate outcomes ``x_d = beta_d(pi)^T eps + beta0_d(pi) + eps0_d + c_d`` (seed eq. 15).
+
+    ``beta`` (per policy, ``env_dim`` per dimension) and ``beta0`` are smooth random functions
+    of the 2-D policy descriptor; the intact robot has ``eps = 0, eps0 = 0``. ``n_sim``
+    simulated conditions and ``n_clusters`` hidden situations draw independent ``eps ~
+    N(0, env_scale^2 I)`` and ``eps0 ~ N(0, (env_scale / 3)^2)``. The basis is the SVD of the
+    simulated shifts per dimension (rank ``rank``, default ``min(n_sim, env_dim + 1)``).
+    Each experience executes policies drawn uniformly from the repertoire and observes the
+    hidden situation's outcome plus N(0, noise^2) noise; lengths are uniform in ``n_obs``
+    (inclusive).
+
+    Parameters
+    ----------
+    n_policies : int, default=300
+        K.
+    n_sim : int, default=12
+        M simulated conditions.
+    n_clusters : int, default=4
+        C hidden situations.
+    per_cluster : int or sequence of C int, default=15
+        Experiences per hidden situation.
+    n_obs : tuple of 2 int, default=(15, 20)
+        Range of observations per experience.
+    env_dim : int, default=4
+    rank : int, optional
+    env_scale : float, default=0.1
+    noise : float, default=0.02
+    seed : int, default=0
+
+    Returns
+    -------
+    SyntheticProblem
+    """
+    rng = np.random.default_rng(seed)
+    K, h = n_policies, env_dim
+    X = rng.uniform(-1.0, 1.0, size=(K, 2))
+
+    def smooth(n_fun: int) -> np.ndarray:  # (K, n_fun) random smooth functions of X
+        W = rng.normal(0.0, 1.5, size=(n_fun, 3, 2))
+        ph = rng.uniform(0, 2 * np.pi, size=(n_fun, 3))
+        amp = rng.normal(0.0, 1.0, size=(n_fun, 3)) / np.sqrt(3)
+        return np.einsum("fj,kfj->kf", amp, np.sin(np.einsum("fjq,kq->kfj", W, X) + ph))
+
+    beta = smooth(D_OUT * h).reshape(K, D_OUT, h)
+    intact = 0.3 * smooth(D_OUT) + np.array([0.05, 0.0, 0.0])
+
+    def outcome(eps: np.ndarray, eps0: np.ndarray) -> np.ndarray:
+        return intact + np.einsum("kdh,dh->kd", beta, eps) + eps0
+
+    def draw_env() -> tuple[np.ndarray, np.ndarray]:
+        return (
+            rng.normal(0.0, env_scale, size=(D_OUT, h)),
+            rng.normal(0.0, env_scale / 3.0, size=D_OUT),
+        )
+
+    sim = np.stack([outcome(*draw_env()) for _ in range(n_sim)]) if n_sim else np.zeros((0, K, 3))
+    r = min(n_sim, h + 1) if rank is None else int(rank)
+    vectors = np.zeros((D_OUT, r, K))
+    svals = np.zeros((D_OUT, min(n_sim, K)))
+    for d in range(D_OUT):
+        if n_sim:
+            _, s, Vt = np.linalg.svd(sim[:, :, d] - intact[:, d], full_matrices=False)
+            vectors[d] = Vt[:r]
+            svals[d] = s
+    truth = np.stack([outcome(*draw_env()) for _ in range(n_clusters)])
+    sizes = [per_cluster] * n_clusters if np.isscalar(per_cluster) else list(per_cluster)
+    exps, labels = [], []
+    for c, size in enumerate(sizes):
+        for _ in range(int(size)):
+            n = int(rng.integers(n_obs[0], n_obs[1] + 1))
+            p = rng.integers(0, K, size=n)
+            y = truth[c, p] + rng.normal(0.0, noise, size=(n, D_OUT))
+            exps.append(Experience(f"exp{len(exps):05d}", p, y))
+            labels.append(c)
+    return SyntheticProblem(
+        features=X,
+        intact=intact,
+        vectors=vectors,
+        singular_values=svals,
+        sim_outcomes=sim,
+        experiences=exps,
+        labels=np.array(labels, dtype=np.int64),
+        cluster_outcomes=truth,
+    )

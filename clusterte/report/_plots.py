@@ -1,0 +1,338 @@
+"""Figures of the report; each function returns a figure and leaves saving to the caller."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+
+from clusterte.plotting import plt
+from clusterte.report._metrics import (
+    EPISODE_KEYS,
+    METHOD_ORDER,
+    REFERENCE,
+    _fractions,
+    _mean,
+    _order_methods,
+    _order_test_sets,
+    _to_bool,
+    main_fraction,
+    prediction_error_by_index,
+)
+from clusterte.report._stats import bootstrap_ci
+
+__all__ = [
+    "plot_cluster_weights",
+    "plot_collab_curve",
+    "plot_learning_curves",
+    "plot_paths",
+    "plot_prediction_error",
+]
+
+
+def _method_colors(methods: Iterable[str]) -> dict[str, Any]:
+    cmap = plt.get_cmap("tab10")
+    names = list(METHOD_ORDER) + sorted(m for m in set(methods) if m not in METHOD_ORDER)
+    return {m: cmap(i % 10) for i, m in enumerate(names)}
+
+
+def _empty_figure(message: str) -> Figure:
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes)
+    ax.set_axis_off()
+    return fig
+
+
+def _subplots(n: int, width: float = 5.0, height: float = 4.0, ncols_max: int = 3):
+    ncols = min(n, ncols_max)
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.set_axis_off()
+    return fig, flat[:n]
+
+
+def _cumulative_reached(df: pd.DataFrame, horizon: int) -> np.ndarray:
+    """(episodes, horizon) cumulative targets reached after each action index."""
+    curves = []
+    for _, ep in df.groupby(list(EPISODE_KEYS), sort=True):
+        ep = ep.sort_values("step")
+        c = np.zeros(horizon)
+        steps = ep["step"].astype(int).to_numpy()
+        np.add.at(c, steps[steps < horizon], _to_bool(ep["reached"])[steps < horizon])
+        curves.append(np.cumsum(c))
+    return np.array(curves).reshape(-1, horizon)
+
+
+def plot_learning_curves(actions: pd.DataFrame, n_targets: int) -> Figure:
+    """Cumulative targets reached vs action index, one line per method (mean over cases).
+
+    One subplot per test set (the reference set is drawn as a dashed 'intact' line inside each
+    test set's subplot, over the reference episodes of that set's cases).  An episode that ended
+    keeps its final count.
+
+    Parameters
+    ----------
+    actions : DataFrame
+        The actions frame (largest fleet fraction used).
+    n_targets : int
+        Targets per episode (the y-axis limit).
+
+    Returns
+    -------
+    Figure
+    """
+    df = main_fraction(actions)
+    test_sets = [t for t in _order_test_sets(df["test_set"].unique()) if t != REFERENCE]
+    if df.empty or not test_sets:
+        return _empty_figure("no episodes")
+    horizon = int(df["step"].max()) + 1
+    colors = _method_colors(df["method"].unique())
+    ref = df[df["test_set"] == REFERENCE]
+    fig, axes = _subplots(len(test_sets))
+    x = np.arange(1, horizon + 1)
+    for ax, ts in zip(axes, test_sets, strict=True):
+        sub = df[df["test_set"] == ts]
+        for m in _order_methods(sub["method"].unique()):
+            curves = _cumulative_reached(sub[sub["method"] == m], horizon)
+            ax.plot(x, curves.mean(axis=0), color=colors[m], label=f"{m} (n={len(curves)})")
+        r = ref[ref["case"].isin(sub["case"].unique())]
+        if len(r):
+            curves = _cumulative_reached(r, horizon)
+            ax.plot(x, curves.mean(axis=0), "k--", label=f"intact reference (n={len(curves)})")
+        ax.axhline(n_targets, color="grey", lw=0.8, ls=":")
+        ax.set_ylim(0, n_targets * 1.05)
+        ax.set_xlabel("actions executed")
+        ax.set_ylabel("targets reached (mean over cases)")
+        ax.set_title(f"test set: {ts}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_prediction_error(actions: pd.DataFrame) -> Figure:
+    """Prediction error of the executed action by action index, one line per method (log-y).
+
+    Late indices average only the episodes still running there (fast finishers drop out).
+
+    Parameters
+    ----------
+    actions : DataFrame
+        The actions frame (largest fleet fraction used).
+
+    Returns
+    -------
+    Figure
+    """
+    err = prediction_error_by_index(actions)
+    if err.empty:
+        return _empty_figure("no valid actions")
+    test_sets = _order_test_sets(err["test_set"].unique())
+    colors = _method_colors(err["method"].unique())
+    fig, axes = _subplots(len(test_sets))
+    for ax, ts in zip(axes, test_sets, strict=True):
+        sub = err[err["test_set"] == ts]
+        for m in _order_methods(sub["method"].unique()):
+            s = sub[sub["method"] == m]
+            y = s["error"].clip(lower=1e-6)
+            ax.plot(s["action_index"] + 1, y, color=colors[m], label=m)
+        ax.set_yscale("log")
+        ax.set_xlabel("action index")
+        ax.set_ylabel("|predicted − observed| (m), mean over cases")
+        ax.set_title(f"test set: {ts}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_cluster_weights(actions: pd.DataFrame, method: str = "proposed") -> Figure:
+    """``top_weight`` vs step for each case (thin lines) plus the mean, per test set.
+
+    Parameters
+    ----------
+    actions : DataFrame
+        The actions frame (largest fleet fraction used), with ``top_weight``.
+    method : str, default="proposed"
+
+    Returns
+    -------
+    Figure
+    """
+    df = main_fraction(actions)
+    df = df[df["method"] == method]
+    if df.empty:
+        return _empty_figure(f"no episodes of {method!r}")
+    test_sets = _order_test_sets(df["test_set"].unique())
+    fig, axes = _subplots(len(test_sets))
+    for ax, ts in zip(axes, test_sets, strict=True):
+        sub = df[df["test_set"] == ts]
+        table = sub.pivot_table(
+            index="step", columns="case", values="top_weight", aggfunc="mean"
+        ).sort_index()
+        for case in table.columns:
+            ax.plot(table.index + 1, table[case], color="C0", lw=0.6, alpha=0.35)
+        ax.plot(table.index + 1, table.mean(axis=1), color="k", lw=2, label="mean over cases")
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("action index")
+        ax.set_ylabel("largest component weight")
+        ax.set_title(f"{method}, test set: {ts} ({table.shape[1]} cases)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _bounds(bounds) -> tuple[tuple[float, float, float, float], tuple]:
+    if all(hasattr(bounds, a) for a in ("xmin", "xmax", "ymin", "ymax")):
+        box = (bounds.xmin, bounds.xmax, bounds.ymin, bounds.ymax)
+        return tuple(float(v) for v in box), tuple(getattr(bounds, "obstacles", ()))
+    xmin, xmax, ymin, ymax = (float(v) for v in bounds)
+    return (xmin, xmax, ymin, ymax), ()
+
+
+def plot_paths(actions: pd.DataFrame, case: str, bounds, *, target_radius: float = 0.25) -> Figure:
+    """Top-down paths on one case, one subplot per method (largest fleet fraction).
+
+    Each action is a segment start → end; collisions are red crosses; targets are circles of
+    radius ``target_radius`` (green if that method reached them), numbered in order.  A
+    reference episode on the case gets its own '(reference)' subplot.
+
+    Parameters
+    ----------
+    actions : DataFrame
+        The actions frame (with ``target_x``, ``target_y``, ``start_x``, ``start_y``,
+        ``end_x``, ``end_y``).
+    case : str
+    bounds : sequence of 4 float or Arena
+        ``(xmin, xmax, ymin, ymax)`` or an object with those attributes (e.g. an
+        :class:`~clusterte.adapt.mcts.Arena`, whose obstacles are drawn too).
+    target_radius : float, default=0.25
+        Radius of the drawn targets; pass the configured one (``cfg.arena.target_radius``).
+        An ``Arena``'s own ``target_radius`` is not used.
+
+    Returns
+    -------
+    Figure
+    """
+    (xmin, xmax, ymin, ymax), obstacles = _bounds(bounds)
+    df = main_fraction(actions[actions["case"] == case])
+    if df.empty:
+        return _empty_figure(f"no episodes on case {case!r}")
+    targets = df.groupby("target_index")[["target_x", "target_y"]].first().sort_index()
+    panels = []
+    for ts in _order_test_sets(df["test_set"].unique()):
+        for m in _order_methods(df.loc[df["test_set"] == ts, "method"].unique()):
+            panels.append((ts, m))
+    colors = _method_colors(df["method"].unique())
+    fig, axes = _subplots(len(panels), width=4.0, height=4.0, ncols_max=4)
+    for ax, (ts, m) in zip(axes, panels, strict=True):
+        ep = df[(df["test_set"] == ts) & (df["method"] == m)].sort_values("step")
+        reached = set(ep.loc[_to_bool(ep["reached"]), "target_index"].astype(int))
+        ax.add_patch(Rectangle((xmin, ymin), xmax - xmin, ymax - ymin, fill=False, lw=2, color="k"))
+        for cx, cy, hx, hy in obstacles:
+            ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="grey", alpha=0.6))
+        for ti, row in targets.iterrows():
+            ok = int(ti) in reached
+            ax.add_patch(
+                Circle(
+                    (row["target_x"], row["target_y"]),
+                    target_radius,
+                    fill=True,
+                    alpha=0.25,
+                    color="tab:green" if ok else "tab:grey",
+                )
+            )
+            ax.annotate(
+                str(int(ti)),
+                (row["target_x"], row["target_y"]),
+                ha="center",
+                va="center",
+                fontsize=8,
+            )
+        n = len(ep)
+        xs = np.column_stack([ep["start_x"], ep["end_x"], np.full(n, np.nan)]).ravel()
+        ys = np.column_stack([ep["start_y"], ep["end_y"], np.full(n, np.nan)]).ravel()
+        ax.plot(xs, ys, "-", color=colors[m], lw=1.2)
+        ax.plot(ep["end_x"], ep["end_y"], ".", color=colors[m], ms=3)
+        if n:
+            ax.plot(ep["start_x"].iloc[0], ep["start_y"].iloc[0], "k^", ms=6)
+        hit = _to_bool(ep["collision"])
+        if hit.any():
+            ax.plot(ep.loc[hit, "end_x"], ep.loc[hit, "end_y"], "rx", ms=6)
+        pad = 0.1 * max(xmax - xmin, ymax - ymin)
+        ax.set_xlim(xmin - pad, xmax + pad)
+        ax.set_ylim(ymin - pad, ymax + pad)
+        ax.set_aspect("equal")
+        label = f"{m} (reference)" if ts == REFERENCE else m
+        ax.set_title(f"{label}: {len(reached)}/{len(targets)} in {n} actions", fontsize=9)
+    fig.suptitle(f"case {case}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_collab_curve(
+    episodes: pd.DataFrame,
+    proposed: str = "proposed",
+    reference_method: str = "rte",
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> Figure:
+    """``proposed``'s actions per target (mean, bootstrap CI) vs fleet fraction, per test set,
+    with ``reference_method``'s mean (largest fraction) as a dashed horizontal line.
+
+    Parameters
+    ----------
+    episodes : DataFrame
+        Output of :func:`~clusterte.report.episode_metrics`, all fleet fractions.
+    proposed : str, default="proposed"
+    reference_method : str, default="rte"
+    n_boot : int, default=2000
+    seed : int, default=0
+
+    Returns
+    -------
+    Figure
+    """
+    rng = np.random.default_rng(seed)
+    prop = episodes[episodes["method"] == proposed]
+    prop = prop[prop["test_set"] != REFERENCE]
+    if prop.empty:
+        return _empty_figure(f"no episodes of {proposed!r}")
+    test_sets = _order_test_sets(prop["test_set"].unique())
+    fig, axes = _subplots(len(test_sets))
+    for ax, ts in zip(axes, test_sets, strict=True):
+        sub = prop[prop["test_set"] == ts].assign(_f=_fractions(prop[prop["test_set"] == ts]))
+        xs, means, lo, hi = [], [], [], []
+        for f, g in sub.groupby("_f", sort=True):
+            v = g["actions_per_target"].astype(float).to_numpy()
+            a, b = bootstrap_ci(v, n_boot, rng)
+            xs.append(f)
+            means.append(_mean(v))
+            lo.append(a)
+            hi.append(b)
+        means_a = np.array(means)
+        err = np.vstack([means_a - np.array(lo), np.array(hi) - means_a])
+        ax.errorbar(
+            xs, means, yerr=err, fmt="o-", capsize=4, color="C0", label=f"{proposed} (95% CI)"
+        )
+        ref = main_fraction(
+            episodes[(episodes["method"] == reference_method) & (episodes["test_set"] == ts)]
+        )
+        if len(ref):
+            ax.axhline(
+                _mean(ref["actions_per_target"]),
+                color="C1",
+                ls="--",
+                label=f"{reference_method} mean",
+            )
+        ax.set_xlabel("fraction of fleet experience used")
+        ax.set_ylabel("actions per target")
+        ax.set_title(f"test set: {ts}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,43 @@
+"""Every random stream of an experiment, named in one place.
+
+A stream is identified by the experiment seed and a purpose, so adding draws to one purpose
+never shifts another (condition draws use ``numpy.random.default_rng([seed, stream, k])``, see
+:meth:`clusterte.sim.ConditionDistribution.draw`). The numbers below are part of the results:
+changing one changes every number downstream.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Draws of the simulated training conditions (design time).
+TRAIN_CONDITIONS = 0
+#: Draws of the held-out simulated conditions (basis scoring).
+HELDOUT_CONDITIONS = 1
+#: The fleet's hidden situations, robot k = draw k.
+FLEET_SITUATIONS = 10
+#: The seen test cases, case k = draw k of the fleet's world.
+TEST_SITUATIONS = 20
+
+_TARGETS = 7
+_EPISODE = 11
+
+
+def fleet_robot_seed(seed: int, robot_index: int) -> int:
+    """Seed of fleet robot ``robot_index`` (its targets and its planner)."""
+    return seed * 100003 + robot_index
+
+
+def test_case_seed(seed: int, case_index: int) -> int:
+    """Seed of test case ``case_index``: shared by every method (common random numbers)."""
+    return seed * 1_000_003 + 7919 * (case_index + 1)
+
+
+def targets_rng(job_seed: int) -> np.random.Generator:
+    """The generator of a robot's target sequence."""
+    return np.random.default_rng([job_seed, _TARGETS])
+
+
+def episode_rng(job_seed: int) -> np.random.Generator:
+    """The generator of a robot's planner during its episode."""
+    return np.random.default_rng([job_seed, _EPISODE])

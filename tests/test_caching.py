@@ -1,0 +1,148 @@
+"""Cache keys follow the code a stage runs: an edit re-runs exactly the stages it can change."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from tasks.caching import code_hash, content_key, module_closure
+
+
+def write(root: Path, rel: str, text: str) -> None:
+    path = root / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(textwrap.dedent(text))
+
+
+@pytest.fixture
+def tree(tmp_path: Path) -> Path:
+    """A miniature repository: two stages sharing a simulator, one of them also reporting."""
+    write(tmp_path, "clusterte/__init__.py", "")
+    write(tmp_path, "clusterte/sim/__init__.py", "from clusterte.sim.world import step\n")
+    write(tmp_path, "clusterte/sim/world.py", "def step(x):\n    return x + 1\n")
+    write(
+        tmp_path,
+        "clusterte/report.py",
+        '''
+        """Tables."""
+        def table(x):
+            """One row."""
+            return [x]  # a comment
+        ''',
+    )
+    write(tmp_path, "clusterte/config.py", "LIMIT = 3\n")
+    write(tmp_path, "tasks/__init__.py", "")
+    write(
+        tmp_path,
+        "tasks/evolve.py",
+        """
+        from typing import TYPE_CHECKING
+        from clusterte.sim import step
+        if TYPE_CHECKING:
+            from clusterte.config import LIMIT
+        """,
+    )
+    write(
+        tmp_path,
+        "tasks/evaluate.py",
+        """
+        import numpy
+        from clusterte import report
+        from clusterte.sim.world import step
+        """,
+    )
+    return tmp_path
+
+
+def hashes(root: Path) -> dict[str, str]:
+    return {m: code_hash(m, root) for m in ("tasks.evolve", "tasks.evaluate")}
+
+
+def test_closure_follows_imports_not_type_checking(tree):
+    assert set(module_closure("tasks.evolve", tree)) == {
+        "tasks.evolve",
+        "clusterte.sim",
+        "clusterte.sim.world",
+    }
+    assert set(module_closure("tasks.evaluate", tree)) == {
+        "tasks.evaluate",
+        "clusterte",
+        "clusterte.report",
+        "clusterte.sim.world",
+    }
+
+
+def test_report_edit_reruns_only_the_stage_that_reports(tree):
+    before = hashes(tree)
+    write(tree, "clusterte/report.py", "def table(x):\n    return [x, x]\n")
+    after = hashes(tree)
+    assert after["tasks.evolve"] == before["tasks.evolve"]
+    assert after["tasks.evaluate"] != before["tasks.evaluate"]
+
+
+def test_simulator_edit_reruns_every_stage_that_simulates(tree):
+    before = hashes(tree)
+    write(tree, "clusterte/sim/world.py", "def step(x):\n    return x + 2\n")
+    after = hashes(tree)
+    assert after["tasks.evolve"] != before["tasks.evolve"]
+    assert after["tasks.evaluate"] != before["tasks.evaluate"]
+
+
+def test_docstrings_and_comments_are_not_code(tree):
+    before = hashes(tree)
+    write(
+        tree,
+        "clusterte/report.py",
+        '''
+        """Tables, now documented at length."""
+        def table(x):
+            """One row, as a list."""
+            # why: a list keeps the order
+            return [x]
+        ''',
+    )
+    assert hashes(tree) == before
+
+
+def test_type_only_import_does_not_count(tree):
+    before = hashes(tree)
+    write(tree, "clusterte/config.py", "LIMIT = 4\n")
+    assert hashes(tree) == before
+
+
+def test_real_stages_have_disjoint_concerns():
+    """On this repository: MAP-Elites does not run the report or the Gibbs sampler."""
+    evolve = module_closure("tasks.evolve")
+    assert "clusterte.sim.world" in evolve and "clusterte.qd.map_elites" in evolve
+    assert not {"clusterte.report", "clusterte.dp", "clusterte.config"} & set(evolve)
+    conditions = module_closure("tasks.conditions")
+    assert "clusterte.basis" not in conditions and "clusterte.report" not in conditions
+    evaluate = module_closure("tasks.evaluate")
+    assert "clusterte.report" in evaluate or any(
+        m.startswith("clusterte.report.") for m in evaluate
+    )
+
+
+def test_content_key_is_stable_and_sensitive():
+    from clusterte.config import ClusteringConfig
+
+    a = content_key(ClusteringConfig(), Path("x"), {"b": 1, "a": [1.5]})
+    assert a == content_key(ClusteringConfig(), Path("x"), {"a": [1.5], "b": 1})
+    assert a != content_key(ClusteringConfig(sweeps=11), Path("x"), {"b": 1, "a": [1.5]})
+    json.dumps(a)
+
+
+def test_provenance_line_says_whether_the_summary_moved(tmp_path):
+    from flows.provenance import compare_with_committed
+
+    summary = {"methods": {"seen": {"rte": {"actions_per_target": 5.05}}}, "provenance": {}}
+    committed = {**summary, "provenance": {"commit": "abc123"}}
+    (tmp_path / "quick-summary.json").write_text(json.dumps(committed))
+    assert "matches" in compare_with_committed(summary, "quick", tmp_path)
+    moved = {"methods": {"seen": {"rte": {"actions_per_target": 4.9}}}}
+    line = compare_with_committed(moved, "quick", tmp_path)
+    assert "DIFFERS" in line and "5.05 -> 4.9" in line and "abc123" in line
+    assert "no committed summary" in compare_with_committed(summary, "paper", tmp_path)
