@@ -9,7 +9,7 @@ lateral friction f; the blocked legs' parameters are zeroed, so they hold the ne
 
 (1) Agreement with the anchor. Every elite of every archive, from a reset at the origin, at our
     settings (physics: ``--timestep``, ``--iterations``, default 1/240 s and 30, our defaults):
-    legacy (today's defaults), the anchor's options all on (``SimSettings.anchor()``),
+    legacy (``SimSettings.legacy()``), the anchor's options all on (``SimSettings.anchor()``, the default),
     each switched on alone, each left out of the full set, and the full set at the anchor's own
     physics (dt 1/250 s, 50 solver iterations, g = 10). Measured as the anchor measures: the
     final body xy in the world frame. Per setting and archive: r(x), r(y) (Pearson, over elites
@@ -251,7 +251,9 @@ def compare(ours_xy: np.ndarray, ref_xy: np.ndarray, flipped: np.ndarray) -> dic
 
 
 def bench_agreement(args, archives: list[Archive]) -> dict:
-    rows = settings_rows(SimSettings(timestep=args.timestep, solver_iterations=args.iterations))
+    rows = settings_rows(
+        SimSettings.legacy(timestep=args.timestep, solver_iterations=args.iterations)
+    )
     out: dict = {"settings": {k: vars(v) for k, v in rows.items()}, "rows": {}, "per_elite": {}}
     runs: dict[str, dict[str, np.ndarray]] = {}
     for name, s in rows.items():
@@ -317,7 +319,7 @@ def bench_flips(args, archives: list[Archive]) -> dict:
         p = rep[[f"p{i:02d}" for i in range(36)]].to_numpy()
         pick = np.random.default_rng(0).permutation(len(p))[: args.condition_elites or len(p)]
         groups["repertoire_elites"] = p[np.sort(pick)]
-    settings = {"legacy": SimSettings(), "anchor": SimSettings.anchor()}
+    settings = {"legacy": SimSettings.legacy(), "anchor": SimSettings.anchor()}
     out: dict = {"conditions": [s.name for s in specs], "groups": {}}
     for gname, params in groups.items():
         if not len(params):
@@ -345,7 +347,7 @@ class AnchorCodePathWorld(HexapodWorld):
     """Our world, but the velocity servo the anchor's way: before every physics step, read the
     joint positions and set pybullet's velocity motors to clip(gain * error, +/- max)."""
 
-    def _drive(self, ptable, n, step0, flags) -> None:
+    def _drive(self, ptable, n, step0, flags, on_step=None) -> None:
         c, s, robot = self.client, self.settings, self._robot
         powered = [j for j, on in zip(self._joints, self._powered, strict=True) if on]
         forces = list(self._forces[self._powered])
@@ -428,7 +430,7 @@ def bench_magnitudes(args, archives: list[Archive]) -> dict:
     intact = [a for a in archives if a.spec.blocked_legs == () and a.spec.friction == 1.0]
     if intact:
         groups["anchor_elites"] = intact[0].params
-    settings = {"legacy": SimSettings(), "anchor": SimSettings.anchor()}
+    settings = {"legacy": SimSettings.legacy(), "anchor": SimSettings.anchor()}
     out: dict = {"motor_strength": list(MOTOR_STRENGTHS), "friction": list(FRICTIONS)}
     for gname, params in groups.items():
         t0 = time.perf_counter()
@@ -495,10 +497,11 @@ def print_table(headers: list[str], rows: list[list[str]]) -> None:
 
 def print_agreement(agr: dict, archives: list[Archive]) -> None:
     main = next((a.name for a in archives if a.name == "block_None_friction_1"), archives[0].name)
-    for key, title in (
-        (main, f"{main} (intact, the anchor's friction 1)"),
-        ("all", "all archives"),
-    ):
+    intact = main == "block_None_friction_1"
+    keys = [(main, f"{main} (intact, the anchor's friction 1)" if intact else main)]
+    if len(archives) > 1:
+        keys.append(("all", "all archives"))
+    for key, title in keys:
         n = agr["rows"]["legacy"][key]["n"]
         print(f"\n(1) agreement with the anchor's recorded outcomes: {title}, {n} elites")
         rows = []

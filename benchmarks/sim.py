@@ -101,9 +101,14 @@ def settings_for(timestep: float, iterations: int) -> SimSettings:
     return dataclasses.replace(BASE, timestep=timestep, solver_iterations=iterations)
 
 
-def base_settings(anchor: list[str] | None, assignments: list[str]) -> SimSettings:
-    """SimSettings from ``--anchor [GROUP ...]`` and ``--set FIELD=VALUE`` options."""
+def base_settings(
+    anchor: list[str] | None, assignments: list[str], legacy: bool = False
+) -> SimSettings:
+    """SimSettings from ``--legacy``, ``--anchor [GROUP ...]`` and ``--set FIELD=VALUE``."""
     fields: dict = {}
+    if legacy or anchor is not None:
+        fields = vars(SimSettings.legacy()).copy()
+        del fields["timestep"], fields["solver_iterations"]
     if anchor is not None:
         for group in anchor or ANCHOR_OPTIONS:
             if group not in ANCHOR_OPTIONS:
@@ -736,14 +741,17 @@ def main(argv: list[str] | None = None) -> int:
         nargs="*",
         default=None,
         metavar="GROUP",
-        help=f"the anchor's options: all, or some of {list(ANCHOR_OPTIONS)}",
+        help=f"the legacy robot with the anchor's options: all (the default robot), or some of {list(ANCHOR_OPTIONS)}",
+    )
+    ap.add_argument(
+        "--legacy", action="store_true", help="the legacy robot (before the anchor's model)"
     )
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--parts", default="1,2,3", help="which parts to run, e.g. 1 or 1,2")
     ap.add_argument("--workers", type=int, default=2, help="pool size for (1)'s outcomes")
     args = ap.parse_args(argv)
     global BASE
-    BASE = base_settings(args.anchor, args.set)
+    BASE = base_settings(args.anchor, args.set, args.legacy)
     parts = {int(p) for p in args.parts.split(",")}
     if args.quick:
         args.policies, args.repeats = min(args.policies, 16), 1

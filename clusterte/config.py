@@ -23,7 +23,7 @@ from clusterte.sim.conditions import (
     load_distribution,
     read_yaml,
 )
-from clusterte.sim.world import SimSettings
+from clusterte.sim.world import ANCHOR_SERVO_GAIN, SimSettings
 
 
 class _Section(BaseModel):
@@ -35,16 +35,17 @@ class SimConfig(_Section):
     solver_iterations: int = Field(30, ge=1, le=500)
     policy_duration: float = Field(3.0, gt=0, le=10)
     settle_duration: float = Field(1.0, ge=0, le=5)
-    servo_gain: float = Field(10.0, gt=0, le=200)
-    # The anchor's model, one difference per field (SimSettings documents them; defaults are
-    # the legacy robot; the anchor: servo velocity, servo_gain 31.83, link_friction 0.5,
-    # geometry pexod, protocol settle_then_act, smoothing centred21; docs/anchor.md).
-    servo: Literal["position", "velocity"] = "position"
+    # The anchor's pexod (APROL's pybullet model, docs/anchor.md): velocity servo of 31.83 /s
+    # clipped at 7 rad/s, links at friction 0.5, its segment shapes, settle first then act, 21
+    # centred smoothing taps. The legacy robot: servo "position", servo_gain 10, link_friction
+    # 1.0, geometry "legacy", protocol "act_then_settle", smoothing "legacy".
+    servo_gain: float = Field(ANCHOR_SERVO_GAIN, gt=0, le=200)
+    servo: Literal["position", "velocity"] = "velocity"
     servo_max_velocity: float = Field(7.0, gt=0, le=100)
-    link_friction: float = Field(1.0, gt=0, le=5)
-    geometry: Literal["legacy", "pexod"] = "legacy"
-    protocol: Literal["act_then_settle", "settle_then_act"] = "act_then_settle"
-    smoothing: Literal["legacy", "centred21"] = "legacy"
+    link_friction: float = Field(0.5, gt=0, le=5)
+    geometry: Literal["legacy", "pexod"] = "pexod"
+    protocol: Literal["act_then_settle", "settle_then_act"] = "settle_then_act"
+    smoothing: Literal["legacy", "centred21"] = "centred21"
     gravity: float = Field(9.81, gt=0, le=20)
 
     def settings(self) -> SimSettings:
@@ -58,7 +59,8 @@ class RepertoireConfig(_Section):
     batches: int = Field(40, ge=0)
     sigma_iso: float = Field(0.01, gt=0)
     sigma_line: float = Field(0.2, ge=0)
-    descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.6), (-0.6, 0.6))
+    # The anchor robot's reach: |xy| p95 1.23 m in 3 s (docs/anchor.md §5).
+    descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-1.3, 1.3), (-1.3, 1.3))
     checkpoint_every: int = Field(5, ge=1)
     cvt_samples: int = Field(20000, ge=100)
 
@@ -80,7 +82,8 @@ class KernelConfig(_Section):
 
     kind: Literal["matern52", "se"] = "matern52"
     lengthscale: float = Field(0.1, gt=0)
-    signal_var: tuple[float, float, float] = (0.01, 0.01, 0.1)
+    # Prior errors scale with the walk: (0.17 m)^2 for dx, dy, 1.75x the legacy robot's 0.1 m.
+    signal_var: tuple[float, float, float] = (0.03, 0.03, 0.1)
     noise_var: tuple[float, float, float] = (1e-4, 1e-4, 1e-3)
 
     @model_validator(mode="after")
@@ -91,12 +94,13 @@ class KernelConfig(_Section):
 
 
 class ArenaConfig(_Section):
-    bounds: tuple[float, float, float, float] = (-1.5, 1.5, -1.5, 1.5)
+    # Sized with the robot's reach (median walk 0.84 m per 3-s action).
+    bounds: tuple[float, float, float, float] = (-2.6, 2.6, -2.6, 2.6)
     obstacles: tuple[tuple[float, float, float, float], ...] = ()
     n_targets: int = Field(5, ge=1)
     max_actions_per_target: int = Field(10, ge=1)
     target_radius: float = Field(0.25, gt=0)
-    target_min_distance: float = Field(0.5, ge=0)
+    target_min_distance: float = Field(0.9, ge=0)
 
 
 class MCTSSettings(_Section):
@@ -109,7 +113,8 @@ class MCTSSettings(_Section):
 class RTEConfig(_Section):
     """RTE's GP: input = the 2-D intact descriptor, fixed isotropic SE kernel."""
 
-    kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.1)
+    # 0.18 m on the descriptor: 1.75x the legacy robot's 0.1 m, as its reach.
+    kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.18)
 
 
 class FleetConfig(_Section):

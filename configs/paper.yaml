@@ -9,12 +9,12 @@ repertoire:
   initial_random: 1000
   batch_size: 200
   batches: 1000
-  descriptor_bounds: [[-0.6, 0.6], [-0.6, 0.6]]
+  descriptor_bounds: [[-1.5, 1.5], [-1.5, 1.5]]  # the anchor's own archives: |x|, |y| <= 1.5 m
   checkpoint_every: 20
   cvt_samples: 100000
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 64, n_heldout: 16}
 basis: {explained_variance: 0.95}
-arena: {bounds: [-2.0, 2.0, -2.0, 2.0], n_targets: 10, max_actions_per_target: 20}
+arena: {bounds: [-3.5, 3.5, -3.5, 3.5], n_targets: 10, max_actions_per_target: 20, target_min_distance: 0.9}
 mcts: {iterations: 1000, max_depth: 10}
 fleet: {world: conditions/world.yaml, n_robots: 500, batch_size: 20, agent: auto}
 clustering: {sweeps: 30, burn_in: 5}

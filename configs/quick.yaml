@@ -2,19 +2,21 @@
 name: quick
 seed: 0
 workers: 2
-# 1/120 s with 30 solver iterations: 2.5x faster than the 1/240 s reference, correlation dx 0.92,
-# dy 0.83 on 200 random policies (benchmarks/sim.py); the library default is 1/240 s, 20 iterations.
-sim: {timestep: 0.008333333333333333, solver_iterations: 30}
+# 1/120 s with 50 solver iterations: the fastest setting agreeing with the 1/240 s, 50-iteration
+# reference at r >= 0.95 in dx and dy with the anchor's robot (0.973 / 0.969 on 100 random
+# policies, 1.96x faster; docs/anchor.md §4; 30 iterations: 0.959 / 0.924 at 2.5x).
+sim: {timestep: 0.008333333333333333, solver_iterations: 50}
 repertoire:
   niches: 400
   initial_random: 256
   batch_size: 64
   batches: 40
-  descriptor_bounds: [[-0.4, 0.4], [-0.4, 0.4]]  # measured reach: |dx|, |dy| <= 0.44 m after 2048 evaluations
+  descriptor_bounds: [[-1.3, 1.3], [-1.3, 1.3]]  # the anchor robot's reach: |xy| p95 1.23 m (docs/anchor.md §5)
   checkpoint_every: 4
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4}
 basis: {explained_variance: 0.9}
-arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
+# Scaled with the reach (median walk 0.84 m per action, 1.75x the legacy robot's 0.48 m).
+arena: {bounds: [-2.6, 2.6, -2.6, 2.6], n_targets: 4, max_actions_per_target: 8, target_min_distance: 0.9}
 mcts: {iterations: 200, max_depth: 5}
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}

@@ -69,7 +69,9 @@ def test_anchor_options_reproduce_the_anchors_elites():
     assert passes(a), a
 
 
-@pytest.mark.parametrize("settings", [SimSettings(), SimSettings.anchor("servo", "friction")])
+@pytest.mark.parametrize(
+    "settings", [SimSettings.legacy(), SimSettings.anchor("servo", "friction")]
+)
 def test_the_check_fails_without_the_anchor_model(settings):
     """The legacy robot (and a partial anchor model) must fail: the check can fail."""
     a = agreement(settings)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,9 @@ from clusterte.sim.urdf import HexapodGeometry, hexapod_urdf
 from clusterte.sim.world import ANCHOR_OPTIONS, HexapodWorld, SimSettings
 
 FAST = SimSettings(timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5)
+FAST_PHYSICS = SimpleNamespace(
+    timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5
+)
 FAST_ANCHOR = SimSettings.anchor(
     timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5
 )
@@ -140,7 +145,9 @@ def test_pexod_geometry_follows_the_published_shapes():
 
 
 def test_sim_settings_anchor_options_and_validation():
-    assert SimSettings.anchor("friction") == SimSettings(link_friction=0.5)
+    assert SimSettings.anchor("friction") == SimSettings.legacy(link_friction=0.5)
+    assert SimSettings() == SimSettings.anchor()  # the anchor's model is the default
+    assert SimSettings.legacy().servo == "position" and SimSettings.legacy().link_friction == 1.0
     full = SimSettings.anchor()
     for group in ANCHOR_OPTIONS.values():
         for k, v in group.items():
@@ -189,7 +196,9 @@ def test_forward_gait_walks_forward(world):
 @pytest.mark.parametrize(
     "spec",
     [
-        ConditionSpec(missing_legs=(2,)),
+        # The middle leg of a tripod: without the front-left leg (2) the anchor's stiffer servo
+        # keeps this gait at 93 % of its intact distance (legacy robot: under 80 %).
+        ConditionSpec(missing_legs=(1,)),
         ConditionSpec(missing_legs=(0, 3)),
         ConditionSpec(friction=0.1),
         ConditionSpec(motor_strength=0.02),
@@ -218,11 +227,20 @@ def test_payload_and_passive_leg_change_outcome(world):
 
 
 def test_reset_free_rollouts_continue_from_current_pose(world):
+    """Settle, then act: the next action starts where the robot came to rest after the last."""
     world.set_condition(ConditionSpec())
     first = world.rollout(forward_gait())
     second = world.rollout(forward_gait())
-    assert second.start_pose == pytest.approx(first.end_pose)
+    drift = np.hypot(*np.subtract(second.start_pose[:2], first.end_pose[:2]))
+    assert drift < 0.1  # the settle's drift after a walk (docs/anchor.md §8: median 3 cm)
     assert world.pose()[0] > first.end_pose[0] + 0.05
+
+
+def test_reset_free_legacy_protocol_starts_exactly_at_the_last_end():
+    with HexapodWorld(settings=SimSettings.legacy(**vars(FAST_PHYSICS))) as w:
+        w.set_condition(ConditionSpec())
+        first = w.rollout(forward_gait())
+        assert w.rollout(forward_gait()).start_pose == pytest.approx(first.end_pose)
 
 
 def test_rollout_from_reset_is_bit_identical_after_other_rollouts(world):

@@ -12,7 +12,8 @@ with the same protocol from a reset and reset-free (``SimSettings.protocol``):
   policy's start to its end, in the robot's frame at the policy's start.
 
 The anchor is APROL's pybullet pexod (docs/anchor.md); ``ANCHOR_OPTIONS`` lists the settings
-that make each of its differences, switchable one at a time. The defaults are the legacy model.
+that make each of its differences, switchable one at a time. The defaults are the anchor's model;
+``LEGACY_OPTIONS`` / ``SimSettings.legacy()`` give the robot of the first session.
 """
 
 from __future__ import annotations
@@ -47,18 +48,19 @@ class SimSettings:
     policy_duration: float = 3.0
     settle_duration: float = 1.0
     check_every: int = 10  # physics steps between flip / contact checks
-    servo_gain: float = 10.0  # joint velocity per radian of position error (1/s)
-    # The anchor's model, one difference per field (defaults: legacy; ANCHOR_OPTIONS: anchor).
-    # Joint velocity servo of gain servo_gain (1/s) on the position error, every physics step:
-    # "position" (legacy): the motor's velocity uncapped, the joint's own velocity clamped at
-    # 7 rad/s; "velocity" (the anchor's): the motor's target velocity clipped at
-    # +/- servo_max_velocity, the joint's velocity not clamped. (See HexapodWorld._drive.)
-    servo: Literal["position", "velocity"] = "position"
+    servo_gain: float = ANCHOR_SERVO_GAIN  # joint velocity per radian of position error (1/s)
+    # The anchor's model is the default, one difference from the legacy robot per field
+    # (LEGACY_OPTIONS undoes them). Joint velocity servo of gain servo_gain (1/s) on the
+    # position error, every physics step: "velocity" (the anchor's): the motor's target
+    # velocity clipped at +/- servo_max_velocity, the joint's velocity not clamped; "position"
+    # (legacy): the motor's velocity uncapped, the joint's own velocity clamped at 7 rad/s.
+    # (See HexapodWorld._drive.)
+    servo: Literal["position", "velocity"] = "velocity"
     servo_max_velocity: float = 7.0  # rad/s; the velocity servo's target clip
-    link_friction: float = 1.0  # the robot's links (Bullet multiplies it with the ground's)
-    geometry: Geometry = "legacy"  # segment shapes: see clusterte.sim.urdf
-    protocol: Literal["act_then_settle", "settle_then_act"] = "act_then_settle"
-    smoothing: Smoothing = "legacy"  # controller's square-wave smoothing: see controller
+    link_friction: float = 0.5  # the robot's links (Bullet multiplies it with the ground's)
+    geometry: Geometry = "pexod"  # segment shapes: see clusterte.sim.urdf
+    protocol: Literal["act_then_settle", "settle_then_act"] = "settle_then_act"
+    smoothing: Smoothing = "centred21"  # controller's square-wave smoothing: see controller
     gravity: float = 9.81  # m/s^2
 
     def __post_init__(self) -> None:
@@ -78,13 +80,24 @@ class SimSettings:
 
     @classmethod
     def anchor(cls, *only: str, **overrides) -> SimSettings:
-        """Settings with the anchor's options (all of them, or the groups named in ``only``)."""
+        """The legacy robot with the anchor's options: all of them (the defaults), or only the
+        groups named in ``only`` (e.g. ``anchor("servo")``: the legacy robot, anchor servo)."""
         unknown = set(only) - set(ANCHOR_OPTIONS)
         if unknown:
             raise ValueError(f"unknown anchor options {sorted(unknown)}: {list(ANCHOR_OPTIONS)}")
         fields: dict = {}
-        for group in only or ANCHOR_OPTIONS:
-            fields |= ANCHOR_OPTIONS[group]
+        for group in ANCHOR_OPTIONS:
+            fields |= (ANCHOR_OPTIONS if group in (only or ANCHOR_OPTIONS) else LEGACY_OPTIONS)[
+                group
+            ]
+        return cls(**(fields | overrides))
+
+    @classmethod
+    def legacy(cls, **overrides) -> SimSettings:
+        """The robot of the first session (before the anchor's model became the default)."""
+        fields: dict = {}
+        for group in LEGACY_OPTIONS.values():
+            fields |= group
         return cls(**(fields | overrides))
 
 
@@ -95,6 +108,15 @@ ANCHOR_OPTIONS: dict[str, dict] = {
     "geometry": {"geometry": "pexod"},
     "protocol": {"protocol": "settle_then_act"},
     "smoothing": {"smoothing": "centred21"},
+}
+
+# The same groups, as the legacy robot had them.
+LEGACY_OPTIONS: dict[str, dict] = {
+    "servo": {"servo": "position", "servo_gain": 10.0, "servo_max_velocity": 7.0},
+    "friction": {"link_friction": 1.0},
+    "geometry": {"geometry": "legacy"},
+    "protocol": {"protocol": "act_then_settle"},
+    "smoothing": {"smoothing": "legacy"},
 }
 
 

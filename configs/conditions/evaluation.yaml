@@ -1,5 +1,8 @@
 # Distribution of simulated evaluation conditions (DESIGN.md §3): sampled with the experiment
 # seed into M conditions for the SVD basis (plus held-out ones to score it). Covers every field.
+# Magnitudes for the anchor's pexod (docs/anchor.md §6): its torque limit binds below strength
+# ~0.2 (0.07: the walk changes by ~25 %, no flips); `friction` is the ground coefficient of the
+# anchor (the robot's links are 0.5, Bullet multiplies), and f <= 0.2 halves the walk or worse.
 conditions:
   - spec: {name: missing_one, missing_legs: [2]}
   - spec: {name: missing_rear_left, missing_legs: [0]}
@@ -12,10 +15,10 @@ conditions:
   - spec: {name: blocked_one, blocked_legs: [1]}
   - spec: {name: blocked_two, blocked_legs: [2, 5]}
   - spec: {name: passive_one, passive_legs: [4]}
-  - spec: {name: weak_motors, motor_strength: 0.025}
-    jitter: {motor_strength: 0.005}
-  - spec: {name: low_friction, friction: 0.3}
-    jitter: {friction: 0.1}
+  - spec: {name: weak_motors, motor_strength: 0.07}
+    jitter: {motor_strength: 0.02}
+  - spec: {name: low_friction, friction: 0.2}
+    jitter: {friction: 0.05}
   - spec: {name: high_friction, friction: 2.0}
     jitter: {friction: 0.3}
   - spec: {name: payload_offset, payload: {mass: 1.0, offset: [0.06, 0.05]}}

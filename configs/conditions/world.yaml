@@ -5,8 +5,8 @@ conditions:
   - spec: {name: missing_front_left, missing_legs: [2]}
   - spec: {name: missing_middle_right, missing_legs: [4]}
   - spec: {name: blocked_middle_left, blocked_legs: [1]}
-  - spec: {name: ice, friction: 0.25}
-    jitter: {friction: 0.05}
+  - spec: {name: ice, friction: 0.2}
+    jitter: {friction: 0.04}
   - spec: {name: heavy_offset_payload, payload: {mass: 1.5, offset: [-0.08, 0.06]}}
     jitter: {payload_mass: 0.2, payload_offset: 0.01}
   - spec: {name: slope, slope_deg: 10.0}
