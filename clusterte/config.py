@@ -59,8 +59,9 @@ class RepertoireConfig(_Section):
     batches: int = Field(40, ge=0)
     sigma_iso: float = Field(0.01, gt=0)
     sigma_line: float = Field(0.2, ge=0)
-    # The anchor robot's reach: |xy| p95 1.23 m in 3 s (docs/anchor.md §5).
-    descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-1.3, 1.3), (-1.3, 1.3))
+    # The reach a few thousand evaluations find (|dx|, |dy| <= 0.49 m at quick's 2816); the
+    # anchor robot's full repertoire reaches |xy| 1.23 m (p95; paper.yaml: +/- 1.5 m).
+    descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.6), (-0.6, 0.6))
     checkpoint_every: int = Field(5, ge=1)
     cvt_samples: int = Field(20000, ge=100)
 
@@ -82,8 +83,7 @@ class KernelConfig(_Section):
 
     kind: Literal["matern52", "se"] = "matern52"
     lengthscale: float = Field(0.1, gt=0)
-    # Prior errors scale with the walk: (0.17 m)^2 for dx, dy, 1.75x the legacy robot's 0.1 m.
-    signal_var: tuple[float, float, float] = (0.03, 0.03, 0.1)
+    signal_var: tuple[float, float, float] = (0.01, 0.01, 0.1)
     noise_var: tuple[float, float, float] = (1e-4, 1e-4, 1e-3)
 
     @model_validator(mode="after")
@@ -94,13 +94,12 @@ class KernelConfig(_Section):
 
 
 class ArenaConfig(_Section):
-    # Sized with the robot's reach (median walk 0.84 m per 3-s action).
-    bounds: tuple[float, float, float, float] = (-2.6, 2.6, -2.6, 2.6)
+    bounds: tuple[float, float, float, float] = (-1.5, 1.5, -1.5, 1.5)
     obstacles: tuple[tuple[float, float, float, float], ...] = ()
     n_targets: int = Field(5, ge=1)
     max_actions_per_target: int = Field(10, ge=1)
     target_radius: float = Field(0.25, gt=0)
-    target_min_distance: float = Field(0.9, ge=0)
+    target_min_distance: float = Field(0.5, ge=0)
 
 
 class MCTSSettings(_Section):
@@ -113,8 +112,7 @@ class MCTSSettings(_Section):
 class RTEConfig(_Section):
     """RTE's GP: input = the 2-D intact descriptor, fixed isotropic SE kernel."""
 
-    # 0.18 m on the descriptor: 1.75x the legacy robot's 0.1 m, as its reach.
-    kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.18)
+    kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.1)
 
 
 class FleetConfig(_Section):

@@ -11,12 +11,13 @@ repertoire:
   initial_random: 256
   batch_size: 64
   batches: 40
-  descriptor_bounds: [[-1.3, 1.3], [-1.3, 1.3]]  # the anchor robot's reach: |xy| p95 1.23 m (docs/anchor.md §5)
+  # Measured reach at this budget: |dx|, |dy| <= 0.49 m after 2816 evaluations (a +/- 1.3 m
+  # archive kept 54 elites, 13.5 % coverage); the anchor robot's full repertoire reaches 1.23 m.
+  descriptor_bounds: [[-0.5, 0.5], [-0.5, 0.5]]
   checkpoint_every: 4
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4}
 basis: {explained_variance: 0.9}
-# Scaled with the reach (median walk 0.84 m per action, 1.75x the legacy robot's 0.48 m).
-arena: {bounds: [-2.6, 2.6, -2.6, 2.6], n_targets: 4, max_actions_per_target: 8, target_min_distance: 0.9}
+arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}

@@ -8,12 +8,12 @@ repertoire:
   initial_random: 48
   batch_size: 16
   batches: 3
-  descriptor_bounds: [[-0.6, 0.6], [-0.6, 0.6]]
+  descriptor_bounds: [[-0.3, 0.3], [-0.3, 0.3]]
   checkpoint_every: 1
   cvt_samples: 2000
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 3, n_heldout: 1}
 basis: {rank: 2}
-arena: {bounds: [-1.75, 1.75, -1.75, 1.75], n_targets: 1, max_actions_per_target: 3, target_min_distance: 0.5}
+arena: {bounds: [-1.0, 1.0, -1.0, 1.0], n_targets: 1, max_actions_per_target: 3, target_min_distance: 0.3}
 mcts: {iterations: 30, max_depth: 3}
 fleet: {world: conditions/world.yaml, n_robots: 6, batch_size: 3, agent: rte}
 clustering: {sweeps: 3, burn_in: 1}

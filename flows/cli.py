@@ -71,14 +71,46 @@ def cmd_stage(stage: str):
     return run
 
 
+def _render_specs(path: str):
+    """One spec (a condition file), or every spec of a list or a distribution file."""
+    from clusterte.sim.conditions import (
+        load_condition,
+        load_condition_list,
+        load_distribution,
+        read_yaml,
+    )
+
+    data = read_yaml(path)
+    if isinstance(data, list):
+        return load_condition_list(path)
+    if isinstance(data, dict) and "conditions" in data:
+        return [c.spec for c in load_distribution(path).conditions]
+    return [load_condition(path)]
+
+
+def _contact_sheet(pngs: list[Path], out: Path, columns: int = 4) -> Path:
+    from PIL import Image, ImageDraw
+
+    images = [Image.open(p).convert("RGB") for p in pngs]
+    w, h = images[0].size
+    rows = -(-len(images) // columns)
+    sheet = Image.new("RGB", (columns * w, rows * (h + 20)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for i, (img, path) in enumerate(zip(images, pngs, strict=True)):
+        x, y = (i % columns) * w, (i // columns) * (h + 20)
+        sheet.paste(img, (x, y + 20))
+        draw.text((x + 6, y + 4), path.stem, fill="black")
+    sheet.save(out)
+    return out
+
+
 def cmd_render(args) -> int:
     import numpy as np
     import pandas as pd
 
-    from clusterte.sim.conditions import load_condition
     from clusterte.sim.render import render_rollout
 
-    spec = load_condition(args.condition)
+    specs = _render_specs(args.condition)
     if args.repertoire:
         rep = pd.read_parquet(args.repertoire)
         if not 0 <= args.policy < len(rep):
@@ -86,9 +118,23 @@ def cmd_render(args) -> int:
         params = rep[[f"p{i:02d}" for i in range(36)]].to_numpy()[args.policy]
     else:
         params = np.random.default_rng(args.policy).random(36)
-    out = Path(args.out or f"{spec.name}.png")
-    res = render_rollout(spec, params, out, out.with_suffix(".gif") if args.gif else None)
-    print(json.dumps(res, indent=2))
+    settings = _check_config(args.config).sim.settings() if args.config else None
+    if len(specs) == 1 and not args.out_dir:
+        spec = specs[0]
+        out = Path(args.out or f"{spec.name}.png")
+        gif = out.with_suffix(".gif") if args.gif else None
+        print(json.dumps(render_rollout(spec, params, out, gif, settings), indent=2))
+        return 0
+    out_dir = Path(args.out_dir or "renders")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pngs, results = [], {}
+    for spec in specs:
+        png = out_dir / f"{spec.name}.png"
+        gif = png.with_suffix(".gif") if args.gif else None
+        results[spec.name] = render_rollout(spec, params, png, gif, settings)
+        pngs.append(png)
+        print(f"{png}: {json.dumps(results[spec.name])}")
+    print(f"contact sheet: {_contact_sheet(pngs, out_dir / 'all_conditions.png')}")
     return 0
 
 
@@ -246,7 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
         "render", help="render a rollout of one policy under a condition to PNG (and GIF)"
     )
     d.add_argument(
-        "condition", help="condition spec YAML, e.g. configs/conditions/lf_missing_ice.yaml"
+        "condition",
+        help="condition spec YAML (e.g. configs/conditions/lf_missing_ice.yaml), or a list or "
+        "distribution of specs (e.g. configs/conditions/evaluation.yaml): one picture each",
     )
     d.add_argument(
         "--policy",
@@ -256,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--repertoire", help="repertoire.parquet (default: a random policy)")
     d.add_argument("--out", help="PNG path (default: <condition name>.png)")
+    d.add_argument(
+        "--out-dir",
+        help="for a list or distribution file: one PNG per condition and a contact sheet here "
+        "(default: renders/)",
+    )
+    d.add_argument("--config", help="use this config's sim settings (default: the library's)")
     d.add_argument("--gif", action="store_true", help="also write an animated GIF beside the PNG")
     d.set_defaults(func=cmd_render)
 

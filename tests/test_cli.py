@@ -90,3 +90,35 @@ def test_render_writes_png(tmp_path, repo):
         == 0
     )
     assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_render_a_list_of_conditions_writes_one_png_each_and_a_sheet(tmp_path, repo):
+    out = tmp_path / "renders"
+    novel = repo / "configs/conditions/novel.yaml"
+    assert (
+        main(
+            [
+                "render",
+                str(novel),
+                "--out-dir",
+                str(out),
+                "--config",
+                str(repo / "configs/smoke.yaml"),
+            ]
+        )
+        == 0
+    )
+    names = {p.stem for p in out.glob("*.png")}
+    assert names == {
+        "missing_diagonal",
+        "short_rear_right",
+        "passive_front_left_slippery",
+        "weak_downhill",
+        "all_conditions",
+    }
+    from PIL import Image
+
+    assert (
+        Image.open(out / "all_conditions.png").size[0]
+        == 4 * Image.open(out / "weak_downhill.png").size[0]
+    )
