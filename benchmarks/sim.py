@@ -21,10 +21,10 @@
     python benchmarks/sim.py [--quick] [--policies 200] [--repeats 3] \
         [--out benchmarks/results/sim.json]
 
-Every part runs at ``SimSettings()`` (the defaults) unless the model is set on the command line:
-``--anchor`` (the anchor's five options, docs/anchor.md; or ``--anchor servo friction`` for some
-of them) and ``--set FIELD=VALUE`` (any SimSettings field but timestep / solver_iterations, which
-(1) varies). ``--parts 1`` runs only (1); ``--workers`` sets (1)'s pool (default 2).
+Every part runs at ``SimSettings()`` (the defaults: the anchor's pexod, docs/anchor.md) unless
+the model is set on the command line: ``--legacy`` (the robot of the first session),
+``--anchor servo friction`` (the legacy robot with some of the anchor's options) and
+``--set FIELD=VALUE`` (any SimSettings field but timestep / solver_iterations, which (1) varies). ``--parts 1`` runs only (1); ``--workers`` sets (1)'s pool (default 2).
 """
 
 from __future__ import annotations
