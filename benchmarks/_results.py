@@ -1,11 +1,14 @@
-"""Shared by the benchmark scripts: write a results JSON atomically (temp file + rename)."""
+"""Shared by the benchmark scripts: strict-JSON results, written atomically (temp + rename)."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 
 def write_json_atomic(path: Path | str, obj: dict, **dump_kwargs) -> None:
@@ -21,3 +24,20 @@ def write_json_atomic(path: Path | str, obj: dict, **dump_kwargs) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def jsonable(x):
+    """Strict JSON: NaN / inf -> null, numpy scalars and arrays -> Python, paths -> str."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x

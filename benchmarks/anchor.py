@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _results import write_json_atomic  # noqa: E402
+from _results import jsonable, write_json_atomic  # noqa: E402
 
 from clusterte.sim.conditions import ConditionSpec, load_distribution  # noqa: E402
 from clusterte.sim.controller import N_SAMPLES  # noqa: E402
@@ -673,23 +673,9 @@ def main(argv: list[str] | None = None) -> int:
         "servo_code_path": sv,
         "total_seconds": time.perf_counter() - t_start,
     }
-    write_json_atomic(args.out, _jsonable(result), allow_nan=False)
+    write_json_atomic(args.out, jsonable(result), allow_nan=False)
     print(f"\nwrote {args.out} ({result['total_seconds']:.0f} s)")
     return 0
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 if __name__ == "__main__":

@@ -46,7 +46,7 @@ import pybullet as pb
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _results import write_json_atomic  # noqa: E402
+from _results import jsonable, write_json_atomic  # noqa: E402
 
 from clusterte.sim.conditions import ConditionSpec  # noqa: E402
 from clusterte.sim.controller import N_SAMPLES, joint_table  # noqa: E402
@@ -76,23 +76,6 @@ MIN_CONCLUSIVE_CEILING = 1.5  # below this the machine had no spare core: (3) sa
 
 
 # --- helpers -----------------------------------------------------------------------------------
-def _jsonable(x):
-    """Strict JSON: NaN / inf -> null, numpy scalars and arrays -> Python."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 # The model every part runs (set from the command line in main; default: SimSettings()).
 BASE = SimSettings()
 
@@ -810,7 +793,7 @@ def main(argv: list[str] | None = None) -> int:
         "overhead": ovh,
         "parallel": par,
     }
-    write_json_atomic(args.out, _jsonable(result), allow_nan=False)
+    write_json_atomic(args.out, jsonable(result), allow_nan=False)
     print(f"wrote {args.out}")
     return 0
 
