@@ -353,3 +353,15 @@ def test_every_shipped_condition_builds_a_loadable_urdf(repo):
                     os.unlink(path)
     finally:
         pb.disconnect(client)
+
+
+@pytest.mark.parametrize("settings", [FAST, SimSettings.legacy(**vars(FAST_PHYSICS))])
+def test_passive_leg_is_unpowered_whatever_ran_before(settings):
+    """Regression: a reused model kept the previous condition's motor on a now passive leg."""
+    passive = ConditionSpec(passive_legs=(4,), friction=0.8)
+    with HexapodWorld(passive, settings) as fresh:
+        expected = fresh.rollout_from_reset(forward_gait()).outcome
+    with HexapodWorld(ConditionSpec(), settings) as reused:
+        reused.rollout_from_reset(forward_gait())
+        reused.set_condition(passive)  # same body: the loaded model is reused
+        np.testing.assert_array_equal(reused.rollout_from_reset(forward_gait()).outcome, expected)

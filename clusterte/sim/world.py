@@ -254,6 +254,18 @@ class HexapodWorld:
         self._forces = np.where(np.isin(self._leg_of_row, spec.passive_legs), 0.0, effort)
         self._blocked = np.isin(self._leg_of_row, spec.blocked_legs)
         self._powered = self._forces > 0
+        # A joint keeps its last motor command: one powered under the previous condition of a
+        # reused model would still drive a now passive leg (results then depended on which
+        # condition a worker process ran before). Switch every unpowered motor off explicitly.
+        unpowered = [j for j, on in zip(self._joints, self._powered, strict=True) if not on]
+        if unpowered:
+            pb.setJointMotorControlArray(
+                self._robot,
+                unpowered,
+                pb.VELOCITY_CONTROL,
+                forces=[0.0] * len(unpowered),
+                physicsClientId=self.client,
+            )
 
     def set_condition(self, spec: ConditionSpec) -> None:
         """Switch to ``spec``, reusing the loaded model when the body is unchanged."""
