@@ -365,3 +365,24 @@ def test_passive_leg_is_unpowered_whatever_ran_before(settings):
         reused.rollout_from_reset(forward_gait())
         reused.set_condition(passive)  # same body: the loaded model is reused
         np.testing.assert_array_equal(reused.rollout_from_reset(forward_gait()).outcome, expected)
+
+
+def test_a_reused_world_gives_what_a_fresh_one_gives_for_every_condition(repo):
+    """What a pool worker does: one world, condition after condition. Nothing may leak."""
+    from clusterte.sim.conditions import load_condition_list, load_distribution
+
+    conditions = repo / "configs/conditions"
+    specs = [
+        c.spec
+        for f in ("evaluation.yaml", "world.yaml")
+        for c in load_distribution(conditions / f).conditions
+    ]
+    specs += load_condition_list(conditions / "novel.yaml")
+    params = np.random.default_rng(3).random((2, 36))
+    with HexapodWorld(ConditionSpec(), FAST) as reused:
+        for spec in specs:
+            reused.set_condition(spec)
+            got = [reused.rollout_from_reset(p).outcome for p in params]
+            with HexapodWorld(spec, FAST) as fresh:
+                want = [fresh.rollout_from_reset(p).outcome for p in params]
+            np.testing.assert_array_equal(got, want, err_msg=spec.name)
