@@ -9,11 +9,11 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
-from filelock import FileLock
 from mlflow.exceptions import MlflowException
 from prefect import flow
 
 from clusterte.config import ExperimentConfig, load_config
+from clusterte.model_store import ModelStore
 from flows.tracking import mlflow_run
 from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
 from tasks.caching import stage_key
@@ -49,7 +49,7 @@ def register(run, model: ClusterArtifact, name: str) -> str:
     store = str(model.model_dir.parent)
     tags = {"store": store, "store_version": str(model.version)}
     version = client.create_model_version(name, source, run_id=run.run_id, tags=tags)
-    with FileLock(str(model.model_dir.parent / ".registry.lock")):
+    with ModelStore(model.model_dir.parent).lock():
         # The newest complete version of this store, whoever registered it and in what order.
         same_store = [
             v

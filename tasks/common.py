@@ -30,6 +30,10 @@ def write_npz(path: Path | str, **arrays: np.ndarray) -> Path:
     return _atomic(path, lambda fh: np.savez(fh, **arrays))
 
 
+def write_npy(array: np.ndarray, path: Path | str) -> Path:
+    return _atomic(path, lambda fh: np.save(fh, array))
+
+
 def save_figure(fig, path: Path | str) -> Path:
     import matplotlib.pyplot as plt
 

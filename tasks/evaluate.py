@@ -6,7 +6,6 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 import pandas as pd
 from prefect import task
 
@@ -17,7 +16,7 @@ from clusterte.condition_outcomes import outcome_array
 from clusterte.reclustering import cluster_experiences
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
-from tasks.common import save_figure, write_json, write_parquet
+from tasks.common import save_figure, write_json, write_npy, write_parquet
 
 if TYPE_CHECKING:
     from clusterte.config import ArenaConfig, ClusteringConfig
@@ -27,12 +26,7 @@ if TYPE_CHECKING:
 def oracle_outcomes(condition_table: Path, out_path: Path) -> Path:
     """The test condition's own outcomes (K, 3) as .npy; invalid rollouts -> NaN."""
     out = outcome_array(pd.read_parquet(condition_table))
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_suffix(".tmp.npy")
-    np.save(tmp, out)
-    tmp.replace(out_path)
-    return out_path
+    return write_npy(out, out_path)
 
 
 @task(name="fraction-model", cache_policy=STAGE_CACHE, persist_result=True)
