@@ -13,9 +13,18 @@ from collections.abc import Mapping, Sequence
 import pandas as pd
 
 from clusterte.fleet import RobotJob, TaskSettings
+from clusterte.methods import ORACLES
 from clusterte.seeding import TEST_SITUATIONS, test_case_seed
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.world import SimSettings
+
+#: Suffix of the test sets of heading-dependent cases (on a slope).
+SLOPE_SUFFIX = "_slope"
+
+
+def case_test_set(base: str, spec: ConditionSpec) -> str:
+    """``base`` (``seen`` / ``novel``), or ``base + "_slope"`` for a condition on a slope."""
+    return base + SLOPE_SUFFIX if spec.slope_deg != 0 else base
 
 
 def sample_test_cases(
@@ -27,10 +36,15 @@ def sample_test_cases(
 ) -> pd.DataFrame:
     """The test cases: ``n_seen`` draws of ``world``, ``novel_seeds`` cases per novel condition.
 
+    Cases on a slope form their own test sets (``seen_slope``, ``novel_slope``), reported
+    beside the primary ones: there the outcome of a policy depends on the robot's heading
+    relative to the fall line, which no per-policy outcome model can hold (README, "Slopes").
+
     Returns
     -------
-    One row per case: case (``seen-000``, ``novel-00-0``), test_set (seen / novel), condition
-    (its name), spec (JSON), seed (shared by every method of the case).
+    One row per case: case (``seen-000``, ``novel-00-0``), test_set (seen / novel, with suffix
+    ``_slope`` on a slope), condition (its name), spec (JSON), seed (shared by every method of
+    the case).
     """
     rows = []
     for k in range(n_seen):
@@ -38,7 +52,7 @@ def sample_test_cases(
         rows.append(
             {
                 "case": f"seen-{k:03d}",
-                "test_set": "seen",
+                "test_set": case_test_set("seen", spec),
                 "condition": world.names[src],
                 "spec": spec.model_dump_json(),
             }
@@ -48,7 +62,7 @@ def sample_test_cases(
             rows.append(
                 {
                     "case": f"novel-{i:02d}-{s}",
-                    "test_set": "novel",
+                    "test_set": case_test_set("novel", spec),
                     "condition": spec.name,
                     "spec": spec.model_dump_json(),
                 }
@@ -66,8 +80,9 @@ def case_jobs(
     task: TaskSettings,
     mcts: dict,
     models: Mapping[float, str | None],
-    oracle_path: str | None,
+    oracle_paths: Mapping[str, str],
     collab_fractions: Sequence[float] = (),
+    planner_seeds: int = 1,
 ) -> list[RobotJob]:
     """Every job of one test case (a row of :func:`sample_test_cases`).
 
@@ -76,24 +91,35 @@ def case_jobs(
     case : the case (an ``itertuples`` row: case, test_set, condition, spec, seed).
     methods : the methods to run, in order.
     models : cluster model directory per fleet fraction (1.0 = the whole archive).
-    oracle_path : ``.npy`` of the case's own outcomes (K, 3), for the ``oracle`` method.
+    oracle_paths : method (``oracle``, ``oracle_rf``) -> ``.npz`` of its
+        :class:`~clusterte.adapt.context.OraclePrior` for this case's condition.
     collab_fractions : fleet fractions < 1 to run ``proposed`` at too (seen cases only).
+    planner_seeds : replicates of every method with another planner draw (same condition and
+        targets); the intact reference runs once.
 
     Returns
     -------
-    The jobs: each method, the intact reference, then ``proposed`` at each fraction < 1.
+    The jobs: per replicate each method and ``proposed`` at each fraction < 1; then the intact
+    reference.
     """
+    missing = [m for m in methods if m in ORACLES and m not in oracle_paths]
+    if missing:
+        raise ValueError(f"no oracle prior given for {', '.join(missing)}")
 
-    def job(method: str, test_set: str, spec_json: str, fraction: float = 1.0) -> RobotJob:
+    def job(
+        method: str, test_set: str, spec_json: str, fraction: float = 1.0, replicate: int = 0
+    ) -> RobotJob:
         tags = (
             ("test_set", test_set),
             ("condition", case.condition if test_set != "reference" else "intact"),
             ("case", case.case),
             ("fleet_fraction", f"{fraction:.2f}"),
+            ("replicate", str(replicate)),
         )
+        suffix = f"-r{replicate}" if replicate else ""
         return RobotJob(
             f"test-{case.case}",
-            f"{case.case}-{method}-{fraction:.2f}",
+            f"{case.case}-{method}-{fraction:.2f}{suffix}",
             spec_json,
             int(case.seed),
             method,
@@ -102,12 +128,19 @@ def case_jobs(
             task,
             mcts,
             models.get(fraction) if method == "proposed" else None,
-            oracle_path if method == "oracle" else None,
+            oracle_paths.get(method) if method in ORACLES else None,
             tags,
+            replicate,
         )
 
-    jobs = [job(m, case.test_set, case.spec) for m in methods]
+    jobs = []
+    for r in range(planner_seeds):
+        jobs += [job(m, case.test_set, case.spec, replicate=r) for m in methods]
+        if case.test_set.startswith("seen") and "proposed" in methods:
+            jobs += [
+                job("proposed", case.test_set, case.spec, f, replicate=r)
+                for f in collab_fractions
+                if f < 1.0
+            ]
     jobs.append(job("no_adapt", "reference", ConditionSpec().model_dump_json()))
-    if case.test_set == "seen" and "proposed" in methods:
-        jobs += [job("proposed", "seen", case.spec, f) for f in collab_fractions if f < 1.0]
     return jobs

@@ -71,6 +71,17 @@ class ConditionsConfig(_Section):
     n_conditions: int = Field(16, ge=1, le=1000)
     n_heldout: int = Field(4, ge=0, le=200)
     sampling: Literal["stratified", "random"] = "stratified"
+    # Observation noise of every prior = the measured reset-free spread of its condition
+    # (clusterte.sim.reset_free): `noise_chains` chains over `noise_policies` policies per
+    # condition. 0 chains: the kernels' configured noise_var instead.
+    noise_chains: int = Field(3, ge=0, le=50)
+    noise_policies: int = Field(16, ge=2)
+
+    @model_validator(mode="after")
+    def _chains(self) -> ConditionsConfig:
+        if self.noise_chains == 1:
+            raise ValueError("conditions.noise_chains: a spread needs >= 2 chains (0 = off)")
+        return self
 
 
 class BasisConfig(_Section):
@@ -159,6 +170,11 @@ class EvaluationConfig(_Section):
     collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
     intact_prior_weight: float = Field(0.05, ge=0, lt=1)
     bootstrap: int = Field(2000, ge=100)
+    # Each case is run with this many planner seeds (same condition and targets for every
+    # method: common random numbers); a case's metric is the mean over them.
+    planner_seeds: int = Field(1, ge=1, le=20)
+    # Reset-free chains over the whole repertoire per test condition (the oracle_rf prior).
+    oracle_rf_chains: int = Field(2, ge=2, le=20)
 
 
 class ExperimentConfig(_Section):

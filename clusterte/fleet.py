@@ -11,10 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 
-import numpy as np
 import pandas as pd
 
-from clusterte.adapt.context import AdaptationContext
+from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.adapt.episode import (
     ArenaTask,
     arena_walls,
@@ -65,8 +64,9 @@ class RobotJob:
     task: TaskSettings
     mcts: dict = field(default_factory=dict)
     model_dir: str | None = None
-    oracle_path: str | None = None  # .npy of the test condition's true outcomes (K, 3)
+    oracle_path: str | None = None  # .npz of an OraclePrior (the test condition's outcomes)
     tags: tuple[tuple[str, str], ...] = ()
+    replicate: int = 0  # planner seed index: same condition and targets, another planner draw
 
 
 @lru_cache(maxsize=4)
@@ -90,7 +90,7 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
     """One robot's episode; the rows carry the job's ids and tags."""
     ctx = _context(job.context_path)
     model = _model(job.model_dir) if job.model_dir else None
-    oracle = np.load(job.oracle_path) if job.oracle_path else None
+    oracle = OraclePrior.load(job.oracle_path) if job.oracle_path else None
     agent = ctx.make_agent(job.method, model, oracle)
     task = robot_task(job)
     with HexapodWorld(
@@ -102,7 +102,7 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
             agent,
             task,
             MCTSConfig(**job.mcts),
-            episode_rng(job.seed),
+            episode_rng(job.seed, job.replicate),
         )
     steps.insert(0, "method", job.method)
     steps.insert(0, "experience_id", job.experience_id)

@@ -21,6 +21,8 @@ TEST_SITUATIONS = 20
 
 _TARGETS = 7
 _EPISODE = 11
+_NOISE_POLICIES = 13
+_CHAIN = 17
 
 
 def fleet_robot_seed(seed: int, robot_index: int) -> int:
@@ -38,6 +40,19 @@ def targets_rng(job_seed: int) -> np.random.Generator:
     return np.random.default_rng([job_seed, _TARGETS])
 
 
-def episode_rng(job_seed: int) -> np.random.Generator:
-    """The generator of a robot's planner during its episode."""
-    return np.random.default_rng([job_seed, _EPISODE])
+def episode_rng(job_seed: int, replicate: int = 0) -> np.random.Generator:
+    """The generator of a robot's planner during its episode (``replicate``: another draw of
+    the planner for the same case)."""
+    if replicate == 0:
+        return np.random.default_rng([job_seed, _EPISODE])
+    return np.random.default_rng([job_seed, _EPISODE, replicate])
+
+
+def noise_policy_rng(seed: int) -> np.random.Generator:
+    """The generator of which policies the reset-free spread is measured on."""
+    return np.random.default_rng([seed, _NOISE_POLICIES])
+
+
+def chain_seeds(seed: int, n_chains: int) -> list[int]:
+    """Seeds of the ``n_chains`` reset-free chains of a measurement (order, warm-up policy)."""
+    return [int(s) for s in np.random.default_rng([seed, _CHAIN]).integers(2**31, size=n_chains)]

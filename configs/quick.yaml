@@ -15,10 +15,18 @@ repertoire:
   # archive kept 54 elites, 13.5 % coverage); the anchor robot's full repertoire reaches 1.23 m.
   descriptor_bounds: [[-0.5, 0.5], [-0.5, 0.5]]
   checkpoint_every: 4
-conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4}
+# Every prior's noise: the reset-free spread of 12 policies over 3 chains per condition.
+conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4, noise_chains: 3, noise_policies: 12}
 basis: {explained_variance: 0.9}
 arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}
-evaluation: {n_seen: 20, novel: conditions/novel.yaml, collab_fractions: [0.0, 0.5, 1.0]}
+# Two planner seeds per case (paired spread and power: README "Positive control"). oracle_rf
+# (2 x 213 reset-free rollouts per test condition) is left to paper.yaml: quick's 20 minutes.
+evaluation:
+  n_seen: 20
+  novel: conditions/novel.yaml
+  collab_fractions: [0.0, 0.5, 1.0]
+  planner_seeds: 2
+  methods: [no_adapt, rte, aprol, sim_mixture, proposed, oracle]

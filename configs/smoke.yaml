@@ -11,11 +11,11 @@ repertoire:
   descriptor_bounds: [[-0.3, 0.3], [-0.3, 0.3]]
   checkpoint_every: 1
   cvt_samples: 2000
-conditions: {distribution: conditions/evaluation.yaml, n_conditions: 3, n_heldout: 1}
+conditions: {distribution: conditions/evaluation.yaml, n_conditions: 3, n_heldout: 1, noise_chains: 2, noise_policies: 4}
 basis: {rank: 2}
 arena: {bounds: [-1.0, 1.0, -1.0, 1.0], n_targets: 1, max_actions_per_target: 3, target_min_distance: 0.3}
 mcts: {iterations: 30, max_depth: 3}
 fleet: {world: conditions/world.yaml, n_robots: 6, batch_size: 3, agent: rte}
 clustering: {sweeps: 3, burn_in: 1}
-evaluation: {n_seen: 2, novel: conditions/novel.yaml, methods: [rte, proposed, oracle], collab_fractions: [0.0, 1.0], bootstrap: 200}
+evaluation: {n_seen: 2, novel: conditions/novel.yaml, methods: [rte, proposed, oracle, oracle_rf], collab_fractions: [0.0, 1.0], bootstrap: 200, planner_seeds: 2}
 output_dir: outputs

@@ -7,10 +7,15 @@ from prefect import flow
 
 from clusterte.condition_outcomes import sample_conditions
 from clusterte.config import ExperimentConfig
+from clusterte.seeding import chain_seeds, noise_policy_rng
+from clusterte.sim.conditions import ConditionSpec
+from clusterte.sim.reset_free import noise_policies
 from flows.tracking import mlflow_run
 from tasks.artifacts import ConditionOutcomes, Repertoire
 from tasks.caching import stage_key
-from tasks.conditions import collect_condition_outcomes, evaluate_condition
+from tasks.conditions import collect_condition_outcomes, evaluate_condition, reset_free_outcomes
+
+INTACT = ConditionSpec().model_dump_json()
 
 
 def condition_table_path(cfg: ExperimentConfig, repertoire: Repertoire, spec_json: str):
@@ -26,6 +31,40 @@ def submit_condition(cfg: ExperimentConfig, repertoire: Repertoire, spec_json: s
         repertoire,
         cfg.sim.settings(),
         condition_table_path(cfg, repertoire, spec_json),
+        cfg.workers,
+        dask_address,
+    )
+
+
+def submit_reset_free(
+    cfg: ExperimentConfig,
+    repertoire: Repertoire,
+    spec_json: str,
+    dask_address,
+    all_policies: bool = False,
+    n_chains: int | None = None,
+):
+    """Reset-free chains in one condition: over ``conditions.noise_policies`` policies (the
+    noise measurement) or, ``all_policies``, over the whole repertoire (the oracle_rf prior)."""
+    c = cfg.conditions
+    n_chains = c.noise_chains if n_chains is None else n_chains
+    ids = (
+        None
+        if all_policies
+        else noise_policies(
+            repertoire.n_policies, c.noise_policies, noise_policy_rng(cfg.seed)
+        ).tolist()
+    )
+    seeds = chain_seeds(cfg.seed, n_chains)
+    sim = cfg.sim.settings()
+    key = stage_key("tasks.conditions", sim, repertoire, spec_json, ids, seeds)
+    return reset_free_outcomes.submit(
+        spec_json,
+        repertoire,
+        sim,
+        ids,
+        seeds,
+        cfg.stage_dir("reset_free", repertoire.repertoire_id) / f"{key}.parquet",
         cfg.workers,
         dask_address,
     )
@@ -48,12 +87,44 @@ def evaluate_conditions(
     )
     with mlflow_run(cfg, "conditions", parent_run_id, sections=("sim", "conditions")) as run:
         futures = [submit_condition(cfg, repertoire, s, dask_address) for s in conds["spec"]]
+        noise_futures = {}
+        if c.noise_chains:
+            train = conds[conds["split"] == "train"]
+            measured = [("intact", INTACT), *zip(train["condition_id"], train["spec"], strict=True)]
+            noise_futures = {
+                cid: submit_reset_free(cfg, repertoire, spec, dask_address)
+                for cid, spec in measured
+            }
         parts = [f.result() for f in futures]
-        key = stage_key("tasks.conditions", cfg.sim.settings(), repertoire, conds)
+        noise_parts = {cid: f.result() for cid, f in noise_futures.items()}
+        key = stage_key(
+            "tasks.conditions",
+            cfg.sim.settings(),
+            repertoire,
+            conds,
+            c.noise_chains,
+            c.noise_policies,
+            cfg.seed,
+        )
         result = collect_condition_outcomes(
-            conds, parts, repertoire, cfg.stage_dir("conditions", repertoire.repertoire_id, key)
+            conds,
+            parts,
+            repertoire,
+            cfg.stage_dir("conditions", repertoire.repertoire_id, key),
+            noise_parts,
         )
         stats = pd.read_parquet(result.stats)
+        if noise_parts:
+            noise = pd.read_parquet(result.noise)
+            print(noise.to_string(index=False))
+            for row in noise.itertuples():
+                run.metrics(
+                    {
+                        f"noise_sd_{d}.{row.condition_id}": getattr(row, f"noise_var_{d}") ** 0.5
+                        for d in ("dx", "dy", "dyaw")
+                    }
+                )
+            run.artifact(result.noise)
         for row in stats.itertuples():
             run.metrics(
                 {

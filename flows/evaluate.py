@@ -17,17 +17,20 @@ from clusterte.cases import case_jobs, sample_test_cases
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings
 from clusterte.sim.conditions import load_condition_list
-from flows.conditions import submit_condition
+from flows.conditions import submit_condition, submit_reset_free
 from flows.provenance import compare_with_committed, provenance
 from flows.tracking import mlflow_run
 from tasks.adapt import run_robot_batch
 from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact
 from tasks.caching import stage_key
 from tasks.common import write_json, write_parquet
-from tasks.evaluate import fraction_model, oracle_outcomes, write_report
+from tasks.evaluate import fraction_model, oracle_prior, oracle_rf_prior, write_report
 
 METRICS = (
     "actions_per_target",
+    "actions_per_reached_target",
+    "miss_rate",
+    "flips",
     "success_rate",
     "capability_recovered",
     "collisions",
@@ -35,16 +38,48 @@ METRICS = (
 )
 
 
-def oracle_tables(cfg: ExperimentConfig, fleet: FleetArtifact, specs, dask_address) -> dict:
-    """Each test condition's own outcomes (the oracle prior): spec JSON -> ``.npy`` path."""
-    futures = {s: submit_condition(cfg, fleet.repertoire, s, dask_address) for s in specs}
-    out = {}
-    for spec_json, fut in futures.items():
-        table = fut.result()
-        path = cfg.stage_dir("oracle", fleet.repertoire.repertoire_id) / (
-            stage_key("tasks.evaluate", table.stem) + ".npy"
+def oracle_priors(
+    cfg: ExperimentConfig, fleet: FleetArtifact, specs, methods, dask_address
+) -> dict[str, dict[str, str]]:
+    """Each test condition's own outcomes as a prior: method -> spec JSON -> ``.npz`` path.
+
+    ``oracle``: the repertoire from a reset in the test condition plus its measured reset-free
+    noise; ``oracle_rf``: the mean of ``evaluation.oracle_rf_chains`` reset-free chains over
+    the whole repertoire (their spread is its noise).
+    """
+    rep = fleet.repertoire
+    out: dict[str, dict[str, str]] = {}
+    if "oracle" in methods:
+        tables = {s: submit_condition(cfg, rep, s, dask_address) for s in specs}
+        noise = (
+            {s: submit_reset_free(cfg, rep, s, dask_address) for s in specs}
+            if cfg.conditions.noise_chains
+            else {}
         )
-        out[spec_json] = str(oracle_outcomes(table, path))
+        default_noise = tuple(cfg.clustering.kernel.noise_var)
+        out["oracle"] = {}
+        for s in specs:
+            table, noise_table = tables[s].result(), noise[s].result() if noise else None
+            path = cfg.stage_dir("oracle", rep.repertoire_id) / (
+                stage_key(
+                    "tasks.evaluate", table.stem, noise_table and noise_table.stem, default_noise
+                )
+                + ".npz"
+            )
+            out["oracle"][s] = str(oracle_prior(table, noise_table, default_noise, path))
+    if "oracle_rf" in methods:
+        n = cfg.evaluation.oracle_rf_chains
+        chains = {
+            s: submit_reset_free(cfg, rep, s, dask_address, all_policies=True, n_chains=n)
+            for s in specs
+        }
+        out["oracle_rf"] = {}
+        for s in specs:
+            table = chains[s].result()
+            path = cfg.stage_dir("oracle", rep.repertoire_id) / (
+                stage_key("tasks.evaluate", table.stem, "rf") + ".npz"
+            )
+            out["oracle_rf"][s] = str(oracle_rf_prior(table, path))
     return out
 
 
@@ -58,6 +93,11 @@ def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: Clust
             path = fraction_model(*inputs, out)
             models[f] = str(path) if path else None
     return models
+
+
+def _prefixed(summary: dict) -> dict:
+    """The positive-control tests under ``<test_set>.control`` (MLflow metric names)."""
+    return {f"{ts}.control": tests for ts, tests in summary.get("controls", {}).items()}
 
 
 @flow(name="evaluate", log_prints=True)
@@ -81,17 +121,13 @@ def evaluate(
         clusters,
         cases,
         methods,
-        cfg.section_hash("seed", "sim", "arena", "mcts", "evaluation"),
+        cfg.section_hash("seed", "sim", "conditions", "arena", "mcts", "evaluation"),
     )
     base = Path(out_dir) if out_dir else cfg.stage_dir("evaluation", key)
     with mlflow_run(
         cfg, "evaluate", parent_run_id, sections=("evaluation", "arena", "mcts")
     ) as run:
-        oracle = (
-            oracle_tables(cfg, fleet, cases["spec"].unique(), dask_address)
-            if "oracle" in methods
-            else {}
-        )
+        oracles = oracle_priors(cfg, fleet, cases["spec"].unique(), methods, dask_address)
         models = fraction_models(cfg, fleet, clusters) if "proposed" in methods else {}
         batches = []
         for case in cases.itertuples():
@@ -103,8 +139,9 @@ def evaluate(
                 task,
                 mcts.model_dump(),
                 models,
-                oracle.get(case.spec),
+                {m: paths[case.spec] for m, paths in oracles.items()},
                 ev.collab_fractions,
+                ev.planner_seeds,
             )
             runs = cfg.stage_dir("runs", stage_key("tasks.adapt", jobs) + ".parquet")
             batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))
@@ -134,7 +171,7 @@ def evaluate(
                     child.metrics(
                         {f"{test_set}.{m}": per_method.get(method, {}).get(m) for m in METRICS}
                     )
-        for test_set, tests in summary["tests"].items():
+        for test_set, tests in {**summary["tests"], **_prefixed(summary)}.items():
             for name, per_metric in tests.items():
                 run.metrics(
                     {

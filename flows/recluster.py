@@ -12,8 +12,10 @@ from pathlib import Path
 from mlflow.exceptions import MlflowException
 from prefect import flow
 
+from clusterte.condition_outcomes import DIMS
 from clusterte.config import ExperimentConfig, load_config
 from clusterte.model_store import ModelStore
+from clusterte.priors import ClusterModel
 from flows.tracking import mlflow_run
 from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
 from tasks.caching import stage_key
@@ -100,6 +102,19 @@ def recluster(
         scores = score_clusters(model.model_dir, fleet.ground_truth, model.model_dir / "scores")
         run.metrics({"ari": scores["ari"], "nmi": scores["nmi"], "seconds": seconds})
         run.artifact(model.model_dir / "scores")
+        learned = ClusterModel.load(model.model_dir)
+        # Each cluster's observation noise is learned from the fleet's data (marginal
+        # likelihood); compare with the measured reset-free spread of the conditions stage.
+        for c, cluster in enumerate(learned.clusters):
+            sd = {
+                f"noise_sd_{d}": k.noise_var**0.5
+                for d, k in zip(DIMS, cluster.kernels, strict=True)
+            }
+            run.metrics(sd, step=c)
+            print(
+                f"cluster {c} (weight {cluster.weight:.2f}): learned noise sd "
+                + ", ".join(f"{d} {v:.3f}" for d, v in sd.items())
+            )
         version = register(run, model, f"clusterte-{cfg.name}-clusters")
         run.tags({"model_version": version})
     print(

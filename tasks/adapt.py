@@ -33,12 +33,25 @@ def build_context(
     intact_prior_weight: float,
     out_path: Path,
 ) -> ContextArtifact:
-    """Bundle repertoire, simulated-condition outcomes and basis for the agents (one .npz)."""
+    """Bundle repertoire, simulated-condition outcomes, their measured noise and the basis for
+    the agents (one .npz)."""
     rep = repertoire.load()
     conds = pd.read_parquet(conditions.conditions)
     train = conds.loc[conds["split"] == "train", "condition_id"].tolist()
-    sim, valid = outcome_tensor(pd.read_parquet(conditions.outcomes), train, len(rep))
-    sim = np.where(valid[..., None], sim, np.nan)
+    outcomes = pd.read_parquet(conditions.outcomes)
+    # Flips are data: a flipped rollout keeps its measured displacement; only non-finite ones
+    # are missing (a zero move for the agents).
+    sim, _ = outcome_tensor(outcomes, train, len(rep))
+    nonfinite = outcomes.pivot(index="condition_id", columns="policy_id", values="nonfinite")
+    sim[nonfinite.loc[train].to_numpy(bool)] = np.nan
+    noise = {}
+    if conditions.noise.exists():
+        table = pd.read_parquet(conditions.noise).set_index("condition_id")
+        cols = [f"noise_var_{d}" for d in DIMS]
+        noise = {
+            "intact_noise": table.loc["intact", cols].to_numpy(float),
+            "sim_noise": table.loc[train, cols].to_numpy(float),
+        }
     with np.load(basis.path) as z:
         vectors = Basis.from_arrays(z).vectors
     ctx = AdaptationContext(
@@ -50,6 +63,7 @@ def build_context(
         cluster_kernel=cluster_kernel.model_dump(mode="json"),
         features_kind=features,
         intact_prior_weight=intact_prior_weight,
+        **noise,
     )
     ctx.save(out_path)
     return ContextArtifact(Path(out_path), Path(out_path).parent.name)

@@ -67,6 +67,12 @@ class ConditionOutcomes:
     def stats(self) -> Path:
         return self.root / "condition_stats.parquet"
 
+    @property
+    def noise(self) -> Path:
+        """condition_id (``intact`` or a train id), noise_var_dx, noise_var_dy, noise_var_dyaw,
+        flip_rate, n_policies, n_chains: the measured reset-free spread (if measured)."""
+        return self.root / "noise.parquet"
+
     def cache_token(self) -> str:
         return self.key
 

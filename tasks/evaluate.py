@@ -1,4 +1,4 @@
-"""Tasks of the evaluation stage: oracle outcomes, fleet-fraction models, the report."""
+"""Tasks of the evaluation stage: oracle priors, fleet-fraction models, the report."""
 
 from __future__ import annotations
 
@@ -6,27 +6,44 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pandas as pd
 from prefect import task
 
 from clusterte import report
-from clusterte.adapt.context import AdaptationContext
+from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.archive import ExperienceArchive
-from clusterte.condition_outcomes import outcome_array
+from clusterte.condition_outcomes import DIMS
 from clusterte.reclustering import cluster_experiences
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
-from tasks.common import save_figure, write_json, write_npy, write_parquet
+from tasks.common import save_figure, write_json, write_parquet
+from tasks.conditions import read_reset_free
 
 if TYPE_CHECKING:
     from clusterte.config import ArenaConfig, ClusteringConfig
 
 
-@task(name="oracle-outcomes", cache_policy=STAGE_CACHE, persist_result=True)
-def oracle_outcomes(condition_table: Path, out_path: Path) -> Path:
-    """The test condition's own outcomes (K, 3) as .npy; invalid rollouts -> NaN."""
-    out = outcome_array(pd.read_parquet(condition_table))
-    return write_npy(out, out_path)
+@task(name="oracle-prior", cache_policy=STAGE_CACHE, persist_result=True)
+def oracle_prior(
+    condition_table: Path, noise_table: Path | None, noise_var: tuple, out_path: Path
+) -> Path:
+    """The ``oracle`` prior: the test condition's own outcomes from a reset (flipped rollouts
+    keep their measured displacement, non-finite ones are NaN) and its measured reset-free
+    noise (``noise_var`` when not measured)."""
+    table = pd.read_parquet(condition_table).sort_values("policy_id")
+    outcomes = table[list(DIMS)].to_numpy(copy=True)
+    outcomes[table["nonfinite"].to_numpy(bool)] = np.nan
+    noise = read_reset_free(noise_table).noise_var() if noise_table else np.asarray(noise_var)
+    return OraclePrior(outcomes, noise).save(out_path)
+
+
+@task(name="oracle-rf-prior", cache_policy=STAGE_CACHE, persist_result=True)
+def oracle_rf_prior(chains_table: Path, out_path: Path) -> Path:
+    """The ``oracle_rf`` prior: each policy's mean outcome over reset-free chains in the test
+    condition, and the chains' spread as its noise."""
+    rf = read_reset_free(chains_table)
+    return OraclePrior(rf.mean(), rf.noise_var()).save(out_path)
 
 
 @task(name="fraction-model", cache_policy=STAGE_CACHE, persist_result=True)
@@ -66,9 +83,13 @@ def write_report(
     out = Path(out_dir)
     actions = pd.read_parquet(actions_path)
     episodes = report.episode_metrics(actions, arena.n_targets, arena.max_actions_per_target)
-    cap = report.capability_recovered(episodes)
-    write_parquet(cap, out / "episodes.parquet")
-    summary = report.summarize(cap, baselines, n_boot=n_boot, seed=seed)
+    write_parquet(report.capability_recovered(episodes), out / "episodes.parquet")
+    # A case's metric is the mean over its planner replicates (paired tests pair cases).
+    cap = report.capability_recovered(report.case_metrics(episodes))
+    write_parquet(cap, out / "cases_metrics.parquet")
+    calibration = report.calibration(actions)
+    write_parquet(calibration, out / "calibration.parquet")
+    summary = report.summarize(cap, baselines, n_boot=n_boot, seed=seed, calibration=calibration)
     (out / "results.md").write_text(report.markdown_table(summary))
     main = report.main_fraction(actions[actions["test_set"] != "reference"])
     save_figure(report.plot_learning_curves(main, arena.n_targets), out / "learning_curves.png")

@@ -690,12 +690,18 @@ def test_validate_frame_with_bounds_and_valid_extremes():
 
 
 def fleet_steps(seed: int = 3) -> pd.DataFrame:
-    """A step log like run_robot_batch's: 3 robots, shuffled rows, some invalid steps."""
+    """A step log like run_robot_batch's: 3 robots, shuffled rows, flips and non-finite steps.
+
+    Robots 0 and 1 lose step 1 to a non-finite rollout; robot 1 flips at step 3 (a measured,
+    finite displacement); robot 9's only step is non-finite.
+    """
     rng = np.random.default_rng(seed)
     rows = []
     for r in range(3):
         n = 5 + r
         for s in range(n):
+            nonfinite = r != 2 and s == 1
+            flipped = r == 1 and s == 3
             rows.append(
                 {
                     "robot_id": f"robot-{r:05d}",
@@ -703,74 +709,40 @@ def fleet_steps(seed: int = 3) -> pd.DataFrame:
                     "method": "rte",
                     "step": s,
                     "policy_id": int(rng.integers(0, K)),
-                    "dx": rng.normal(0, 0.05),
-                    "dy": rng.normal(0, 0.05),
-                    "dyaw": rng.uniform(-1, 1),
+                    "dx": np.nan if nonfinite else rng.normal(0, 0.05),
+                    "dy": np.nan if nonfinite else rng.normal(0, 0.05),
+                    "dyaw": np.nan if nonfinite else rng.uniform(-1, 1),
                     "start_x": rng.normal(),
                     "start_y": rng.normal(),
                     "start_yaw": rng.uniform(-np.pi, np.pi),
-                    "valid": bool(r == 2 or s != 1),  # robot 2 all valid, others lose step 1
+                    "flipped": flipped,
+                    "valid": not (nonfinite or flipped),
                     "time": 2.0 * (s + 1),
                 }
             )
-    rows.append({**rows[0], "robot_id": "robot-00009", "experience_id": "robot-00009-epabc"})
-    rows[-1]["valid"] = False  # an episode with no valid step is left out
+    rows.append({**rows[1], "robot_id": "robot-00009", "experience_id": "robot-00009-epabc"})
     return pd.DataFrame(rows).sample(frac=1.0, random_state=0).reset_index(drop=True)
 
 
-def reference_fleet_upload(archive, steps, batch, duration) -> dict:
-    """flows/fleet.py's upload() before it moved to the library (kept verbatim as the oracle)."""
-    added = skipped = 0
-    frames = []
-    for (robot, exp), g in steps.groupby(["robot_id", "experience_id"], sort=True):
-        g = g[g["valid"]].sort_values("step")
-        if g.empty:
-            continue
-        frames.append(
-            experience_frame(
-                robot,
-                exp,
-                g["policy_id"].to_numpy(),
-                g[["dx", "dy", "dyaw"]].to_numpy(),
-                g[["start_x", "start_y", "start_yaw"]].to_numpy(),
-                (g["time"] - duration).to_numpy(),
-                batch,
-                archive.repertoire_id,
-            )
-        )
-    if frames:
-        report = archive.append(pd.concat(frames, ignore_index=True), batch)
-        added, skipped = report.n_added, report.n_skipped
-    return {"added": added, "skipped": skipped}
-
-
-def test_upload_fleet_steps_matches_the_fleet_stage_bit_for_bit(tmp_path):
+def test_upload_fleet_steps_keeps_flips_and_drops_only_nonfinite_steps(tmp_path):
     steps = fleet_steps()
     ours = ExperienceArchive(tmp_path / "ours", REP, K)
-    theirs = ExperienceArchive(tmp_path / "theirs", REP, K)
     report = upload_fleet_steps(ours, steps, "fleet-batch0000", 2.0)
-    expected = reference_fleet_upload(theirs, steps, "fleet-batch0000", 2.0)
-    assert (
-        {"added": report.n_added, "skipped": report.n_skipped}
-        == expected
-        == {
-            "added": 3,
-            "skipped": 0,
-        }
-    )
-    assert (
-        report.file is not None
-        and (ours.root / report.file).read_bytes()
-        == (theirs.root / theirs.stats()["last_upload"]["file"]).read_bytes()
-    )
-    got = ours.read()
+    assert (report.n_added, report.n_skipped) == (3, 0)  # robot 9 had no finite step
+    got = ours.read().sort_values(["experience_id", "step"])
     assert got.groupby("experience_id")["step"].apply(list).tolist() == [
         [0, 1, 2, 3],
         [0, 1, 2, 3, 4],
         [0, 1, 2, 3, 4, 5, 6],
     ]
-    assert got["time"].iloc[0] == 0.0  # start times: end time minus the action's duration
+    # Robot 1's flip (its original step 3, now step 2) is uploaded with its measured outcome.
+    flip = steps[(steps["robot_id"] == "robot-00001") & steps["flipped"]].iloc[0]
+    row = got[(got["experience_id"] == "robot-00001-epabc") & (got["step"] == 2)].iloc[0]
+    assert (row["policy_id"], row["dx"], row["dy"]) == (flip["policy_id"], flip["dx"], flip["dy"])
+    first = got[got["experience_id"] == "robot-00000-epabc"].iloc[0]
+    assert first["time"] == 0.0  # start times: end time minus the action's duration
     again = upload_fleet_steps(ours, steps, "fleet-batch0001", 2.0)
     assert again.n_added == 0 and again.n_skipped == 3
-    nothing = upload_fleet_steps(ours, steps.assign(valid=False), "fleet-batch0002", 2.0)
+    nan = steps.assign(dx=np.nan)
+    nothing = upload_fleet_steps(ours, nan, "fleet-batch0002", 2.0)
     assert (nothing.n_rows, nothing.file, nothing.added) == (0, None, ())

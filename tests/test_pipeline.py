@@ -44,9 +44,18 @@ def test_pipeline_outputs(first_run):
     out = results.evaluation.out_dir
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) >= {"methods", "tests"}
-    assert {"rte", "proposed", "oracle"} <= set(summary["methods"]["seen"])
+    assert {"rte", "proposed", "oracle", "oracle_rf"} <= set(summary["methods"]["seen"])
+    assert set(summary["controls"]["seen"]) == {"oracle_vs_rte", "oracle_rf_vs_rte"}
     actions = pd.read_parquet(out / "actions.parquet")
-    assert set(actions["test_set"]) == {"seen", "novel", "reference"}
+    # Slope cases (novel weak_downhill) are reported apart from the primary test sets.
+    assert set(actions["test_set"]) == {"seen", "novel", "novel_slope", "reference"}
+    assert (actions.loc[actions["test_set"] == "novel_slope", "condition"] == "weak_downhill").all()
+    # Two planner seeds per case (smoke.yaml); the reference runs once.
+    assert set(actions.loc[actions["test_set"] == "seen", "replicate"]) == {"0", "1"}
+    assert set(actions.loc[actions["test_set"] == "reference", "replicate"]) == {"0"}
+    noise = pd.read_parquet(results.conditions.noise)
+    assert set(noise["condition_id"]) == {"intact", "train-000", "train-001", "train-002"}
+    assert (noise[["noise_var_dx", "noise_var_dy", "noise_var_dyaw"]] > 0).all().all()
     # Every method faced the same cases and targets.
     targets = (
         actions[actions["test_set"] != "reference"]

@@ -28,8 +28,11 @@ def episode(
     err: float = 0.0,
     condition: str = "cond-a",
     top_weight: float = 0.5,
+    replicate: str | None = None,
 ) -> list[dict]:
-    """Rows of one episode; ``plan`` is [(n_actions, reached_on_last), ...] per started target."""
+    """Rows of one episode; ``plan`` is [(n_actions, reached_on_last), ...] per started target.
+
+    Without ``replicate`` the rows have no ``replicate`` column (an older frame)."""
     rows, step, x, y = [], 0, 0.0, 0.0
     for t_idx, (n, reached) in enumerate(plan):
         tx, ty = TARGETS[t_idx]
@@ -76,13 +79,19 @@ def episode(
                     "fleet_fraction": fraction,
                 }
             )
+            if replicate is not None:
+                rows[-1]["replicate"] = replicate
             x += progress
             step += 1
     return rows
 
 
-def study(n_seen: int = 4, n_novel: int = 2, seed: int = 0) -> pd.DataFrame:
-    """Several methods on shared cases, a reference per case, and a proposed collab run."""
+def study(
+    n_seen: int = 4, n_novel: int = 2, seed: int = 0, oracles: tuple[str, ...] = ()
+) -> pd.DataFrame:
+    """Several methods on shared cases, a reference per case, and a proposed collab run.
+
+    ``oracles`` are added with a better prior than ``rte`` (fewer actions, smaller error)."""
     rng = np.random.default_rng(seed)
     rows = []
     cases = [(f"seen-{k:03d}", "seen") for k in range(n_seen)]
@@ -93,6 +102,9 @@ def study(n_seen: int = 4, n_novel: int = 2, seed: int = 0) -> pd.DataFrame:
         rows += episode("rte", case, [(4, True), (3 + j, True), (5, False)], ts, progress=0.06)
         rows += episode("proposed", case, [(2, True), (2 + j, True), (3, True)], ts, progress=0.1)
         rows += episode("no_adapt", case, [(2, True)] * 3, "reference", progress=0.12)
+        for o in oracles:
+            plan = [(1, True), (1 + j, True), (2, True)]
+            rows += episode(o, case, plan, ts, progress=0.11, err=0.01)
         if ts == "seen":
             rows += episode("proposed", case, [(3, True), (4, True), (5, False)], ts, "0.50")
     return pd.DataFrame(rows)
@@ -140,6 +152,10 @@ def test_episode_metrics_keys_and_prediction_error_over_valid_actions():
     assert na["actions_per_target"] == MAX_ACTIONS
     assert na["success_rate"] == 0.0
     assert {"method", "case", "condition", "test_set", "fleet_fraction"} <= set(ep.columns)
+    assert list(ep.columns) == list(report.EPISODE_COLUMNS)
+    assert report.EPISODE_KEYS[-1] == "replicate"
+    assert report.EPISODE_KEYS[:-1] == report.CASE_KEYS
+    assert set(ep["replicate"]) == {"0"}  # an older frame without replicates is replicate "0"
 
 
 def test_target_index_out_of_range_raises():
@@ -268,6 +284,14 @@ def test_summarize_is_json_and_uses_largest_fraction():
     }
     assert tests["proposed_vs_rte"]["actions_per_target"]["n_pairs"] == 4
     assert tests["proposed_vs_rte"]["capability_recovered"]["n_pairs"] == 3
+    for name in ("actions_per_reached_target", "miss_rate", "flips"):
+        assert name in report.SUMMARY_METRICS and name in report.LOWER_IS_BETTER
+        assert seen["rte"][f"{name}_n"] == 4
+    assert seen["rte"]["miss_rate"] == pytest.approx(1 - seen["rte"]["success_rate"])
+    assert seen["rte"]["actions_per_reached_target"] < seen["rte"]["actions_per_target"]
+    assert summary["controls"] == {}  # no oracle in this study
+    assert summary["calibration"] == {}
+    assert set(summary["by_condition"]) == {"seen", "novel", "reference"}
     # summarize also works on raw episode metrics (computes capability itself)
     raw = report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS)
     json.dumps(report.summarize(raw, ["rte"], n_boot=50), allow_nan=False)
@@ -323,3 +347,333 @@ def test_plot_paths_draws_targets_with_the_callers_radius():
     wide = report.plot_paths(actions, "seen-000", bounds, target_radius=0.4)
     assert radii(default) == {0.25} and radii(wide) == {0.4}
     assert report.METHOD_ORDER[0] == "no_adapt" and "proposed" in report.METHOD_ORDER
+
+
+# ---- replicates, new episode metrics -----------------------------------------------------------
+def test_actions_per_reached_target_and_miss_rate():
+    # targets 0 and 1 reached in 2 and 4 actions, target 2 missed after 3: reached mean 3
+    actions = pd.DataFrame(
+        episode("rte", "c1", [(2, True), (4, True), (3, False)])
+        + episode("no_adapt", "c1", [(5, False)] * 3)
+    )
+    ep = report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS).set_index("method")
+    assert ep.loc["rte", "actions_per_reached_target"] == pytest.approx(3.0)
+    assert ep.loc["rte", "actions_per_target"] == pytest.approx((2 + 4 + 5) / 3)
+    assert ep.loc["rte", "miss_rate"] == pytest.approx(1 / 3)
+    assert math.isnan(ep.loc["no_adapt", "actions_per_reached_target"])  # nothing reached
+    assert ep.loc["no_adapt", "miss_rate"] == 1.0
+
+
+def test_prediction_error_counts_flipped_actions_and_skips_non_finite():
+    rows = episode("rte", "c1", [(3, True)] * 3, err=0.3)
+    rows[0].update(valid=False, flipped=True, pred_dx=rows[0]["dx"] + 0.9)  # a flip is data
+    rows[1].update(valid=False, flipped=False, dx=math.nan, dy=math.nan)  # non-finite rollout
+    ep = report.episode_metrics(pd.DataFrame(rows), N_TARGETS, MAX_ACTIONS).iloc[0]
+    assert ep["prediction_error"] == pytest.approx((0.9 + 0.3 * 7) / 8)
+    assert ep["flips"] == 1
+    err = report.prediction_error_by_index(pd.DataFrame(rows))
+    assert 1 not in set(err["action_index"]) and err.loc[0, "error"] == pytest.approx(0.9)
+
+
+def replicated_actions() -> pd.DataFrame:
+    """Two cases, rte and proposed, two replicates each (replicate 1 of rte on c1 is worse)."""
+    rows = []
+    for case in ("c1", "c2"):
+        for rep in ("0", "1"):
+            rte_plan = [(4, True), (4, True), (5, False)] if case == "c1" and rep == "1" else None
+            rows += episode("rte", case, rte_plan or [(2, True)] * 3, replicate=rep)
+            rows += episode("proposed", case, [(1, True)] * 3, replicate=rep)
+            rows += episode("no_adapt", case, [(1, True)] * 3, "reference", replicate=rep)
+    return pd.DataFrame(rows)
+
+
+def test_replicates_are_averaged_per_case_and_pairing_stays_by_case():
+    eps = report.episode_metrics(replicated_actions(), N_TARGETS, MAX_ACTIONS)
+    assert len(eps) == 12 and set(eps["replicate"]) == {"0", "1"}
+    cases = report.case_metrics(eps)
+    assert len(cases) == 6
+    assert (cases["n_replicates"] == 2).all()
+    rte = cases[cases["method"] == "rte"].set_index("case")
+    assert rte.loc["c1", "actions_per_target"] == pytest.approx((2.0 + 13 / 3) / 2)
+    assert rte.loc["c1", "actions_per_reached_target"] == pytest.approx((2.0 + 4.0) / 2)
+    assert rte.loc["c1", "miss_rate"] == pytest.approx((0 + 1 / 3) / 2)
+    assert rte.loc["c2", "actions_per_target"] == pytest.approx(2.0)
+    assert rte.loc["c1", "condition"] == "cond-a"
+    assert "replicate" not in cases.columns
+    # case rows pass through unchanged (n_replicates summed, not reset)
+    again = report.case_metrics(cases)
+    pd.testing.assert_frame_equal(again, cases)
+    # the statistics refuse replicate rows and pair case rows by case
+    with pytest.raises(ValueError, match="case_metrics"):
+        report.paired_test(eps, "actions_per_target", "proposed", "rte", "seen")
+    with pytest.raises(ValueError, match="case_metrics"):
+        report.summarize(eps, ["rte"], n_boot=20)
+    t = report.paired_test(cases, "actions_per_target", "proposed", "rte", "seen")
+    assert t["n_pairs"] == 2
+    assert t["mean_b"] == pytest.approx(((2.0 + 13 / 3) / 2 + 2.0) / 2)
+    summary = report.summarize(cases, ["rte"], n_boot=20)
+    assert summary["methods"]["seen"]["rte"]["n"] == 2
+
+
+def test_capability_recovered_on_episode_and_case_level():
+    actions = replicated_actions()
+    actions.loc[
+        (actions["test_set"] == "reference") & (actions["replicate"] == "1"), ["distance_after"]
+    ] = 1.0 - 0.3  # reference progress 0.1 and 0.3 per action: mean 0.2
+    eps = report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS)
+    on_eps = report.capability_recovered(eps)
+    rte = on_eps[(on_eps["method"] == "rte") & (on_eps["test_set"] == "seen")]
+    assert np.allclose(rte["reference_progress"], 0.2)
+    assert np.allclose(rte["capability_recovered"], 0.5)
+    on_cases = report.capability_recovered(report.case_metrics(eps))
+    rte = on_cases[(on_cases["method"] == "rte") & (on_cases["test_set"] == "seen")]
+    assert np.allclose(rte["capability_recovered"], 0.5)
+
+
+# ---- detectable difference ---------------------------------------------------------------------
+def test_detectable_difference_matches_normal_approximation_for_large_n():
+    from scipy import stats
+
+    sd, n = 1.7, 5000
+    approx = (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * sd / math.sqrt(n)
+    assert report.detectable_difference(sd, n) == pytest.approx(approx, rel=2e-3)
+    assert report.detectable_difference(sd, n, power_level=0.9) > approx
+
+
+def test_detectable_difference_has_the_requested_power_for_small_n():
+    from scipy import stats
+
+    sd, n = 0.8, 6
+    delta = report.detectable_difference(sd, n)
+    tc = stats.t.ppf(0.975, n - 1)
+    ncp = delta * math.sqrt(n) / sd
+    assert stats.nct.sf(tc, n - 1, ncp) == pytest.approx(0.8, abs=1e-3)
+    power = stats.nct.sf(tc, n - 1, ncp) + stats.nct.sf(tc, n - 1, -ncp)  # both tails
+    assert power == pytest.approx(0.8, abs=1e-9)
+    # Monte Carlo: paired t-tests on data with that true mean difference reject ~80 % of the time
+    rng = np.random.default_rng(0)
+    d = rng.normal(delta, sd, size=(40_000, n))
+    rejected = stats.ttest_1samp(d, 0.0, axis=1).pvalue < 0.05
+    assert rejected.mean() == pytest.approx(0.8, abs=0.01)
+    # small samples need more than the normal approximation
+    assert delta > (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * sd / math.sqrt(n)
+    # two pairs (df = 1, where scipy's lower-tail cdf underflows to NaN) still solve
+    d2 = report.detectable_difference(sd, 2)
+    t2 = stats.t.ppf(0.975, 1)
+    assert stats.nct.sf(t2, 1, d2 * math.sqrt(2) / sd) == pytest.approx(0.8, abs=1e-3)
+    assert math.isnan(report.detectable_difference(sd, 1))
+    assert report.detectable_difference(0.0, 10) == 0.0
+    with pytest.raises(ValueError):
+        report.detectable_difference(sd, n, power_level=0.01)
+
+
+def test_paired_test_reports_sd_and_detectable_difference():
+    eps = synthetic_episodes(12, shift=1.0)
+    t = report.paired_test(eps, "actions_per_target", "proposed", "rte", "seen")
+    a = eps[eps["method"] == "proposed"].set_index("case")["actions_per_target"]
+    b = eps[eps["method"] == "rte"].set_index("case")["actions_per_target"]
+    sd = float(np.std((a - b).to_numpy(), ddof=1))
+    assert t["sd_difference"] == pytest.approx(sd)
+    assert t["detectable_difference"] == pytest.approx(report.detectable_difference(sd, 12))
+    assert t["power_level"] == 0.8
+    t90 = report.paired_test(eps, "actions_per_target", "proposed", "rte", "seen", power_level=0.9)
+    assert t90["detectable_difference"] > t["detectable_difference"]
+    one = eps[eps["case"] == "seen-000"]
+    t1 = report.paired_test(one, "actions_per_target", "proposed", "rte", "seen")
+    assert t1["n_pairs"] == 1
+    assert t1["sd_difference"] is None and t1["detectable_difference"] is None
+    json.dumps(t, allow_nan=False)
+
+
+# ---- controls, situations, calibration ---------------------------------------------------------
+def study_cases(**kwargs) -> pd.DataFrame:
+    eps = report.episode_metrics(study(**kwargs), N_TARGETS, MAX_ACTIONS)
+    return report.capability_recovered(report.case_metrics(eps))
+
+
+def test_controls_only_where_an_oracle_and_rte_are_present():
+    cases = study_cases(oracles=("oracle", "oracle_rf"))
+    summary = report.summarize(cases, ["no_adapt", "rte"], n_boot=50)
+    json.dumps(summary, allow_nan=False)
+    assert set(summary["controls"]) == {"seen", "novel"}  # not the reference set
+    seen = summary["controls"]["seen"]
+    assert set(seen) == {"oracle_vs_rte", "oracle_rf_vs_rte"}
+    assert set(seen["oracle_vs_rte"]) == set(report.CONTROL_METRICS)
+    assert "prediction_error" in report.CONTROL_METRICS
+    apt = seen["oracle_vs_rte"]["actions_per_target"]
+    assert apt["method_a"] == "oracle" and apt["method_b"] == "rte" and apt["n_pairs"] == 4
+    assert apt["better"] == "oracle" and apt["mean_difference"] < 0
+    pe = seen["oracle_vs_rte"]["prediction_error"]  # the study's oracle errs by 0.01, rte by 0
+    assert pe["n_pairs"] == 4 and pe["mean_difference"] == pytest.approx(0.01)
+    # the proposed tests are unchanged by the controls
+    assert set(summary["tests"]["seen"]) == {"proposed_vs_no_adapt", "proposed_vs_rte"}
+    # one oracle only
+    only = report.summarize(study_cases(oracles=("oracle_rf",)), ["rte"], n_boot=20)
+    assert set(only["controls"]["seen"]) == {"oracle_rf_vs_rte"}
+    # an oracle without rte: no control
+    no_rte = cases[cases["method"] != "rte"]
+    assert report.summarize(no_rte, ["no_adapt"], n_boot=20)["controls"] == {}
+
+
+def test_by_condition_numbers():
+    rows = (
+        episode("rte", "c1", [(2, True)] * 3, condition="cond-a")
+        + episode("rte", "c2", [(4, True), (4, True), (5, False)], condition="cond-a")
+        + episode("rte", "c3", [(5, False)] * 3, condition="cond-b")
+        + episode("proposed", "c1", [(1, True)] * 3, condition="cond-a")
+        + episode("rte", "c1", [(5, False)] * 3, condition="cond-a", fraction="0.50")
+    )
+    rows[0].update(flipped=True, valid=False)
+    cases = report.case_metrics(report.episode_metrics(pd.DataFrame(rows), N_TARGETS, MAX_ACTIONS))
+    out = report.by_condition(cases)
+    assert list(out) == ["seen"] and list(out["seen"]) == ["cond-a", "cond-b"]
+    a = out["seen"]["cond-a"]
+    assert list(a) == ["rte", "proposed"]
+    assert a["rte"]["actions_per_target"] == pytest.approx((2 + 13 / 3) / 2)
+    assert a["rte"]["actions_per_reached_target"] == pytest.approx((2 + 4) / 2)
+    assert a["rte"]["miss_rate"] == pytest.approx((0 + 1 / 3) / 2)
+    assert a["rte"]["flips"] == pytest.approx(0.5)
+    assert a["rte"]["prediction_error"] == pytest.approx(0.0)
+    assert a["rte"]["n_cases"] == 2
+    assert a["proposed"]["n_cases"] == 1 and a["proposed"]["actions_per_target"] == 1.0
+    b = out["seen"]["cond-b"]["rte"]
+    assert b["actions_per_target"] == 5.0 and b["miss_rate"] == 1.0 and b["n_cases"] == 1
+    assert math.isnan(b["actions_per_reached_target"])
+    summary = report.summarize(cases, ["rte"], n_boot=20)
+    json.dumps(summary, allow_nan=False)
+    assert summary["by_condition"]["seen"]["cond-b"]["rte"]["actions_per_reached_target"] is None
+    assert summary["by_condition"]["seen"]["cond-a"]["rte"]["n_cases"] == 2
+
+
+def calibration_actions(n: int, sd_true: float, sd_pred: float, method: str, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    pred = rng.uniform(-0.5, 0.5, size=(n, 3))
+    obs = pred + rng.normal(0.0, sd_true, size=(n, 3))
+    return pd.DataFrame(
+        {
+            "test_set": "seen",
+            "method": method,
+            "fleet_fraction": "1.00",
+            "dx": obs[:, 0],
+            "dy": obs[:, 1],
+            "dyaw": obs[:, 2],
+            "pred_dx": pred[:, 0],
+            "pred_dy": pred[:, 1],
+            "pred_dyaw": pred[:, 2],
+            "pred_sd_dx": sd_pred,
+            "pred_sd_dy": sd_pred,
+            "pred_sd_dyaw": sd_pred,
+            "valid": True,
+            "flipped": False,
+        }
+    )
+
+
+def test_calibration_rms_z_on_gaussian_errors():
+    actions = pd.concat(
+        [
+            calibration_actions(20_000, 0.1, 0.1, "rte", seed=1),
+            calibration_actions(20_000, 0.1, 0.05, "proposed", seed=2),  # sd half the truth
+            calibration_actions(50, 0.1, 1e-6, "no_adapt").assign(fleet_fraction="0.50"),
+        ],
+        ignore_index=True,
+    )
+    cal = report.calibration(actions)
+    assert list(cal.columns) == list(report.CALIBRATION_COLUMNS)
+    assert set(cal["method"]) == {"rte", "proposed"}  # largest fleet fraction only
+    assert list(cal["method"].unique()) == ["rte", "proposed"]  # report order
+    get = cal.set_index(["method", "dim"])
+    for dim in report.CALIBRATION_DIMS:
+        assert get.loc[("rte", dim), "rms_z"] == pytest.approx(1.0, abs=0.03)
+        assert get.loc[("rte", dim), "within_2sd"] == pytest.approx(0.954, abs=0.01)
+        assert abs(get.loc[("rte", dim), "mean_z"]) < 0.03
+        assert get.loc[("proposed", dim), "rms_z"] == pytest.approx(2.0, abs=0.06)
+        assert get.loc[("rte", dim), "n"] == 20_000
+    summary = report.calibration_summary(cal)
+    assert set(summary["seen"]) == {"rte", "proposed"}
+    assert summary["seen"]["rte"]["dx"] == pytest.approx(get.loc[("rte", "dx"), "rms_z"])
+    cases = study_cases()
+    full = report.summarize(cases, ["rte"], n_boot=20, calibration=cal)
+    assert full["calibration"] == json.loads(json.dumps(summary))
+
+
+def test_calibration_wraps_dyaw_and_uses_observed_finite_rows():
+    actions = calibration_actions(4, 0.1, 0.1, "rte")
+    actions["pred_dyaw"] = math.pi - 0.05
+    actions["dyaw"] = -math.pi + 0.05  # 0.1 rad past the seam, not 2 pi - 0.1
+    actions.loc[0, ["valid", "flipped"]] = [False, True]  # a flip: observed, counts
+    actions.loc[1, ["valid", "flipped", "dyaw"]] = [False, False, 3.0]  # not observed
+    actions.loc[2, "pred_sd_dyaw"] = 0.0  # no positive sd: left out
+    cal = report.calibration(actions).set_index("dim")
+    assert cal.loc["dyaw", "n"] == 2
+    assert cal.loc["dyaw", "rms_z"] == pytest.approx(1.0)
+    assert cal.loc["dyaw", "mean_z"] == pytest.approx(1.0)
+    assert cal.loc["dx", "n"] == 3
+    # an older frame without pred_sd_dyaw: no dyaw calibration
+    old = report.calibration(actions.drop(columns="pred_sd_dyaw"))
+    assert set(old["dim"]) == {"dx", "dy"}
+    assert report.calibration(actions.iloc[:0]).empty
+
+
+def test_markdown_contains_the_new_sections_in_order():
+    cases = study_cases(oracles=("oracle",))
+    cal = report.calibration(study(oracles=("oracle",)))
+    summary = report.summarize(cases, ["no_adapt", "rte"], n_boot=50, calibration=cal)
+    md = report.markdown_table(summary)
+    for text in (
+        "Actions / reached target ↓",
+        "Miss rate ↓",
+        "Flips ↓",
+        "sd of differences",
+        "Detectable (80 % power)",
+        "### Positive control (seen)",
+        "significantly beats rte",
+        "oracle_vs_rte",
+        "### Per situation (seen)",
+        "### Calibration (seen)",
+        "rms z dx",
+    ):
+        assert text in md, text
+    seen = md[md.index("## Test set: seen") : md.index("## Test set: novel")]
+    order = [
+        seen.index(h)
+        for h in (
+            "### Positive control",
+            "### Paired tests",
+            "### Per situation",
+            "### Calibration",
+        )
+    ]
+    assert order == sorted(order)
+    assert "| cond-a | oracle |" in seen
+    # an older summary (no controls, situations, calibration, sd or detectable) still renders
+    old = json.loads(json.dumps(summary))
+    for key in ("controls", "by_condition", "calibration"):
+        del old[key]
+    for per_metric in old["tests"]["seen"].values():
+        for t in per_metric.values():
+            del t["sd_difference"], t["detectable_difference"]
+    md_old = report.markdown_table(old)
+    assert "### Paired tests (seen)" in md_old
+    assert "### Positive control" not in md_old and "### Calibration" not in md_old
+    assert "### Per situation" not in md_old
+
+
+def test_plots_with_replicates():
+    actions = replicated_actions()
+    eps = report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS)
+    bounds = (-1.5, 1.5, -1.5, 1.5)
+    first = report.plot_paths(actions, "c1", bounds)
+    second = report.plot_paths(actions, "c1", bounds, replicate="1")
+    titles = {ax.get_title() for ax in first.axes}
+    assert "rte: 3/3 in 6 actions" in titles  # replicate "0" only, not both
+    assert "rte: 2/3 in 13 actions" in {ax.get_title() for ax in second.axes}
+    figs = [
+        first,
+        second,
+        report.plot_learning_curves(actions, N_TARGETS),
+        report.plot_collab_curve(eps, n_boot=20),  # replicates averaged per case first
+    ]
+    for fig in figs:
+        assert isinstance(fig, Figure)
+        fig.canvas.draw()

@@ -12,7 +12,12 @@ the policies' features; a single-component mixture is RTE's GP.
 - ``sim_mixture``: the same priors as aprol, mixed with weights p(D | c) / C (seed eq. 25-27).
 - ``proposed``: one component per fleet cluster (prior mean and kernel from the cluster model),
   weights p(D | c) N_c / N (seed eqs. 26-28), plus the intact prior as one more component.
-- ``oracle``: prior = the test condition's own outcomes (an upper bound).
+- ``oracle``: prior = the test condition's own outcomes from a reset (the positive control).
+- ``oracle_rf``: prior = each policy's mean outcome over reset-free chains in the test condition.
+
+Both oracles use the GP inputs and kernel of ``proposed`` (only the prior differs). Every prior's
+observation noise is the measured reset-free spread of its condition when the context holds it
+(:mod:`clusterte.sim.reset_free`); the fleet clusters learn theirs from fleet data.
 
 :class:`MixtureAgent` implements :class:`~clusterte.adapt.Agent`; the factory that builds
 each method's agent is :meth:`clusterte.adapt.context.AdaptationContext.make_agent`.
@@ -199,8 +204,9 @@ def condition_components(intact: np.ndarray, sim_outcomes: np.ndarray, kernels) 
     intact : array of shape (K, 3)
     sim_outcomes : array of shape (M, K, 3)
         No NaN (fill invalid rollouts first).
-    kernels : sequence of 3 Kernel
-        Shared by every component.
+    kernels : sequence of 3 Kernel, or a sequence of M + 1 of them
+        Shared by every component, or one triple per component (intact first), e.g. with
+        each condition's measured noise.
 
     Returns
     -------
@@ -208,9 +214,13 @@ def condition_components(intact: np.ndarray, sim_outcomes: np.ndarray, kernels) 
         Labels ``"intact"``, ``"sim0"``, ...
     """
     means = [intact, *sim_outcomes]
+    if len(kernels) and isinstance(kernels[0], Kernel):
+        kernels = [kernels] * len(means)
+    if len(kernels) != len(means):
+        raise ValueError(f"need 1 or {len(means)} kernel triples; got {len(kernels)}")
     return [
-        Component(m, tuple(kernels), 0.0, "intact" if i == 0 else f"sim{i - 1}")
-        for i, m in enumerate(means)
+        Component(m, tuple(k), 0.0, "intact" if i == 0 else f"sim{i - 1}")
+        for i, (m, k) in enumerate(zip(means, kernels, strict=True))
     ]
 
 

@@ -20,6 +20,37 @@ from clusterte.methods import METHODS
 from clusterte.priors import ClusterModel
 
 
+@dataclass(frozen=True)
+class OraclePrior:
+    """A test condition's own outcomes: the oracles' prior.
+
+    Parameters
+    ----------
+    outcomes : array of shape (K, 3)
+        From a reset (``oracle``) or the mean over reset-free chains (``oracle_rf``);
+        non-finite entries are treated as a zero move.
+    noise_var : array of shape (3,)
+        The condition's measured reset-free noise variance per dim.
+    """
+
+    outcomes: np.ndarray
+    noise_var: np.ndarray
+
+    def save(self, path: Path | str) -> Path:
+        """Write one ``.npz`` atomically (creating its directory); returns ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(
+            path, lambda fh: np.savez(fh, outcomes=self.outcomes, noise_var=self.noise_var)
+        )
+        return path
+
+    @classmethod
+    def load(cls, path: Path | str) -> OraclePrior:
+        with np.load(path) as z:
+            return cls(z["outcomes"], z["noise_var"])
+
+
 @dataclass
 class AdaptationContext:
     params: np.ndarray  # (K, 36) repertoire policies
@@ -30,17 +61,27 @@ class AdaptationContext:
     cluster_kernel: dict  # KernelConfig dump (default kernel of the cluster / sim priors)
     features_kind: str = "descriptor"
     intact_prior_weight: float = 0.05
+    # Measured reset-free observation noise variance per dim (clusterte.sim.reset_free); None:
+    # the kernels' configured noise_var.
+    intact_noise: np.ndarray | None = None  # (3,)
+    sim_noise: np.ndarray | None = None  # (M, 3)
 
     @property
     def K(self) -> int:
         return len(self.intact)
 
-    def filled(self, outcomes: np.ndarray) -> np.ndarray:
-        """``outcomes`` (..., K, 3) with invalid rollouts (NaN) replaced by the intact outcome."""
-        return np.where(np.isfinite(outcomes), outcomes, self.intact)
+    @staticmethod
+    def filled(outcomes: np.ndarray) -> np.ndarray:
+        """``outcomes`` (..., K, 3) with non-finite entries replaced by a zero move.
+
+        A flipped rollout keeps its measured displacement (flips are data: where the robot
+        ended up); only a rollout whose pose went non-finite has none, and then the robot is
+        put back where it started, which is what a zero move predicts.
+        """
+        return np.where(np.isfinite(outcomes), outcomes, 0.0)
 
     def sim_outcomes_filled(self) -> np.ndarray:
-        """(M, K, 3) simulated outcomes with invalid rollouts replaced by the intact outcome."""
+        """(M, K, 3) simulated outcomes, non-finite rollouts as a zero move."""
         return self.filled(self.sim_outcomes)
 
     def descriptor(self) -> np.ndarray:
@@ -53,9 +94,18 @@ class AdaptationContext:
         coords = np.concatenate([self.vectors[d].T for d in range(3)], axis=1)
         return coords * np.sqrt(self.K)  # unit-norm vectors -> O(1) loadings
 
-    def kernels(self, which: str, q: int):
+    def kernels(self, which: str, q: int, noise_var: np.ndarray | None = None):
+        """Three kernels of RTE's (``which="rte"``) or the cluster priors' configuration.
+
+        ``noise_var`` (3,), if given, replaces the configured noise variances.
+        """
         k = self.rte_kernel if which == "rte" else self.cluster_kernel
-        return kernels_from(k["kind"], k["lengthscale"], q, k["signal_var"], k["noise_var"])
+        noise = k["noise_var"] if noise_var is None else noise_var
+        return kernels_from(k["kind"], k["lengthscale"], q, k["signal_var"], noise)
+
+    def sim_noise_of(self, m: int) -> np.ndarray | None:
+        """Measured noise (3,) of simulated condition ``m``, or None."""
+        return None if self.sim_noise is None else self.sim_noise[m]
 
     def save(self, path: Path | str) -> None:
         path = Path(path)
@@ -66,6 +116,9 @@ class AdaptationContext:
             "features_kind": self.features_kind,
             "intact_prior_weight": self.intact_prior_weight,
         }
+        noise = {}
+        if self.intact_noise is not None and self.sim_noise is not None:
+            noise = {"intact_noise": self.intact_noise, "sim_noise": self.sim_noise}
         atomic_write(
             path,
             lambda fh: np.savez(
@@ -75,6 +128,7 @@ class AdaptationContext:
                 sim_outcomes=self.sim_outcomes,
                 vectors=self.vectors,
                 meta=json.dumps(meta),
+                **noise,
             ),
         )
 
@@ -82,33 +136,46 @@ class AdaptationContext:
     def load(cls, path: Path | str) -> AdaptationContext:
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
-            return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta)
+            noise = {k: z[k] for k in ("intact_noise", "sim_noise") if k in z.files}
+            return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta, **noise)
 
     def make_agent(
         self,
         method: str,
         model: ClusterModel | None = None,
-        oracle_outcomes: np.ndarray | None = None,
+        oracle: OraclePrior | None = None,
     ) -> MixtureAgent:
+        """The agent of ``method``.
+
+        Parameters
+        ----------
+        method : one of :data:`clusterte.methods.METHODS`.
+        model : the fleet's cluster model (``proposed``).
+        oracle : the test condition's own outcomes and noise (``oracle``, ``oracle_rf``).
+        """
         desc = self.descriptor()
-        rte_k = self.kernels("rte", 2)
+        rte_k = self.kernels("rte", 2, self.intact_noise)
         if method == "no_adapt":
             return single_prior_agent(method, self.intact, rte_k, desc, learn=False)
         if method == "rte":
             return single_prior_agent(method, self.intact, rte_k, desc)
-        if method == "oracle":
-            if oracle_outcomes is None:
-                raise ValueError("the oracle needs the test condition's outcomes")
-            return single_prior_agent(
-                method,
-                self.filled(oracle_outcomes),
-                rte_k,
-                desc,
-            )
         feats = self.features()
+        q = feats.shape[1]
+        if method in ("oracle", "oracle_rf"):
+            if oracle is None:
+                raise ValueError(f"{method} needs the test condition's outcomes")
+            # The same GP inputs and kernel as proposed: only the prior differs.
+            kernels = self.kernels("cluster", q, oracle.noise_var)
+            return single_prior_agent(method, self.filled(oracle.outcomes), kernels, feats)
         if method in ("aprol", "sim_mixture"):
             comps = condition_components(
-                self.intact, self.sim_outcomes_filled(), self.kernels("cluster", feats.shape[1])
+                self.intact,
+                self.sim_outcomes_filled(),
+                [
+                    self.kernels("cluster", q, noise)
+                    for noise in [self.intact_noise]
+                    + [self.sim_noise_of(m) for m in range(len(self.sim_outcomes))]
+                ],
             )
             return MixtureAgent(
                 method, comps, feats, select="argmax" if method == "aprol" else "mixture"
@@ -120,7 +187,7 @@ class AdaptationContext:
                     [],
                     np.zeros(0),
                     self.intact,
-                    self.kernels("cluster", feats.shape[1]),
+                    self.kernels("cluster", q, self.intact_noise),
                     1.0,
                 )
             else:
@@ -130,7 +197,7 @@ class AdaptationContext:
                     [c.kernels for c in model.clusters],
                     model.weights,
                     self.intact,
-                    self.kernels("cluster", feats.shape[1]),
+                    self.kernels("cluster", q, self.intact_noise),
                     self.intact_prior_weight,
                 )
             return MixtureAgent(method, comps, feats)

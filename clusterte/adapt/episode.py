@@ -129,8 +129,8 @@ def run_episode(
     """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action.
 
     Before each action the agent predicts every policy's outcome and :func:`plan` picks one;
-    the rollout's outcome is observed unless the robot flipped (then it is put back on its
-    feet where it lies). A target is reached when the robot ends within
+    the rollout's outcome is observed, also when the robot flipped (then it is put back on its
+    feet where it lies; the agent learns the displacement it measured). A target is reached when the robot ends within
     ``task.arena.target_radius`` of it; a target gets at most ``max_actions_per_target``
     actions.
 
@@ -153,7 +153,7 @@ def run_episode(
     DataFrame
         One row per action: ``step``, ``target_index``, ``target_x``, ``target_y``,
         ``policy_id``, ``pred_dx``, ``pred_dy``, ``pred_dyaw``, ``pred_sd_dx``,
-        ``pred_sd_dy``, ``dx``, ``dy``, ``dyaw``, ``start_x``, ``start_y``, ``start_yaw``,
+        ``pred_sd_dy``, ``pred_sd_dyaw``, ``dx``, ``dy``, ``dyaw``, ``start_x``, ``start_y``, ``start_yaw``,
         ``end_x``, ``end_y``, ``end_yaw``, ``distance_before``, ``distance_after``,
         ``reached``, ``collision``, ``flipped``, ``valid``, ``time`` (simulated seconds),
         ``plan_seconds``, ``top_weight``, ``top_component``, ``weights`` (comma-separated).
@@ -172,16 +172,18 @@ def run_episode(
             roll = world.rollout(params[a])
             end = np.array(roll.end_pose)
             hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
+            # Flips are data: the agent learns where the action left the robot (a policy that
+            # tumbles gets nowhere, or somewhere random, and the model must say so). A
+            # non-finite rollout is put back where it started: a zero move.
+            agent.observe(a, roll.outcome if not roll.nonfinite else np.zeros(3))
             if roll.flipped or roll.nonfinite:
                 # Reset-free, but a flipped robot is put back on its feet where it lies.
                 safe = end if np.all(np.isfinite(end)) else pose
                 world.reset(_inside(task.arena, safe))
                 end = np.array(world.pose())
-            else:
-                agent.observe(a, roll.outcome)
-                if not task.arena.inside(end[None, :2], margin=task.arena.robot_radius)[0]:
-                    world.reset(_inside(task.arena, end))  # thrown out of the arena: put back in
-                    end = np.array(world.pose())
+            elif not task.arena.inside(end[None, :2], margin=task.arena.robot_radius)[0]:
+                world.reset(_inside(task.arena, end))  # thrown out of the arena: put back in
+                end = np.array(world.pose())
             d_before = float(np.linalg.norm(pose[:2] - target))
             d_after = float(np.linalg.norm(end[:2] - target))
             reached = d_after <= task.arena.target_radius
@@ -198,6 +200,7 @@ def run_episode(
                 "pred_dyaw": float(mean[a, 2]),
                 "pred_sd_dx": math.sqrt(var[a, 0]),
                 "pred_sd_dy": math.sqrt(var[a, 1]),
+                "pred_sd_dyaw": math.sqrt(var[a, 2]),
                 "dx": roll.dx,
                 "dy": roll.dy,
                 "dyaw": roll.dyaw,

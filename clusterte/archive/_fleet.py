@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 
 from clusterte.archive._schema import IngestReport, experience_frame
@@ -11,7 +12,7 @@ from clusterte.archive._store import ExperienceArchive
 def upload_fleet_steps(
     archive: ExperienceArchive, steps: pd.DataFrame, batch: str, duration: float
 ) -> IngestReport:
-    """Upload a fleet batch's step log: each robot episode's valid actions become one experience.
+    """Upload a fleet batch's step log: each robot episode's actions become one experience.
 
     Parameters
     ----------
@@ -19,7 +20,7 @@ def upload_fleet_steps(
         Where the experiences go.
     steps : pandas.DataFrame, shape (N, ...)
         The step log of the batch (``run_robot_batch`` output), one row per executed action,
-        with at least ``robot_id, experience_id, step, valid, policy_id, dx, dy, dyaw, start_x,
+        with at least ``robot_id, experience_id, step, policy_id, dx, dy, dyaw, start_x,
         start_y, start_yaw, time``. ``time`` is the simulated time at the action's end.
     batch : str
         Upload batch id of every row.
@@ -30,17 +31,19 @@ def upload_fleet_steps(
     Returns
     -------
     IngestReport
-        The archive's report; an empty one (nothing written) when no action was valid.
+        The archive's report; an empty one (nothing written) when no action had a finite outcome.
 
     Notes
     -----
-    Rows with ``valid == False`` (flipped robot, non-finite pose) are dropped and the remaining
-    steps of an episode are renumbered 0..n-1 in step order; episodes with no valid step are
-    left out. Episodes are uploaded in (robot_id, experience_id) order.
+    Flips are data: a flipped action is uploaded with the displacement it measured (where the
+    robot ended up before it was put back on its feet). Rows with a non-finite outcome are
+    dropped and the remaining steps of an episode are renumbered 0..n-1 in step order; episodes
+    with no such step are left out. Episodes are uploaded in (robot_id, experience_id) order.
     """
     frames = []
     for (robot, exp), g in steps.groupby(["robot_id", "experience_id"], sort=True):
-        g = g[g["valid"]].sort_values("step")
+        finite = np.isfinite(g[["dx", "dy", "dyaw"]].to_numpy(float)).all(axis=1)
+        g = g[finite].sort_values("step")
         if g.empty:
             continue
         frames.append(

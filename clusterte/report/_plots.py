@@ -16,11 +16,14 @@ from clusterte.report._metrics import (
     EPISODE_KEYS,
     METHOD_ORDER,
     REFERENCE,
+    _duplicated_cases,
     _fractions,
     _mean,
     _order_methods,
     _order_test_sets,
     _to_bool,
+    _with_replicate,
+    case_metrics,
     main_fraction,
     prediction_error_by_index,
 )
@@ -61,7 +64,7 @@ def _subplots(n: int, width: float = 5.0, height: float = 4.0, ncols_max: int = 
 def _cumulative_reached(df: pd.DataFrame, horizon: int) -> np.ndarray:
     """(episodes, horizon) cumulative targets reached after each action index."""
     curves = []
-    for _, ep in df.groupby(list(EPISODE_KEYS), sort=True):
+    for _, ep in _with_replicate(df).groupby(list(EPISODE_KEYS), sort=True):
         ep = ep.sort_values("step")
         c = np.zeros(horizon)
         steps = ep["step"].astype(int).to_numpy()
@@ -71,11 +74,11 @@ def _cumulative_reached(df: pd.DataFrame, horizon: int) -> np.ndarray:
 
 
 def plot_learning_curves(actions: pd.DataFrame, n_targets: int) -> Figure:
-    """Cumulative targets reached vs action index, one line per method (mean over cases).
+    """Cumulative targets reached vs action index, one line per method (mean over episodes).
 
     One subplot per test set (the reference set is drawn as a dashed 'intact' line inside each
     test set's subplot, over the reference episodes of that set's cases).  An episode that ended
-    keeps its final count.
+    keeps its final count.  Every replicate is an episode (``n`` in the legend counts them).
 
     Parameters
     ----------
@@ -195,8 +198,15 @@ def _bounds(bounds) -> tuple[tuple[float, float, float, float], tuple]:
     return (xmin, xmax, ymin, ymax), ()
 
 
-def plot_paths(actions: pd.DataFrame, case: str, bounds, *, target_radius: float = 0.25) -> Figure:
-    """Top-down paths on one case, one subplot per method (largest fleet fraction).
+def plot_paths(
+    actions: pd.DataFrame,
+    case: str,
+    bounds,
+    *,
+    target_radius: float = 0.25,
+    replicate: str | None = None,
+) -> Figure:
+    """Top-down paths on one case, one subplot per method (largest fleet fraction, one replicate).
 
     Each action is a segment start → end; collisions are red crosses; targets are circles of
     radius ``target_radius`` (green if that method reached them), numbered in order.  A
@@ -214,13 +224,19 @@ def plot_paths(actions: pd.DataFrame, case: str, bounds, *, target_radius: float
     target_radius : float, default=0.25
         Radius of the drawn targets; pass the configured one (``cfg.arena.target_radius``).
         An ``Arena``'s own ``target_radius`` is not used.
+    replicate : str, optional
+        The replicate drawn (a frame without ``replicate`` is replicate ``"0"``); default the
+        first one present on the case.
 
     Returns
     -------
     Figure
     """
     (xmin, xmax, ymin, ymax), obstacles = _bounds(bounds)
-    df = main_fraction(actions[actions["case"] == case])
+    df = _with_replicate(main_fraction(actions[actions["case"] == case]))
+    if not df.empty:
+        rep = str(replicate) if replicate is not None else sorted(df["replicate"].unique())[0]
+        df = df[df["replicate"] == rep]
     if df.empty:
         return _empty_figure(f"no episodes on case {case!r}")
     targets = df.groupby("target_index")[["target_x", "target_y"]].first().sort_index()
@@ -288,7 +304,8 @@ def plot_collab_curve(
     Parameters
     ----------
     episodes : DataFrame
-        Output of :func:`~clusterte.report.episode_metrics`, all fleet fractions.
+        Output of :func:`~clusterte.report.case_metrics`, all fleet fractions (episode rows
+        are averaged over replicates first: the intervals are over cases).
     proposed : str, default="proposed"
     reference_method : str, default="rte"
     n_boot : int, default=2000
@@ -299,6 +316,8 @@ def plot_collab_curve(
     Figure
     """
     rng = np.random.default_rng(seed)
+    if _duplicated_cases(episodes):
+        episodes = case_metrics(episodes)
     prop = episodes[episodes["method"] == proposed]
     prop = prop[prop["test_set"] != REFERENCE]
     if prop.empty:

@@ -8,40 +8,63 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy import optimize, stats
 
+from clusterte.methods import ORACLES
 from clusterte.report._metrics import (
+    _duplicated_cases,
     _fractions,
     _mean,
     _order_methods,
     _order_test_sets,
+    by_condition,
+    calibration_summary,
     capability_recovered,
     main_fraction,
 )
 
 __all__ = [
+    "CONTROL_METRICS",
     "HIGHER_IS_BETTER",
     "LOWER_IS_BETTER",
     "SUMMARY_METRICS",
     "TEST_METRICS",
     "bootstrap_ci",
+    "detectable_difference",
     "paired_test",
     "summarize",
 ]
 
-LOWER_IS_BETTER = frozenset({"actions_per_target", "collisions", "prediction_error", "n_actions"})
+LOWER_IS_BETTER = frozenset(
+    {
+        "actions_per_target",
+        "actions_per_reached_target",
+        "miss_rate",
+        "flips",
+        "collisions",
+        "prediction_error",
+        "n_actions",
+    }
+)
 HIGHER_IS_BETTER = frozenset({"success_rate", "capability_recovered", "progress_per_action"})
 SUMMARY_METRICS = (
     "actions_per_target",
+    "actions_per_reached_target",
     "success_rate",
+    "miss_rate",
     "capability_recovered",
     "collisions",
+    "flips",
     "prediction_error",
     "progress_per_action",
     "n_actions",
 )
 TEST_METRICS = ("actions_per_target", "success_rate", "capability_recovered")
+#: Metrics of the positive controls (each oracle against ``rte``).
+CONTROL_METRICS = (*TEST_METRICS, "prediction_error")
+CONTROL_BASELINE = "rte"
 ALPHA = 0.05
+_CASE_HINT = "average the replicates with report.case_metrics first"
 
 
 def _jsonable(obj: Any) -> Any:
@@ -105,6 +128,66 @@ def bootstrap_ci(
     return (float(lo), float(hi))
 
 
+def _t_power(ncp: float, df: int, t_crit: float) -> float:
+    """Power of the two-sided t-test with critical value ``t_crit`` at noncentrality ``ncp``.
+
+    The lower tail ``nct.cdf(-t_crit, df, ncp)`` is computed as ``nct.sf(t_crit, df, -ncp)``
+    (the same by symmetry); scipy's ``cdf`` returns NaN where that tail is below ~1e-15.
+    """
+    return float(stats.nct.sf(t_crit, df, ncp) + stats.nct.sf(t_crit, df, -ncp))
+
+
+def detectable_difference(
+    sd: float, n: int, alpha: float = ALPHA, power_level: float = 0.8
+) -> float:
+    """Smallest true mean difference a two-sided paired t-test detects with ``power_level``.
+
+    With ``n`` pairs whose differences have standard deviation ``sd``, the t statistic of a true
+    mean difference ``delta`` follows a noncentral t with ``df = n - 1`` and noncentrality
+    ``lambda = delta * sqrt(n) / sd``.  With ``t_c = t.ppf(1 - alpha / 2, df)`` the power is
+    ``P(lambda) = nct.sf(t_c, df, lambda) + nct.cdf(-t_c, df, lambda)``; ``lambda*`` solves
+    ``P(lambda*) = power_level`` (``brentq``; ``P`` increases from ``alpha`` at 0) and the result
+    is ``lambda* * sd / sqrt(n)``.  For large ``n`` it tends to the normal approximation
+    ``(z_{1-alpha/2} + z_{power}) * sd / sqrt(n)``; for small ``n`` it is larger.  The paired
+    tests themselves are Wilcoxon, whose efficiency relative to the t-test is about 0.95 for
+    normal differences, so this is a (slightly optimistic) guide to what the study can resolve.
+
+    Parameters
+    ----------
+    sd : float
+        Standard deviation of the paired differences (ddof=1).
+    n : int
+        Number of pairs.
+    alpha : float, default=0.05
+        Two-sided significance level.
+    power_level : float, default=0.8
+        Required power, in ``(alpha, 1)``.
+
+    Returns
+    -------
+    float
+        >= 0; NaN if ``n < 2`` or ``sd`` is not finite or negative; 0.0 if ``sd`` is 0.
+    """
+    if not 0 < alpha < 1:
+        raise ValueError("alpha must be in (0, 1)")
+    if not alpha < power_level < 1:
+        raise ValueError("power_level must be in (alpha, 1)")
+    sd = float(sd)
+    if n < 2 or not math.isfinite(sd) or sd < 0:
+        return math.nan
+    if sd == 0:
+        return 0.0
+    df = int(n) - 1
+    t_crit = float(stats.t.ppf(1 - alpha / 2, df))
+    hi = t_crit + float(stats.norm.ppf(power_level)) + 1.0
+    while _t_power(hi, df, t_crit) < power_level:
+        hi *= 2
+    ncp = optimize.brentq(
+        lambda lam: _t_power(lam, df, t_crit) - power_level, 0.0, hi, xtol=1e-12, rtol=1e-12
+    )
+    return float(ncp * sd / math.sqrt(n))
+
+
 def _better(metric: str, diff: float, method_a: str, method_b: str) -> str | None:
     if not math.isfinite(diff):
         return None
@@ -123,20 +206,26 @@ def paired_test(
     n_boot: int = 2000,
     rng: np.random.Generator | None = None,
     level: float = 0.95,
+    power_level: float = 0.8,
 ) -> dict:
     """Paired comparison of ``method_a`` and ``method_b`` on ``metric`` over shared cases.
 
     Pairs by ``case`` within ``test_set`` (largest fleet fraction only; cases where either value
-    is NaN are dropped).  Wilcoxon signed-rank, two-sided (scipy default ``zero_method='wilcox'``:
+    is NaN are dropped); ``episodes`` must be case rows (:func:`~clusterte.report.case_metrics`:
+    one row per case and method, replicates averaged).  Wilcoxon signed-rank, two-sided (scipy default ``zero_method='wilcox'``:
     zero differences are dropped).  If every difference is zero the test is undefined: then
     ``p_value = 1.0`` and ``test = 'all differences zero'``.  ``better`` names the method with the
     better mean for the metric ('tie' for equal means); ``significant`` is ``p_value < 0.05``.
-    ``rng`` defaults to ``np.random.default_rng(0)``.
+    ``rng`` defaults to ``np.random.default_rng(0)``.  ``sd_difference`` is the standard
+    deviation of the differences (ddof=1) and ``detectable_difference`` the smallest true mean
+    difference a two-sided paired t-test at alpha=0.05 detects with ``power_level`` power for
+    this ``n_pairs`` and sd (:func:`detectable_difference`); both None for fewer than 2 pairs.
 
     Parameters
     ----------
     episodes : DataFrame
-        Output of :func:`~clusterte.report.episode_metrics`.
+        Output of :func:`~clusterte.report.case_metrics` (or of
+        :func:`~clusterte.report.episode_metrics` with one replicate per case).
     metric : str
         One of :data:`LOWER_IS_BETTER` or :data:`HIGHER_IS_BETTER`.
     method_a, method_b : str
@@ -145,12 +234,21 @@ def paired_test(
         Bootstrap resamples of the mean difference's interval.
     rng : numpy.random.Generator, optional
     level : float, default=0.95
+    power_level : float, default=0.8
+        Power behind ``detectable_difference``.
 
     Returns
     -------
     dict
         JSON-able: ``n_pairs``, ``mean_a``, ``mean_b``, ``mean_difference`` (a - b), ``ci``,
-        ``statistic``, ``p_value``, ``test``, ``all_zero``, ``better``, ``significant``, ...
+        ``sd_difference``, ``detectable_difference``, ``power_level``, ``statistic``,
+        ``p_value``, ``test``, ``all_zero``, ``better``, ``significant``, ...
+
+    Raises
+    ------
+    ValueError
+        If ``metric`` has no known direction, or a method has several rows for one case
+        (replicates not averaged).
     """
     if metric not in LOWER_IS_BETTER and metric not in HIGHER_IS_BETTER:
         raise ValueError(f"no direction known for metric {metric!r}")
@@ -162,7 +260,7 @@ def paired_test(
     for m in (method_a, method_b):
         sub = df[df["method"] == m]
         if sub["case"].duplicated().any():
-            raise ValueError(f"several episodes per case for {m!r} in {test_set!r}")
+            raise ValueError(f"several episodes per case for {m!r} in {test_set!r}; {_CASE_HINT}")
         vals[m] = sub.set_index("case")[metric].astype(float)
     pair = pd.concat([vals[method_a].rename("a"), vals[method_b].rename("b")], axis=1, join="inner")
     pair = pair[np.isfinite(pair["a"]) & np.isfinite(pair["b"])].sort_index()
@@ -178,12 +276,19 @@ def paired_test(
         "mean_difference": _mean(d),
         "ci": list(bootstrap_ci(d, n_boot, rng, level)),
         "ci_level": level,
+        "sd_difference": float(np.std(d, ddof=1)) if d.size >= 2 else None,
+        "detectable_difference": None,
+        "power_level": power_level,
         "statistic": None,
         "p_value": None,
         "test": "wilcoxon",
         "all_zero": False,
         "lower_is_better": metric in LOWER_IS_BETTER,
     }
+    if d.size >= 2:
+        out["detectable_difference"] = detectable_difference(
+            out["sd_difference"], d.size, ALPHA, power_level
+        )
     if d.size == 0:
         out["test"] = "no pairs"
     elif np.all(d == 0):
@@ -207,39 +312,63 @@ def summarize(
     proposed: str = "proposed",
     n_boot: int = 2000,
     seed: int = 0,
+    *,
+    calibration: pd.DataFrame | None = None,
 ) -> dict:
     """JSON-able summary of the main comparison (largest fleet fraction only).
 
     ``{"methods": {test_set: {method: {metric: mean, metric_ci: [lo, hi], metric_n: k, "n": n}}},
-    "tests": {test_set: {"<proposed>_vs_<b>": {metric: paired_test(...)}}}, ...}``.  Means skip
-    NaN.  Tests are made for every test set holding ``proposed`` and each baseline present there
-    (the reference set has neither).  ``capability_recovered`` is computed if absent.
+    "tests": {test_set: {"<proposed>_vs_<b>": {metric: paired_test(...)}}},
+    "controls": {test_set: {"<oracle>_vs_rte": {metric: paired_test(...)}}},
+    "by_condition": by_condition(...), "calibration": {test_set: {method: {dim: rms_z}}}, ...}``.
+    Means skip NaN; ``n`` counts cases.  Tests are made for every test set holding ``proposed``
+    and each baseline present there (the reference set has neither) on :data:`TEST_METRICS`.
+    The positive controls pair each oracle (:data:`clusterte.methods.ORACLES`) present together
+    with ``rte`` in a test set against ``rte`` on :data:`CONTROL_METRICS`; a test set without
+    such a pair has no ``controls`` entry.  A comparison of priors means something only where
+    the oracle significantly beats ``rte``.  ``capability_recovered`` is computed if absent.
 
     Parameters
     ----------
     episodes : DataFrame
-        Output of :func:`~clusterte.report.episode_metrics` (or
-        :func:`~clusterte.report.capability_recovered`).
+        Case rows: output of :func:`~clusterte.report.case_metrics` (optionally through
+        :func:`~clusterte.report.capability_recovered`); episode rows with one replicate per case
+        work too.
     baseline_methods : sequence of str
         Methods ``proposed`` is tested against.
     proposed : str, default="proposed"
     n_boot : int, default=2000
     seed : int, default=0
-        Seed of the one Generator shared by every interval and test, in order.
+        Seed of the one Generator shared by every interval and test, in order (methods, then
+        proposed tests, then controls, per test set).
+    calibration : DataFrame, optional
+        Output of :func:`~clusterte.report.calibration`, stored as ``summary["calibration"]``
+        (via :func:`~clusterte.report.calibration_summary`); ``{}`` if not given.
 
     Returns
     -------
     dict
         JSON-able (NaN as None).
+
+    Raises
+    ------
+    ValueError
+        If the main fraction has several rows for one (test set, method, case): replicates not
+        averaged.
     """
     if "capability_recovered" not in episodes.columns:
         episodes = capability_recovered(episodes)
     main = main_fraction(episodes)
+    if _duplicated_cases(main):
+        raise ValueError(f"several rows per (test_set, method, case); {_CASE_HINT}")
     rng = np.random.default_rng(seed)
     fractions = _fractions(main) if len(main) else pd.Series(dtype=float)
     summary: dict[str, Any] = {
         "methods": {},
         "tests": {},
+        "controls": {},
+        "by_condition": by_condition(main),
+        "calibration": calibration_summary(calibration) if calibration is not None else {},
         "fleet_fraction": float(fractions.max()) if len(fractions) else None,
         "n_boot": int(n_boot),
         "seed": int(seed),
@@ -262,15 +391,28 @@ def summarize(
             per_method[m] = entry
         summary["methods"][ts] = per_method
         present = set(sub["method"])
-        if proposed not in present:
-            continue
-        tests: dict[str, Any] = {}
-        for b in baseline_methods:
-            if b == proposed or b not in present:
-                continue
-            tests[f"{proposed}_vs_{b}"] = {
-                metric: paired_test(main, metric, proposed, b, ts, n_boot=n_boot, rng=rng)
-                for metric in TEST_METRICS
+        if proposed in present:
+            tests: dict[str, Any] = {}
+            for b in baseline_methods:
+                if b == proposed or b not in present:
+                    continue
+                tests[f"{proposed}_vs_{b}"] = {
+                    metric: paired_test(main, metric, proposed, b, ts, n_boot=n_boot, rng=rng)
+                    for metric in TEST_METRICS
+                }
+            summary["tests"][ts] = tests
+        if CONTROL_BASELINE in present:
+            controls = {
+                f"{o}_vs_{CONTROL_BASELINE}": {
+                    metric: paired_test(
+                        main, metric, o, CONTROL_BASELINE, ts, n_boot=n_boot, rng=rng
+                    )
+                    for metric in CONTROL_METRICS
+                    if metric in main.columns
+                }
+                for o in ORACLES
+                if o in present
             }
-        summary["tests"][ts] = tests
+            if controls:
+                summary["controls"][ts] = controls
     return _jsonable(summary)

@@ -6,6 +6,25 @@ import math
 
 __all__ = ["markdown_table"]
 
+_METHOD_METRICS = (
+    ("actions_per_target", "Actions / target ↓"),
+    ("actions_per_reached_target", "Actions / reached target ↓"),
+    ("success_rate", "Success rate ↑"),
+    ("miss_rate", "Miss rate ↓"),
+    ("capability_recovered", "Capability recovered ↑"),
+    ("collisions", "Collisions ↓"),
+    ("flips", "Flips ↓"),
+    ("prediction_error", "Prediction error (m) ↓"),
+)
+_CONDITION_METRICS = (
+    ("actions_per_target", "Actions / target", 2),
+    ("actions_per_reached_target", "Actions / reached target", 2),
+    ("miss_rate", "Miss rate", 2),
+    ("flips", "Flips", 2),
+    ("prediction_error", "Prediction error (m)", 3),
+)
+_CALIBRATION_DIMS = ("dx", "dy", "dyaw")
+
 
 def _fmt(v, digits: int = 2) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
@@ -26,8 +45,39 @@ def _fmt_p(p) -> str:
     return "<0.001" if p < 0.001 else f"{p:.3f}"
 
 
+def _paired_rows(comparisons: dict) -> list[str]:
+    """The header and rows of a paired-tests table ``{name: {metric: paired_test(...)}}``."""
+    lines = [
+        "| Comparison | Metric | Mean difference | 95% CI | sd of differences | "
+        "Detectable (80 % power) | Wilcoxon p | n | Better |",
+        "|---|---|---:|---|---:|---:|---:|---:|---|",
+    ]
+    for name, per_metric in comparisons.items():
+        for metric, t in (per_metric or {}).items():
+            t = t or {}
+            ci = t.get("ci") or [None, None]
+            p = _fmt_p(t.get("p_value"))
+            if t.get("all_zero"):
+                p += " (all differences zero)"
+            elif t.get("significant"):
+                p += " *"
+            lines.append(
+                f"| {name} | {metric} | {_fmt(t.get('mean_difference'), 3)} | "
+                f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {_fmt(t.get('sd_difference'), 3)} | "
+                f"{_fmt(t.get('detectable_difference'), 3)} | {p} | {t.get('n_pairs', 0)} | "
+                f"{t.get('better') or '–'} |"
+            )
+    return lines
+
+
 def markdown_table(summary: dict) -> str:
-    """Markdown: per test set a methods table (mean [95% CI]) and a paired-tests table.
+    """Markdown: per test set a methods table (mean [95% CI]) and the paired-test tables.
+
+    Per test set: the methods table; ``### Positive control`` (each oracle against ``rte``,
+    from ``summary["controls"]``) before ``### Paired tests``; ``### Per situation`` (condition x
+    method, from ``summary["by_condition"]``) and ``### Calibration`` (rms z of dx, dy, dyaw per
+    method, from ``summary["calibration"]``) when present.  Keys missing from older summaries
+    leave their section or cell out ('–').
 
     Parameters
     ----------
@@ -43,49 +93,66 @@ def markdown_table(summary: dict) -> str:
     lines.append("# Evaluation results")
     lines.append("")
     lines.append(
-        "Means with 95% percentile-bootstrap CIs over test cases"
+        "Means with 95% percentile-bootstrap CIs over test cases (replicates averaged per case)"
         + (f" (fleet fraction {frac:g})" if frac is not None else "")
         + ". Missed targets cost the full action budget. Paired tests: Wilcoxon signed-rank, "
-        "two-sided, paired by case; difference = proposed − baseline; * p < 0.05; "
-        "'Better' compares means only."
+        "two-sided, paired by case; difference = first − second method of the comparison; "
+        "* p < 0.05; 'Better' compares means only. 'Detectable (80 % power)': the smallest true "
+        "mean difference a paired t-test at α = 0.05 finds with 80 % power for this n and sd."
     )
-    metrics = [
-        ("actions_per_target", "Actions / target ↓"),
-        ("success_rate", "Success rate ↑"),
-        ("capability_recovered", "Capability recovered ↑"),
-        ("collisions", "Collisions ↓"),
-        ("prediction_error", "Prediction error (m) ↓"),
-    ]
-    for ts, per_method in summary.get("methods", {}).items():
+    metrics = _METHOD_METRICS
+    for ts, per_method in (summary.get("methods") or {}).items():
         lines += ["", f"## Test set: {ts}", ""]
         lines.append("| Method | n | " + " | ".join(label for _, label in metrics) + " |")
         lines.append("|---|---:|" + "---:|" * len(metrics))
-        for m, e in per_method.items():
+        for m, e in (per_method or {}).items():
             cells = [
                 _fmt_ci(e.get(k), e.get(f"{k}_ci"), 3 if k == "prediction_error" else 2)
                 for k, _ in metrics
             ]
             lines.append(f"| {m} | {e.get('n', '–')} | " + " | ".join(cells) + " |")
-        tests = summary.get("tests", {}).get(ts) or {}
+        controls = (summary.get("controls") or {}).get(ts) or {}
+        if controls:
+            lines += ["", f"### Positive control ({ts})", ""]
+            lines.append(
+                "A comparison of priors means something only where the oracle significantly "
+                "beats rte."
+            )
+            lines.append("")
+            lines += _paired_rows(controls)
+        tests = (summary.get("tests") or {}).get(ts) or {}
         if tests:
             lines += ["", f"### Paired tests ({ts})", ""]
+            lines += _paired_rows(tests)
+        situations = (summary.get("by_condition") or {}).get(ts) or {}
+        if situations:
+            lines += ["", f"### Per situation ({ts})", ""]
             lines.append(
-                "| Comparison | Metric | Mean difference | 95% CI | Wilcoxon p | n | Better |"
+                "| Condition | Method | "
+                + " | ".join(label for _, label, _ in _CONDITION_METRICS)
+                + " | n |"
             )
-            lines.append("|---|---|---:|---|---:|---:|---|")
-            for name, per_metric in tests.items():
-                for metric, t in per_metric.items():
-                    t = t or {}
-                    ci = t.get("ci") or [None, None]
-                    p = _fmt_p(t.get("p_value"))
-                    if t.get("all_zero"):
-                        p += " (all differences zero)"
-                    elif t.get("significant"):
-                        p += " *"
+            lines.append("|---|---|" + "---:|" * (len(_CONDITION_METRICS) + 1))
+            for cond, per_m in situations.items():
+                for m, e in (per_m or {}).items():
+                    e = e or {}
+                    cells = [_fmt(e.get(k), d) for k, _, d in _CONDITION_METRICS]
                     lines.append(
-                        f"| {name} | {metric} | {_fmt(t.get('mean_difference'), 3)} | "
-                        f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {p} | {t.get('n_pairs', 0)} | "
-                        f"{t.get('better') or '–'} |"
+                        f"| {cond} | {m} | " + " | ".join(cells) + f" | {e.get('n_cases', '–')} |"
                     )
+        cal = (summary.get("calibration") or {}).get(ts) or {}
+        if cal:
+            lines += ["", f"### Calibration ({ts})", ""]
+            lines.append(
+                "rms of z = (observed − predicted) / predicted sd; 1 is calibrated, above 1 "
+                "over-confident."
+            )
+            lines.append("")
+            lines.append("| Method | " + " | ".join(f"rms z {d}" for d in _CALIBRATION_DIMS) + " |")
+            lines.append("|---|" + "---:|" * len(_CALIBRATION_DIMS))
+            for m, per_dim in cal.items():
+                per_dim = per_dim or {}
+                cells = [_fmt(per_dim.get(d), 2) for d in _CALIBRATION_DIMS]
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
