@@ -43,6 +43,7 @@ bench: setup
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/adapt.py
 	$(BIN)/python benchmarks/dp.py
+	$(BIN)/python benchmarks/noise.py
 
 ui: setup  ## MLflow UI on http://127.0.0.1:5000
 	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) --host 127.0.0.1 --port 5000

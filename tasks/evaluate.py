@@ -111,6 +111,8 @@ def write_report(
             report.plot_paths(main, case, list(arena.bounds), target_radius=arena.target_radius),
             out / f"paths_{test_set}.png",
         )
+    for test_set in sorted(cap.loc[cap["test_set"] != "reference", "test_set"].unique()):
+        save_figure(report.plot_by_condition(cap, test_set), out / f"by_condition_{test_set}.png")
     collab = cap[cap["method"].isin(["proposed", "rte"]) & (cap["test_set"] == "seen")]
     if collab["fleet_fraction"].nunique() > 1:
         save_figure(report.plot_collab_curve(collab), out / "collab_curve.png")

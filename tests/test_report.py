@@ -677,3 +677,22 @@ def test_plots_with_replicates():
     for fig in figs:
         assert isinstance(fig, Figure)
         fig.canvas.draw()
+
+
+def test_plot_by_condition_draws_one_bar_per_situation_and_method():
+    cases = pd.DataFrame(
+        {
+            "test_set": "seen",
+            "method": ["rte", "oracle", "rte", "oracle", "rte"],
+            "case": ["a", "a", "b", "b", "c"],
+            "condition": ["ice", "ice", "intact", "intact", "ice"],
+            "fleet_fraction": "1.00",
+            "actions_per_target": [5.0, 3.0, 2.0, 2.0, 7.0],
+        }
+    )
+    fig = report.plot_by_condition(cases, "seen")
+    ax = fig.axes[0]
+    widths = sorted(round(p.get_width(), 6) for p in ax.patches)
+    assert widths == [2.0, 2.0, 3.0, 6.0]  # ice: rte mean(5, 7) = 6, oracle 3; intact 2, 2
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["ice (n=2)", "intact (n=1)"]
+    assert "no novel cases" in report.plot_by_condition(cases, "novel").axes[0].texts[0].get_text()

@@ -73,6 +73,7 @@ from clusterte.report._metrics import (
     prediction_error_by_index,
 )
 from clusterte.report._plots import (
+    plot_by_condition,
     plot_cluster_weights,
     plot_collab_curve,
     plot_learning_curves,
@@ -116,6 +117,7 @@ __all__ = [
     "main_fraction",
     "markdown_table",
     "paired_test",
+    "plot_by_condition",
     "plot_cluster_weights",
     "plot_collab_curve",
     "plot_learning_curves",

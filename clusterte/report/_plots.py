@@ -30,6 +30,7 @@ from clusterte.report._metrics import (
 from clusterte.report._stats import bootstrap_ci
 
 __all__ = [
+    "plot_by_condition",
     "plot_cluster_weights",
     "plot_collab_curve",
     "plot_learning_curves",
@@ -353,5 +354,42 @@ def plot_collab_curve(
         ax.set_ylabel("actions per target")
         ax.set_title(f"test set: {ts}")
         ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_by_condition(
+    cases: pd.DataFrame, test_set: str = "seen", metric: str = "actions_per_target"
+) -> Figure:
+    """Grouped bars: ``metric`` per situation (rows) and method (bars), with the case count.
+
+    Parameters
+    ----------
+    cases : DataFrame
+        Case-level rows (:func:`~clusterte.report.case_metrics`); largest fleet fraction used.
+    test_set : str, default="seen"
+    metric : str, default="actions_per_target"
+
+    Returns
+    -------
+    Figure
+    """
+    df = main_fraction(cases[cases["test_set"] == test_set])
+    if df.empty or metric not in df:
+        return _empty_figure(f"no {test_set} cases")
+    table = df.pivot_table(index="condition", columns="method", values=metric, aggfunc="mean")
+    counts = df.groupby("condition")["case"].nunique()
+    methods = _order_methods(table.columns)
+    colors = _method_colors(methods)
+    n_rows, width = len(table), 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(7.5, 0.9 + 0.55 * n_rows * max(1, len(methods) / 4)))
+    y = np.arange(n_rows)
+    for i, m in enumerate(methods):
+        ax.barh(y + i * width, table[m].to_numpy(), height=width, color=colors[m], label=m)
+    ax.set_yticks(y + width * (len(methods) - 1) / 2)
+    ax.set_yticklabels([f"{c} (n={counts[c]})" for c in table.index])
+    ax.invert_yaxis()
+    ax.set(xlabel=metric.replace("_", " "), title=f"{test_set}: per situation")
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     return fig
