@@ -23,6 +23,7 @@ from clusterte.sim.conditions import (
     load_distribution,
     read_yaml,
 )
+from clusterte.sim.reality import RealityModel
 from clusterte.sim.world import ANCHOR_SERVO_GAIN, SimSettings
 
 
@@ -50,6 +51,34 @@ class SimConfig(_Section):
 
     def settings(self) -> SimSettings:
         return SimSettings(**self.model_dump())
+
+
+class RealityConfig(_Section):
+    """How deployed robots (fleet and test robots) differ from the design simulator ``sim``.
+
+    Never applied to MAP-Elites, the simulated conditions, the basis or the simulated priors.
+    ``systematic``: factor -> value for every deployed robot; ``jitter``: factor -> sd of a
+    per-robot Gaussian around it; ``odometry_noise``: sds (m, m, rad) of the noise on each
+    measured (dx, dy, dyaw). Factors: clusterte.sim.reality.FACTORS. Default: none (the
+    deployed robots are the design's, today's behaviour). Example (benchmarks/reality_gap.py)::
+
+        reality:
+          systematic: {timestep: 0.0020833, solver_iterations: 100, servo_gain_scale: 0.8}
+          jitter: {servo_gain_scale: 0.05}
+          odometry_noise: [0.01, 0.01, 0.02]
+    """
+
+    systematic: dict[str, float] = {}
+    jitter: dict[str, float] = {}
+    odometry_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _valid(self) -> RealityConfig:
+        self.model()  # unknown factors, ranges, pairs: the model's ValueError
+        return self
+
+    def model(self) -> RealityModel:
+        return RealityModel(self.systematic, self.jitter, self.odometry_noise)
 
 
 class RepertoireConfig(_Section):
@@ -182,6 +211,7 @@ class ExperimentConfig(_Section):
     seed: int = 0
     workers: int = Field(2, ge=1, le=256)
     sim: SimConfig = SimConfig()
+    reality: RealityConfig = RealityConfig()
     repertoire: RepertoireConfig = RepertoireConfig()
     conditions: ConditionsConfig = ConditionsConfig()
     basis: BasisConfig = BasisConfig()

@@ -23,6 +23,8 @@ _TARGETS = 7
 _EPISODE = 11
 _NOISE_POLICIES = 13
 _CHAIN = 17
+#: A deployed robot's reality: its jittered physics, then its odometry noise.
+_REALITY = 19
 
 
 def fleet_robot_seed(seed: int, robot_index: int) -> int:
@@ -56,3 +58,11 @@ def noise_policy_rng(seed: int) -> np.random.Generator:
 def chain_seeds(seed: int, n_chains: int) -> list[int]:
     """Seeds of the ``n_chains`` reset-free chains of a measurement (order, warm-up policy)."""
     return [int(s) for s in np.random.default_rng([seed, _CHAIN]).integers(2**31, size=n_chains)]
+
+
+def reality_rng(seed: int, robot_key: int) -> np.random.Generator:
+    """The generator of one deployed robot's reality (:class:`clusterte.sim.reality.RealityModel`):
+    draw its physics (``robot_settings``) first, then its odometry noise (``measure``), in
+    execution order. ``robot_key`` names the robot: its job seed (:func:`fleet_robot_seed`,
+    :func:`test_case_seed`), so a robot keeps its reality whatever else is drawn."""
+    return np.random.default_rng([seed, _REALITY, robot_key])

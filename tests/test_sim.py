@@ -164,8 +164,10 @@ def test_sim_config_mirrors_sim_settings():
     import dataclasses
 
     from clusterte.config import SimConfig
+    from clusterte.sim.world import REALITY_FIELDS
 
-    fields = {f.name for f in dataclasses.fields(SimSettings)} - {"check_every"}
+    # The reality factors are a deployed robot's (the reality: section), not the design sim's.
+    fields = {f.name for f in dataclasses.fields(SimSettings)} - {"check_every", *REALITY_FIELDS}
     assert set(SimConfig.model_fields) == fields
     assert SimConfig().settings() == SimSettings()
     assert SimConfig(**{k: getattr(SimSettings.anchor(), k) for k in fields}).settings() == (

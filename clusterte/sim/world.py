@@ -14,13 +14,19 @@ with the same protocol from a reset and reset-free (``SimSettings.protocol``):
 The anchor is APROL's pybullet pexod (docs/anchor.md); ``ANCHOR_OPTIONS`` lists the settings
 that make each of its differences, switchable one at a time. The defaults are the anchor's model;
 ``LEGACY_OPTIONS`` / ``SimSettings.legacy()`` give the robot of the first session.
+
+``REALITY_FIELDS`` are the settings by which a deployed robot differs from the design-time
+simulator (mass, joint damping, actuation delay, contact restitution / stiffness / damping; see
+clusterte.sim.reality). Their defaults are the design simulator's robot and make no pybullet call.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 import os
 import tempfile
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -37,6 +43,11 @@ SERVOS = ("position", "velocity")
 PROTOCOLS = ("act_then_settle", "settle_then_act")
 # The anchor's velocity servo: 1 / (pi * its 0.01-s control step) per second.
 ANCHOR_SERVO_GAIN = 1 / (math.pi * 0.01)
+# pybullet's jointDamping is an explicit torque (from the last step's velocity): with the
+# pexod's light tibiae the powered joints' motion blows up (joint speeds at pybullet's 100 rad/s
+# cap) above joint_damping * timestep ~ 4e-4 N m s^2/rad at unit mass_scale; the bound keeps a
+# margin (measured at 1/120 and 1/480 s on intact, shortened and weak-motor legs).
+JOINT_DAMPING_LIMIT = 2.5e-4
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,24 @@ class SimSettings:
     protocol: Literal["act_then_settle", "settle_then_act"] = "settle_then_act"
     smoothing: Smoothing = "centred21"  # controller's square-wave smoothing: see controller
     gravity: float = 9.81  # m/s^2
+    # Reality factors (REALITY_FIELDS; their defaults leave the robot as designed, bit for bit,
+    # and issue no pybullet call). mass_scale multiplies the mass and inertia of every link of
+    # the robot, base included (a condition's payload keeps its own mass). joint_damping: a
+    # viscous torque -joint_damping * qdot (N m s / rad) on every joint: pybullet's jointDamping
+    # on a powered joint (explicit, stable while joint_damping * timestep <= JOINT_DAMPING_LIMIT
+    # * mass_scale), through its idle velocity motor on an unpowered one (see _drive).
+    # actuation_delay: the controller's joint targets reach the motors this many control updates
+    # late (an update is one sample of the 100-per-second joint table, so the delay is
+    # actuation_delay / 100 s; see _drive). restitution: of the robot's links (the ground is then
+    # given restitution 1, Bullet multiplies the two; contacts slower than Bullet's 0.2 m/s
+    # restitution threshold never bounce). contact_stiffness (N/m) and contact_damping (N s/m):
+    # a compliant contact on the robot's links instead of Bullet's rigid one; both or neither.
+    mass_scale: float = 1.0
+    joint_damping: float = 0.0
+    actuation_delay: int = 0
+    restitution: float = 0.0
+    contact_stiffness: float | None = None
+    contact_damping: float | None = None
 
     def __post_init__(self) -> None:
         if not 1 / 2000 <= self.timestep <= 1 / 50:
@@ -77,6 +106,53 @@ class SimSettings:
         for name in ("servo_gain", "servo_max_velocity", "link_friction", "gravity"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.solver_iterations >= 1:
+            raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
+        if not (math.isfinite(self.mass_scale) and 0.1 <= self.mass_scale <= 10):
+            raise ValueError(f"mass_scale {self.mass_scale} is outside [0.1, 10]")
+        if not (math.isfinite(self.joint_damping) and self.joint_damping >= 0):
+            raise ValueError(
+                f"joint_damping must be finite and >= 0 (N m s/rad), got {self.joint_damping}"
+            )
+        if self.joint_damping * self.timestep > JOINT_DAMPING_LIMIT * self.mass_scale:
+            raise ValueError(
+                f"joint_damping {self.joint_damping} N m s/rad at timestep {self.timestep:.6g} s "
+                "is unstable: pybullet applies it explicitly, so joint_damping * timestep must "
+                f"be <= {JOINT_DAMPING_LIMIT:g} * mass_scale (here joint_damping <= "
+                f"{JOINT_DAMPING_LIMIT * self.mass_scale / self.timestep:.3g})"
+            )
+        try:
+            delay = operator.index(self.actuation_delay)
+        except TypeError:
+            delay = -1
+        if not 0 <= delay <= 100:
+            raise ValueError(
+                "actuation_delay must be an integer number of control updates (1/100 s each) "
+                f"in [0, 100], got {self.actuation_delay!r}"
+            )
+        object.__setattr__(self, "actuation_delay", delay)
+        if not 0 <= self.restitution <= 1:
+            raise ValueError(f"restitution must lie in [0, 1], got {self.restitution}")
+        if (self.contact_stiffness is None) != (self.contact_damping is None):
+            raise ValueError(
+                "contact_stiffness and contact_damping go together: give both or neither, got "
+                f"contact_stiffness={self.contact_stiffness}, "
+                f"contact_damping={self.contact_damping}"
+            )
+        if self.contact_stiffness is not None:
+            if not (math.isfinite(self.contact_stiffness) and self.contact_stiffness > 0):
+                raise ValueError(
+                    f"contact_stiffness must be positive (N/m), got {self.contact_stiffness}"
+                )
+            if not (math.isfinite(self.contact_damping) and self.contact_damping >= 0):
+                raise ValueError(
+                    f"contact_damping must be finite and >= 0 (N s/m), got {self.contact_damping}"
+                )
+
+    @property
+    def actuation_delay_seconds(self) -> float:
+        """The actuation delay in seconds: ``actuation_delay`` control updates of 1/100 s."""
+        return self.actuation_delay / N_SAMPLES
 
     @classmethod
     def anchor(cls, *only: str, **overrides) -> SimSettings:
@@ -109,6 +185,18 @@ ANCHOR_OPTIONS: dict[str, dict] = {
     "protocol": {"protocol": "settle_then_act"},
     "smoothing": {"smoothing": "centred21"},
 }
+
+# The settings by which a deployed robot differs from the design simulator, beyond the physics
+# (timestep, solver_iterations) and the robot's servo_gain and link_friction; not in SimConfig,
+# set per robot by clusterte.sim.reality.RealityModel.
+REALITY_FIELDS = (
+    "mass_scale",
+    "joint_damping",
+    "actuation_delay",
+    "restitution",
+    "contact_stiffness",
+    "contact_damping",
+)
 
 # The same groups, as the legacy robot had them.
 LEGACY_OPTIONS: dict[str, dict] = {
@@ -247,13 +335,55 @@ class HexapodWorld:
         pb.setJointMotorControlArray(
             self._robot, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints), physicsClientId=c
         )
+        self._apply_reality(names)
         self._apply_motor_condition(spec)
+
+    def _apply_reality(self, names: dict[str, int]) -> None:
+        """The reality factors of ``settings`` (REALITY_FIELDS): no call at their defaults."""
+        c, s, robot = self.client, self.settings, self._robot
+        links = range(-1, len(names))  # the base and every link (one joint each)
+        if s.mass_scale != 1.0:
+            payload = names.get("payload_mount")
+            for link in links:
+                if link == payload:  # the condition's load, not the robot's build
+                    continue
+                info = pb.getDynamicsInfo(robot, link, physicsClientId=c)
+                pb.changeDynamics(
+                    robot,
+                    link,
+                    mass=info[0] * s.mass_scale,
+                    localInertiaDiagonal=[v * s.mass_scale for v in info[2]],
+                    physicsClientId=c,
+                )
+        if s.restitution != 0.0:
+            for link in links:
+                pb.changeDynamics(robot, link, restitution=s.restitution, physicsClientId=c)
+            pb.changeDynamics(self._ground, -1, restitution=1.0, physicsClientId=c)
+        if s.contact_stiffness is not None:
+            for link in links:
+                pb.changeDynamics(
+                    robot,
+                    link,
+                    contactStiffness=s.contact_stiffness,
+                    contactDamping=s.contact_damping,
+                    physicsClientId=c,
+                )
 
     def _apply_motor_condition(self, spec: ConditionSpec) -> None:
         effort = HexapodGeometry().effort * spec.motor_strength
         self._forces = np.where(np.isin(self._leg_of_row, spec.passive_legs), 0.0, effort)
         self._blocked = np.isin(self._leg_of_row, spec.blocked_legs)
         self._powered = self._forces > 0
+        if self.settings.joint_damping != 0.0:
+            # Explicit damping on the powered joints; an unpowered one (whose explicit damping
+            # diverges far sooner) is damped through its velocity motor in _drive.
+            for j, on in zip(self._joints, self._powered, strict=True):
+                pb.changeDynamics(
+                    self._robot,
+                    j,
+                    jointDamping=self.settings.joint_damping if on else 0.0,
+                    physicsClientId=self.client,
+                )
         # A joint keeps its last motor command: one powered under the previous condition of a
         # reused model would still drive a now passive leg (results then depended on which
         # condition a worker process ran before). Switch every unpowered motor off explicitly.
@@ -304,6 +434,9 @@ class HexapodWorld:
         pb.resetBaseVelocity(self._robot, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         for j in self._joints:
             pb.resetJointState(self._robot, j, 0.0, 0.0, physicsClientId=c)
+        # The targets in flight to the motors (actuation_delay): the neutral pose after a reset.
+        n_powered = int(self._powered.sum())
+        self._in_flight = deque(np.zeros(n_powered) for _ in range(self.settings.actuation_delay))
 
     def pose(self) -> tuple[float, float, float]:
         pos, orn = pb.getBasePositionAndOrientation(self._robot, physicsClientId=self.client)
@@ -380,6 +513,16 @@ class HexapodWorld:
         motor's velocity clamp; benchmarks/anchor.py (4) checks it against the anchor's own
         way (velocity motors set from the joint positions before every step): the same outcomes
         to the level of contact chaos, with two API calls per target change, not per step.
+
+        ``actuation_delay = d > 0``: a control update is one tick of the 100-per-second
+        column grid (``floor(100 t)``, in the holds too, whose command is the neutral pose);
+        at every update the controller's command enters a FIFO of ``d`` entries and the motors
+        get the command of ``d`` updates earlier (``d / 100`` s). The FIFO persists across
+        phases and reset-free rollouts; :meth:`reset` fills it with the neutral pose.
+
+        ``joint_damping > 0``: before every step each unpowered joint's velocity motor (off
+        otherwise) gets target velocity 0 and force cap ``joint_damping * |qdot|``, a viscous
+        damper that, unlike pybullet's explicit jointDamping, cannot reverse the joint's motion.
         """
         c, s = self.client, self.settings
         robot = self._robot
@@ -402,22 +545,45 @@ class HexapodWorld:
                     maxVelocity=s.servo_max_velocity,
                     physicsClientId=c,
                 )
-        last_col = -1
+        last_col = last_tick = -1
+        delayed = s.actuation_delay > 0
+        unpowered = [j for j, on in zip(self._joints, self._powered, strict=True) if not on]
+        damped = unpowered if s.joint_damping > 0 else []
         for k in range(n):
-            col = int(k * s.timestep * N_SAMPLES) % N_SAMPLES if ptable is not None else -2
-            if col != last_col and powered:
-                target = ptable[:, col] if col >= 0 else np.zeros(len(powered))
+            if damped:
+                # Viscous damping of the unpowered joints, implicitly: a velocity motor towards
+                # rest whose force cap is joint_damping * |qdot| (it cannot overshoot rest).
+                qdot = [st[1] for st in pb.getJointStates(robot, damped, physicsClientId=c)]
                 pb.setJointMotorControlArray(
                     robot,
-                    powered,
-                    pb.POSITION_CONTROL,
-                    targetPositions=target,
-                    forces=forces,
-                    positionGains=gains,
+                    damped,
+                    pb.VELOCITY_CONTROL,
+                    targetVelocities=[0.0] * len(damped),
+                    forces=[s.joint_damping * abs(v) for v in qdot],
                     physicsClientId=c,
-                    **extra,
                 )
-                last_col = col
+            if delayed:
+                # The controller's 100-per-second command stream (the hold's too) goes through
+                # a FIFO of actuation_delay updates, kept across phases and rollouts (reset()
+                # fills it with the neutral pose); the motors get its oldest entry.
+                tick = int(k * s.timestep * N_SAMPLES)
+                if tick != last_tick and powered:
+                    for t in range(last_tick + 1, tick + 1):  # every update, none skipped
+                        cmd = (
+                            ptable[:, t % N_SAMPLES]
+                            if ptable is not None
+                            else np.zeros(len(powered))
+                        )
+                        self._in_flight.append(cmd)
+                        target = self._in_flight.popleft()
+                    self._send_targets(powered, target, forces, gains, extra)
+                last_tick = tick
+            else:
+                col = int(k * s.timestep * N_SAMPLES) % N_SAMPLES if ptable is not None else -2
+                if col != last_col and powered:
+                    target = ptable[:, col] if col >= 0 else np.zeros(len(powered))
+                    self._send_targets(powered, target, forces, gains, extra)
+                    last_col = col
             pb.stepSimulation(physicsClientId=c)
             if on_step is not None:
                 on_step(step0 + k)
@@ -432,6 +598,21 @@ class HexapodWorld:
                     flags.collision = any(
                         pb.getContactPoints(robot, w, physicsClientId=c) for w in self._wall_ids
                     )
+
+    def _send_targets(
+        self, joints: list[int], target: np.ndarray, forces: list, gains: list, extra: dict
+    ) -> None:
+        """Set the position motors of ``joints`` to ``target`` (rad, one per joint)."""
+        pb.setJointMotorControlArray(
+            self._robot,
+            joints,
+            pb.POSITION_CONTROL,
+            targetPositions=target,
+            forces=forces,
+            positionGains=gains,
+            physicsClientId=self.client,
+            **extra,
+        )
 
     def bare_steps(self, n: int) -> None:
         """``n`` physics steps with no control calls (the benchmark's reference loop)."""

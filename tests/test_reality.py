@@ -1,0 +1,441 @@
+"""The reality model: SimSettings' reality factors in pybullet, RealityModel, its config."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pybullet as pb
+import pytest
+import yaml
+
+from clusterte.config import ExperimentConfig, RealityConfig, load_config
+from clusterte.seeding import reality_rng
+from clusterte.sim.conditions import ConditionSpec, ConfigFileError
+from clusterte.sim.controller import N_SAMPLES, joint_table
+from clusterte.sim.reality import FACTORS, RealityModel
+from clusterte.sim.world import JOINT_DAMPING_LIMIT, HexapodWorld, SimSettings
+
+SHORT = SimSettings(timestep=0.01, solver_iterations=10, policy_duration=1.0, settle_duration=0.3)
+ALL_DEFAULTS = dict(
+    mass_scale=1.0,
+    joint_damping=0.0,
+    actuation_delay=0,
+    restitution=0.0,
+    contact_stiffness=None,
+    contact_damping=None,
+)
+
+
+def forward_gait() -> np.ndarray:
+    """The tripod gait of tests/test_sim.py: walks forward."""
+    p = np.zeros((6, 2, 3))
+    for leg in range(6):
+        group = 0.0 if leg in (0, 2, 4) else 0.5
+        side = 0.0 if leg < 3 else 0.5
+        p[leg, 0] = (1.0, (group + side) % 1.0, 0.5)
+        p[leg, 1] = (1.0, (group + 0.75) % 1.0, 0.5)
+    return p.ravel()
+
+
+def short(**kw) -> SimSettings:
+    return dataclasses.replace(SHORT, **kw)
+
+
+def outcomes(settings: SimSettings, spec: ConditionSpec | None = None) -> np.ndarray:
+    """From reset: the forward gait and two random policies; then two reset-free rollouts."""
+    params = [forward_gait(), *np.random.default_rng(7).random((2, 36))]
+    with HexapodWorld(spec, settings) as w:
+        out = [w.rollout_from_reset(p).outcome for p in params]
+        w.reset()
+        out += [w.rollout(p).outcome for p in params[:2]]
+    return np.array(out)
+
+
+def base_trace(settings: SimSettings, params: np.ndarray) -> np.ndarray:
+    """Base height after every physics step of one rollout from a reset, shape (steps,)."""
+    with HexapodWorld(settings=settings) as w:
+        w.reset()
+        z: list[float] = []
+        w.rollout(
+            params,
+            on_step=lambda k: z.append(
+                pb.getBasePositionAndOrientation(w._robot, physicsClientId=w.client)[0][2]
+            ),
+        )
+    return np.array(z)
+
+
+# --- SimSettings: defaults ------------------------------------------------------------------
+
+
+def test_default_reality_fields_are_bit_identical_and_make_no_call(monkeypatch):
+    explicit = short(**ALL_DEFAULTS)
+    assert explicit == SHORT
+    ref = outcomes(SHORT)
+    calls: list[tuple[str, dict]] = []
+    for name in ("changeDynamics", "getDynamicsInfo", "getJointStates"):
+        real = getattr(pb, name)
+        monkeypatch.setattr(
+            pb, name, lambda *a, _n=name, _f=real, **kw: calls.append((_n, kw)) or _f(*a, **kw)
+        )
+    np.testing.assert_array_equal(outcomes(explicit), ref)
+    assert {n for n, _ in calls} == {"changeDynamics"}
+    extra = {"mass", "localInertiaDiagonal", "jointDamping", "restitution", "contactStiffness"}
+    assert not [kw for _, kw in calls if extra & set(kw)]
+
+
+# --- SimSettings: each factor ----------------------------------------------------------------
+
+
+def test_mass_scale_scales_the_robots_links_not_the_payload():
+    spec = ConditionSpec(payload={"mass": 0.5, "offset": (0.0, 0.0)})
+    masses = {}
+    for scale in (1.0, 1.5):
+        with HexapodWorld(spec, short(mass_scale=scale)) as w:
+            n = pb.getNumJoints(w._robot, physicsClientId=w.client)
+            masses[scale] = [
+                pb.getDynamicsInfo(w._robot, link, physicsClientId=w.client)[:3:2]
+                for link in range(-1, n)
+            ]
+    payload = len(masses[1.0]) - 1  # the last link
+    for link, ((m0, i0), (m1, i1)) in enumerate(zip(masses[1.0], masses[1.5], strict=True)):
+        factor = 1.0 if link == payload else 1.5
+        assert m1 == pytest.approx(factor * m0)
+        np.testing.assert_allclose(i1, np.multiply(i0, factor), rtol=1e-5)
+
+
+def test_heavier_robot_walks_shorter_when_its_motors_are_torque_limited():
+    # Full 30 N m servos never saturate: a uniform mass scale is then a similarity of the
+    # dynamics (gravity, contacts and friction all scale with mass). With weak motors it is not.
+    full = [outcomes(short(mass_scale=m))[0] for m in (1.0, 1.5)]
+    np.testing.assert_allclose(full[0], full[1], atol=1e-6)
+    weak = ConditionSpec(motor_strength=0.07)
+    dx = [outcomes(short(mass_scale=m), weak)[0, 0] for m in (1.0, 1.5, 2.0)]
+    assert dx[0] > 0.1 and dx[0] > dx[1] + 0.01 > dx[2] + 0.02
+
+
+def test_joint_damping_slows_unpowered_joints_and_changes_the_walk():
+    # An unpowered robot collapses from its drop: with damped joints it folds slower (higher
+    # at the same instant) and its joints' peak speed drops.
+    limp = ConditionSpec(passive_legs=(0, 1, 2, 3, 4, 5))
+    height, peak = [], []
+    for d in (0.0, 0.01, 0.025):
+        with HexapodWorld(limp, short(joint_damping=d)) as w:
+            z: list[float] = []
+            v: list[float] = []
+
+            def record(k, w=w, z=z, v=v):
+                z.append(pb.getBasePositionAndOrientation(w._robot, physicsClientId=w.client)[0][2])
+                states = pb.getJointStates(w._robot, w._joints, physicsClientId=w.client)
+                v.append(max(abs(st[1]) for st in states))
+
+            w.reset()
+            w.rollout(np.zeros(36), on_step=record)
+        height.append(z[13])
+        peak.append(max(v))
+    assert height[0] < height[1] < height[2] and height[2] - height[0] > 0.01
+    assert peak[0] > peak[1] > peak[2] and peak[2] < 0.8 * peak[0]
+    # Passive legs of a walking robot: finite (pybullet's explicit damping would blow them up).
+    walk = outcomes(short(joint_damping=0.025), ConditionSpec(passive_legs=(1, 4)))
+    assert np.all(np.isfinite(walk)) and np.abs(walk[:, :2]).max() < 0.5
+    assert not np.array_equal(outcomes(short(joint_damping=0.025)), outcomes(SHORT))
+
+
+def test_joint_damping_follows_which_joints_are_powered_on_a_reused_world(monkeypatch):
+    # pybullet cannot report a joint's damping (getJointInfo keeps the URDF's): record the calls.
+    calls: dict[int, float] = {}
+    real = pb.changeDynamics
+
+    def record(body, link, **kw):
+        if "jointDamping" in kw:
+            calls[link] = kw["jointDamping"]
+        return real(body, link, **kw)
+
+    monkeypatch.setattr(pb, "changeDynamics", record)
+    with HexapodWorld(settings=short(joint_damping=0.02)) as w:
+        for spec in (ConditionSpec(passive_legs=(2,)), ConditionSpec(), ConditionSpec()):
+            calls.clear()
+            w.set_condition(spec)  # the same body each time: the loaded model is reused
+            assert calls == {
+                j: 0.0 if row // 3 in spec.passive_legs else 0.02
+                for j, row in zip(w._joints, w._rows, strict=True)
+            }
+
+
+def _target_trace(world: HexapodWorld, params: np.ndarray, reset: bool = True) -> np.ndarray:
+    """The motor targets in force at every physics step of one rollout, shape (steps, 18)."""
+    sent: dict[str, np.ndarray] = {}
+    real = world._send_targets
+
+    def record(joints, target, *rest):
+        sent["target"] = np.array(target, dtype=float)
+        real(joints, target, *rest)
+
+    world._send_targets = record
+    trace: list[np.ndarray] = []
+    if reset:
+        world.reset()
+    world.rollout(params, on_step=lambda k: trace.append(sent["target"].copy()))
+    del world._send_targets
+    return np.array(trace)
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_actuation_delay_shifts_the_commanded_trajectory_by_k_updates(delay):
+    p = np.random.default_rng(0).random(36)
+    table = joint_table(p, SHORT.smoothing)  # (18, 100), every leg powered
+    n_settle = round(SHORT.settle_duration / SHORT.timestep)
+    n_policy = round(SHORT.policy_duration / SHORT.timestep)
+    ticks = np.array([int(k * SHORT.timestep * N_SAMPLES) for k in range(n_policy)])
+
+    def expected(d: int) -> np.ndarray:
+        cols = ticks - d
+        out = table[:, cols % N_SAMPLES].T.copy()
+        out[cols < 0] = 0.0  # still the settle's neutral hold
+        return out
+
+    with HexapodWorld(settings=SHORT) as w:
+        now = _target_trace(w, p)
+    with HexapodWorld(settings=short(actuation_delay=delay)) as w:
+        late = _target_trace(w, p)
+        again = _target_trace(w, p, reset=False)  # reset-free: the FIFO carries over
+    np.testing.assert_array_equal(now[:n_settle], 0.0)
+    np.testing.assert_array_equal(now[n_settle:], expected(0))
+    np.testing.assert_array_equal(late[:n_settle], 0.0)
+    np.testing.assert_array_equal(late[n_settle:], expected(delay))
+    # The next action's hold starts with the last `delay` targets of this one.
+    np.testing.assert_array_equal(again[:delay], expected(0)[-delay:])
+    np.testing.assert_array_equal(again[delay:n_settle], 0.0)
+    assert short(actuation_delay=delay).actuation_delay_seconds == pytest.approx(delay / 100)
+
+
+def test_actuation_delay_changes_the_walk():
+    ref = outcomes(SHORT)[0]
+    late = [outcomes(short(actuation_delay=d))[0] for d in (2, 5)]
+    assert all(np.linalg.norm(o[:2] - ref[:2]) > 0.005 for o in late)
+    assert late[1][0] < ref[0]  # 50 ms late: the tripod's steps overlap worse
+
+
+def test_restitution_makes_the_drop_bounce():
+    rebound = []
+    for r in (0.0, 0.5, 0.9):
+        z = base_trace(short(restitution=r), np.zeros(36))
+        low = int(np.argmin(z[:20]))
+        rebound.append(z[low : low + 15].max() - z[low])
+    assert rebound[0] < rebound[1] < rebound[2] and rebound[2] > 3 * rebound[0]
+
+
+def test_soft_contacts_let_the_robot_sink():
+    rest = [
+        base_trace(short(**kw), np.zeros(36))[-1]
+        for kw in ({}, dict(contact_stiffness=1e4, contact_damping=100.0),
+                   dict(contact_stiffness=3e3, contact_damping=100.0))
+    ]  # fmt: skip
+    assert rest[0] > rest[1] > rest[2] and rest[0] - rest[2] > 5e-4
+    assert not np.array_equal(
+        outcomes(short(contact_stiffness=3e3, contact_damping=100.0))[0], outcomes(SHORT)[0]
+    )
+
+
+def test_a_reused_world_gives_what_a_fresh_one_gives_under_a_reality():
+    s = short(mass_scale=1.2, joint_damping=0.02, actuation_delay=2, restitution=0.3,
+              contact_stiffness=2e4, contact_damping=150.0)  # fmt: skip
+    specs = [ConditionSpec(passive_legs=(2,)), ConditionSpec(), ConditionSpec(friction=0.4)]
+    p = forward_gait()
+    with HexapodWorld(settings=s) as reused:
+        got = []
+        for spec in specs:
+            reused.set_condition(spec)
+            got.append(reused.rollout_from_reset(p).outcome)
+    for spec, o in zip(specs, got, strict=True):
+        with HexapodWorld(spec, s) as fresh:
+            np.testing.assert_array_equal(fresh.rollout_from_reset(p).outcome, o)
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"mass_scale": 0.0}, "mass_scale"),
+        ({"joint_damping": -0.1}, "joint_damping"),
+        ({"joint_damping": 0.05}, "unstable"),  # 0.05 * 0.01 > JOINT_DAMPING_LIMIT
+        ({"actuation_delay": 1.5}, "actuation_delay"),
+        ({"actuation_delay": -1}, "actuation_delay"),
+        ({"restitution": 1.5}, "restitution"),
+        ({"contact_stiffness": 1e4}, "together"),
+        ({"contact_damping": 10.0}, "together"),
+        ({"contact_stiffness": -1.0, "contact_damping": 10.0}, "contact_stiffness"),
+        ({"contact_stiffness": 1e4, "contact_damping": -1.0}, "contact_damping"),
+        ({"solver_iterations": 0}, "solver_iterations"),
+    ],
+)
+def test_sim_settings_reject_bad_reality_fields(kw, message):
+    with pytest.raises(ValueError, match=message):
+        short(**kw)
+
+
+def test_joint_damping_bound_scales_with_timestep_and_mass():
+    assert short(joint_damping=JOINT_DAMPING_LIMIT / 0.01).joint_damping > 0
+    fine = dataclasses.replace(SHORT, timestep=1 / 480, joint_damping=0.1)
+    assert fine.joint_damping == 0.1
+    with pytest.raises(ValueError, match="unstable"):
+        short(joint_damping=JOINT_DAMPING_LIMIT / 0.01, mass_scale=0.9)
+    assert short(actuation_delay=np.int64(2)).actuation_delay == 2
+
+
+# --- RealityModel ---------------------------------------------------------------------------
+
+
+def test_identity_model_returns_the_design_and_draws_nothing():
+    rng = np.random.default_rng(0)
+    state = rng.bit_generator.state
+    for m in (RealityModel.none(), RealityModel(jitter={"mass_scale": 0.0})):
+        assert m.is_identity and m.factors() == ()
+        assert m.robot_settings(SHORT, rng) is SHORT
+        y = np.array([0.1, -0.2, 3.0])
+        out = m.measure(y, rng)
+        np.testing.assert_array_equal(out, y)
+        assert out is not y
+    assert rng.bit_generator.state == state
+    assert RealityConfig().model() == RealityModel.none()
+    assert ExperimentConfig(name="x").reality.model().is_identity
+
+
+def test_systematic_values_are_applied():
+    m = RealityModel(
+        systematic={
+            "timestep": 1 / 480,
+            "solver_iterations": 100,
+            "mass_scale": 1.15,
+            "joint_damping": 0.05,
+            "servo_gain_scale": 0.8,
+            "actuation_delay": 2,
+            "link_friction_scale": 0.8,
+            "restitution": 0.2,
+            "contact_stiffness": 3e4,
+            "contact_damping": 200.0,
+        }
+    )
+    assert m.factors() == FACTORS and not m.is_identity
+    rng = np.random.default_rng(0)
+    state = rng.bit_generator.state
+    s = m.robot_settings(SHORT, rng)
+    assert rng.bit_generator.state == state  # no jitter: nothing drawn
+    assert s.timestep == 1 / 480 and s.solver_iterations == 100
+    assert isinstance(s.solver_iterations, int) and isinstance(s.actuation_delay, int)
+    assert s.mass_scale == 1.15 and s.joint_damping == 0.05 and s.actuation_delay == 2
+    assert s.servo_gain == pytest.approx(0.8 * SHORT.servo_gain)
+    assert s.link_friction == pytest.approx(0.8 * SHORT.link_friction)
+    assert (s.restitution, s.contact_stiffness, s.contact_damping) == (0.2, 3e4, 200.0)
+    assert (s.policy_duration, s.servo, s.geometry) == (
+        SHORT.policy_duration,
+        SHORT.servo,
+        SHORT.geometry,
+    )
+
+
+def test_jitter_is_seeded_clipped_rounded_and_exact_at_sd_zero():
+    m = RealityModel(
+        systematic={"mass_scale": 1.1, "actuation_delay": 2, "restitution": 0.05},
+        jitter={"mass_scale": 0.05, "actuation_delay": 1.0, "restitution": 0.5, "timestep": 0.0},
+    )
+    robots = [m.robot_settings(SHORT, reality_rng(0, k)) for k in range(200)]
+    assert robots[:5] == [m.robot_settings(SHORT, reality_rng(0, k)) for k in range(5)]
+    assert robots[0] != robots[1]
+    mass = np.array([r.mass_scale for r in robots])
+    assert mass.mean() == pytest.approx(1.1, abs=0.015) and mass.std() == pytest.approx(0.05, 0.2)
+    delays = {r.actuation_delay for r in robots}
+    assert all(isinstance(d, int) and d >= 0 for d in delays) and len(delays) >= 4
+    rest = np.array([r.restitution for r in robots])
+    assert rest.min() == 0.0 and rest.max() <= 1.0 and (rest == 0.0).mean() > 0.3  # clipped
+    assert {r.timestep for r in robots} == {SHORT.timestep}  # sd 0 -> exact
+    # Jitter alone centres on the design's value (1 for a scale); the draw of a factor does not
+    # depend on which other factors are jittered.
+    alone = RealityModel(jitter={"servo_gain_scale": 0.1})
+    both = RealityModel(jitter={"servo_gain_scale": 0.1, "mass_scale": 0.05})
+    a, b = (x.robot_settings(SHORT, reality_rng(3, 1)) for x in (alone, both))
+    assert a.servo_gain == b.servo_gain != SHORT.servo_gain and a.mass_scale == 1.0
+    gains = [alone.robot_settings(SHORT, reality_rng(3, k)).servo_gain for k in range(200)]
+    assert np.mean(gains) / SHORT.servo_gain == pytest.approx(1.0, abs=0.03)
+
+
+def test_jittered_joint_damping_stays_below_the_stability_bound():
+    m = RealityModel(systematic={"joint_damping": 0.02}, jitter={"joint_damping": 0.05})
+    d = [m.robot_settings(SHORT, reality_rng(1, k)).joint_damping for k in range(100)]
+    assert min(d) == 0.0 and max(d) == pytest.approx(JOINT_DAMPING_LIMIT / SHORT.timestep)
+
+
+def test_odometry_noise_statistics():
+    sd = (0.01, 0.02, 0.05)
+    m = RealityModel(odometry_noise=sd)
+    assert not m.is_identity and m.factors() == ()
+    assert m.robot_settings(SHORT, np.random.default_rng(0)) is SHORT
+    truth = np.tile([0.2, -0.1, 0.3], (20000, 1))
+    err = m.measure(truth, np.random.default_rng(1)) - truth
+    np.testing.assert_allclose(err.mean(0), 0.0, atol=1e-3)
+    np.testing.assert_allclose(err.std(0), sd, rtol=0.03)
+    one = m.measure(np.array([0.0, 0.0, np.pi - 1e-9]), np.random.default_rng(2))
+    assert one.shape == (3,) and -np.pi <= one[2] < np.pi  # dyaw wrapped
+    assert np.isnan(m.measure(np.array([np.nan, 0.0, 0.0]), np.random.default_rng(0))[0])
+    with pytest.raises(ValueError, match="shape"):
+        m.measure(np.zeros(4), np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"systematic": {"gravity": 9.0}}, "allowed: timestep, solver_iterations"),
+        ({"jitter": {"friction": 0.1}}, "unknown factor"),
+        ({"systematic": {"mass_scale": 0.0}}, "mass_scale"),
+        ({"systematic": {"restitution": 2.0}}, "restitution"),
+        ({"systematic": {"actuation_delay": 1.5}}, "integer"),
+        ({"systematic": {"contact_stiffness": 1e4}}, "together"),
+        ({"jitter": {"contact_damping": 5.0}}, "needs a systematic"),
+        ({"jitter": {"mass_scale": -0.1}}, "sd"),
+        ({"odometry_noise": (0.01, -0.01, 0.0)}, "odometry_noise"),
+        ({"odometry_noise": (0.01, 0.01)}, "odometry_noise"),
+    ],
+)
+def test_reality_model_validation(kw, message):
+    with pytest.raises(ValueError, match=message):
+        RealityModel(**kw)
+
+
+def test_reality_model_is_frozen_hashable_and_picklable():
+    import pickle
+
+    m = RealityModel({"mass_scale": 1.1}, {"mass_scale": 0.02}, (0.01, 0.01, 0.02))
+    assert pickle.loads(pickle.dumps(m)) == m and hash(m) == hash(pickle.loads(pickle.dumps(m)))
+    with pytest.raises(TypeError):
+        m.systematic["mass_scale"] = 2.0  # type: ignore[index]
+    assert m.as_dict() == {
+        "systematic": {"mass_scale": 1.1},
+        "jitter": {"mass_scale": 0.02},
+        "odometry_noise": [0.01, 0.01, 0.02],
+    }
+
+
+# --- config and seeding ---------------------------------------------------------------------
+
+
+def test_reality_config_section(repo, tmp_path):
+    cfg = RealityConfig(systematic={"servo_gain_scale": 0.8}, odometry_noise=(0.01, 0.01, 0.02))
+    assert cfg.model() == RealityModel({"servo_gain_scale": 0.8}, {}, (0.01, 0.01, 0.02))
+    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
+    (tmp_path / "conditions").symlink_to(repo / "configs/conditions")
+    data["reality"] = {"systematic": {"mass_scale": 1.1, "actuation_delay": 2}}
+    path = tmp_path / "ok.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert load_config(path).reality.model().systematic == {"mass_scale": 1.1, "actuation_delay": 2}
+    data["reality"] = {"systematic": {"mass": 1.1}}
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigFileError, match="reality") as err:
+        load_config(path)
+    assert "allowed" in str(err.value)
+
+
+def test_reality_rng_is_one_stream_per_robot():
+    a = reality_rng(0, 5).random(3)
+    np.testing.assert_array_equal(a, reality_rng(0, 5).random(3))
+    assert not np.array_equal(a, reality_rng(0, 6).random(3))
+    assert not np.array_equal(a, reality_rng(1, 5).random(3))
