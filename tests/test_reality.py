@@ -439,3 +439,31 @@ def test_reality_rng_is_one_stream_per_robot():
     np.testing.assert_array_equal(a, reality_rng(0, 5).random(3))
     assert not np.array_equal(a, reality_rng(0, 6).random(3))
     assert not np.array_equal(a, reality_rng(1, 5).random(3))
+
+
+# --- the gap benchmark's proposed reality ----------------------------------------------------
+
+
+def test_the_benchmarks_proposed_reality_is_a_valid_config_section(repo, monkeypatch):
+    monkeypatch.syspath_prepend(str(repo / "benchmarks"))
+    import reality_gap
+
+    m = reality_gap.PROPOSED
+    assert m.factors() == FACTORS and m.odometry_noise == (0.01, 0.01, 0.02)
+    assert m.systematic["timestep"] == 1 / 480 and m.systematic["actuation_delay"] == 2
+    design = load_config(repo / "configs/quick.yaml").sim.settings()
+    robots = [m.robot_settings(design, reality_rng(0, k)) for k in range(50)]
+    assert all(r.timestep == 1 / 480 and r.solver_iterations == 100 for r in robots)
+    rows = reality_gap.single_factor_rows(m)
+    assert len(rows) == len(FACTORS) - 2  # physics and contact are one row each
+    for row in rows.values():  # every factor alone is valid at the design's physics
+        row.robot_settings(design, np.random.default_rng(0))
+    # gap(): rows of (dx, dy, dyaw, end pose, flipped, body contact, nonfinite)
+    a = np.zeros((3, 9))
+    a[:, 0] = 1.0
+    b = a.copy()
+    b[:, 1] = [0.1, 0.2, 5.0]
+    b[2, 6] = 1.0  # flipped: left out of the error
+    g = reality_gap.gap(a, b)
+    assert g["n_valid"] == 2 and g["xy_error_mean"] == pytest.approx(0.15)
+    assert g["flip_rate"] == pytest.approx(1 / 3) and g["walk_design_mean"] == 1.0
