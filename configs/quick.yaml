@@ -22,11 +22,13 @@ arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}
-# Two planner seeds per case (paired spread and power: README "Positive control"). oracle_rf
-# (2 x 213 reset-free rollouts per test condition) is left to paper.yaml: quick's 20 minutes.
+# Two planner seeds per case (paired spread and power: README "Positive control"); one seed per
+# novel condition and no no_adapt, to stay within 20 minutes (a run with both took 23 min).
+# oracle_rf (2 x 213 reset-free rollouts per test condition) is left to paper.yaml.
 evaluation:
   n_seen: 20
   novel: conditions/novel.yaml
+  novel_seeds: 1
   collab_fractions: [0.0, 0.5, 1.0]
   planner_seeds: 2
-  methods: [no_adapt, rte, aprol, sim_mixture, proposed, oracle]
+  methods: [rte, aprol, sim_mixture, proposed, oracle]

@@ -19,7 +19,7 @@ def build_basis(
     with mlflow_run(cfg, "basis", parent_run_id, sections=("basis",)) as run:
         basis = fit_basis_task(conditions, cfg.basis, out)
         s = basis.summary
-        run.metrics({"rank": s["rank"], "invalid_fraction": s["invalid_fraction"]})
+        run.metrics({"rank": s["rank"], "missing_fraction": s["missing_fraction"]})
         run.metrics({f"explained_variance.{d}": v for d, v in s["explained_variance"].items()})
         run.metrics(
             {f"heldout_error_at_rank.{d}": v for d, v in s.get("heldout_error_at_rank", {}).items()}

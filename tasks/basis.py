@@ -32,7 +32,10 @@ def fit_basis_task(
     intact = rep[list(DIMS)].to_numpy()
     train = conds.loc[conds["split"] == "train", "condition_id"].tolist()
     held = conds.loc[conds["split"] == "heldout", "condition_id"].tolist()
-    A, valid = outcome_tensor(table, train, len(rep))
+    # Flips are data (a flipped rollout's measured displacement is an entry of A like any other);
+    # only non-finite rollouts are missing entries, imputed by the basis fit.
+    A, _ = outcome_tensor(table, train, len(rep))
+    valid = np.isfinite(A).all(axis=2)
     basis = fit_basis(A, valid, intact, settings.rank, settings.explained_variance)
     write_npz(out / "basis.npz", **basis.save_arrays())
     full = fit_basis(A, valid, intact, rank=min(len(train), len(rep)))
@@ -45,17 +48,18 @@ def fit_basis_task(
             d: float(basis.explained_variance[i, max(basis.rank - 1, 0)]) if basis.rank else 0.0
             for i, d in enumerate(DIMS)
         },
-        "invalid_fraction": float(1 - valid.mean()),
+        "missing_fraction": float(1 - valid.mean()),
     }
     if held:
-        H, hvalid = outcome_tensor(table, held, len(rep))
+        H, _ = outcome_tensor(table, held, len(rep))
+        hvalid = np.isfinite(H).all(axis=2)
         curve = reconstruction_error(full, H, hvalid)
         write_parquet(
             pd.DataFrame(curve, columns=list(DIMS)).rename_axis("rank").reset_index(),
             out / "heldout_error.parquet",
         )
         # The curve uses the full-rank basis; the error at the chosen rank is the saved basis's own
-        # (its vectors differ where invalid rollouts were imputed at rank r).
+        # (its vectors differ where missing rollouts were imputed at rank r).
         at_rank = reconstruction_error(basis, H, hvalid)[basis.rank]
         summary["heldout_error_at_rank"] = {d: float(at_rank[i]) for i, d in enumerate(DIMS)}
         summary["heldout_error_curve"] = curve.tolist()
