@@ -16,6 +16,7 @@ from clusterte.fleet import RobotJob, TaskSettings
 from clusterte.methods import ORACLES
 from clusterte.seeding import TEST_SITUATIONS, test_case_seed
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
+from clusterte.sim.reality import RealityModel
 from clusterte.sim.world import SimSettings
 
 #: Suffix of the test sets of heading-dependent cases (on a slope).
@@ -83,6 +84,8 @@ def case_jobs(
     oracle_paths: Mapping[str, str],
     collab_fractions: Sequence[float] = (),
     planner_seeds: int = 1,
+    reality: RealityModel | None = None,
+    reality_seed: int = 0,
 ) -> list[RobotJob]:
     """Every job of one test case (a row of :func:`sample_test_cases`).
 
@@ -96,6 +99,8 @@ def case_jobs(
     collab_fractions : fleet fractions < 1 to run ``proposed`` at too (seen cases only).
     planner_seeds : replicates of every method with another planner draw (same condition and
         targets); the intact reference runs once.
+    reality, reality_seed : the test robot's reality (None: the design simulator), drawn from
+        the case's seed: every job of the case, the reference too, is the same robot.
 
     Returns
     -------
@@ -131,6 +136,8 @@ def case_jobs(
             oracle_paths.get(method) if method in ORACLES else None,
             tags,
             replicate,
+            reality,
+            reality_seed,
         )
 
     jobs = []

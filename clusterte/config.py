@@ -160,6 +160,16 @@ class FleetConfig(_Section):
     n_robots: int = Field(40, ge=1)
     batch_size: int = Field(8, ge=1)
     agent: Literal["rte", "proposed", "auto"] = "rte"
+    # Deployment in waves (the seed's periodic re-clustering as it would run in production):
+    # the n_robots are split over the waves; wave 1 adapts with `agent`, every later wave with
+    # `proposed` on the model re-clustered after the wave before.
+    waves: int = Field(1, ge=1, le=100)
+
+    @model_validator(mode="after")
+    def _waves(self) -> FleetConfig:
+        if self.waves > self.n_robots:
+            raise ValueError(f"fleet.waves ({self.waves}) exceeds fleet.n_robots ({self.n_robots})")
+        return self
 
 
 class ClusteringConfig(_Section):

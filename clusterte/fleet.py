@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 
+import numpy as np
 import pandas as pd
 
 from clusterte.adapt.context import AdaptationContext, OraclePrior
@@ -22,8 +23,15 @@ from clusterte.adapt.episode import (
 )
 from clusterte.adapt.mcts import Arena, MCTSConfig
 from clusterte.priors import ClusterModel
-from clusterte.seeding import FLEET_SITUATIONS, episode_rng, fleet_robot_seed, targets_rng
+from clusterte.seeding import (
+    FLEET_SITUATIONS,
+    episode_rng,
+    fleet_robot_seed,
+    reality_rng,
+    targets_rng,
+)
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
+from clusterte.sim.reality import RealityModel
 from clusterte.sim.world import HexapodWorld, SimSettings
 
 
@@ -67,6 +75,38 @@ class RobotJob:
     oracle_path: str | None = None  # .npz of an OraclePrior (the test condition's outcomes)
     tags: tuple[tuple[str, str], ...] = ()
     replicate: int = 0  # planner seed index: same condition and targets, another planner draw
+    # How this deployed robot differs from the design simulator (`settings`): drawn from
+    # reality_rng(reality_seed, seed), see robot_reality. None: the design simulator itself.
+    reality: RealityModel | None = None
+    reality_seed: int = 0
+
+
+def robot_reality(
+    reality: RealityModel | None, design: SimSettings, seed: int, robot_key: int
+) -> tuple[SimSettings, np.random.Generator]:
+    """A deployed robot's physics and the generator its odometry then draws from.
+
+    Parameters
+    ----------
+    reality : RealityModel or None
+        None: the design simulator (``design`` is returned).
+    design : SimSettings
+    seed : int
+        The experiment seed.
+    robot_key : int
+        The robot's job seed (a fleet robot's, or a test case's: every method of a case, and
+        every planner replicate, meets the same robot).
+
+    Returns
+    -------
+    settings : SimSettings
+    rng : numpy.random.Generator
+        :func:`clusterte.seeding.reality_rng` after the physics draws.
+    """
+    rng = reality_rng(seed, robot_key)
+    if reality is None:
+        return design, rng
+    return reality.robot_settings(design, rng), rng
 
 
 @lru_cache(maxsize=4)
@@ -93,8 +133,16 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
     oracle = OraclePrior.load(job.oracle_path) if job.oracle_path else None
     agent = ctx.make_agent(job.method, model, oracle)
     task = robot_task(job)
+    settings, odometry_rng = robot_reality(job.reality, job.settings, job.reality_seed, job.seed)
+    measure = None
+    if job.reality is not None and any(job.reality.odometry_noise):
+        reality = job.reality
+
+        def measure(outcome: np.ndarray) -> np.ndarray:
+            return reality.measure(outcome, odometry_rng)
+
     with HexapodWorld(
-        ConditionSpec.model_validate_json(job.spec_json), job.settings, arena_walls(task.arena)
+        ConditionSpec.model_validate_json(job.spec_json), settings, arena_walls(task.arena)
     ) as world:
         steps = run_episode(
             world,
@@ -103,6 +151,7 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
             task,
             MCTSConfig(**job.mcts),
             episode_rng(job.seed, job.replicate),
+            measure=measure,
         )
     steps.insert(0, "method", job.method)
     steps.insert(0, "experience_id", job.experience_id)
@@ -188,11 +237,14 @@ def fleet_jobs(
     seed: int,
     wave_tag: str,
     model_dir: str | None = None,
+    reality: RealityModel | None = None,
 ) -> list[RobotJob]:
     """One job per fleet robot of ``situations`` (see :func:`draw_situations`).
 
     A robot's experience id is ``<robot_id>-ep<wave_tag>``: unique per deployment wave, so a
     later wave of the same robots adds new experiences instead of colliding with old ones.
+    ``reality`` (None: the design simulator) makes each robot's physics and odometry, keyed by
+    its seed.
     """
     return [
         RobotJob(
@@ -206,6 +258,8 @@ def fleet_jobs(
             task,
             mcts,
             model_dir,
+            reality=reality,
+            reality_seed=seed,
         )
         for r in situations.itertuples()
     ]

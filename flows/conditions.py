@@ -10,6 +10,7 @@ from clusterte.config import ExperimentConfig
 from clusterte.seeding import chain_seeds, noise_policy_rng
 from clusterte.sim.conditions import ConditionSpec
 from clusterte.sim.reset_free import noise_policies
+from clusterte.sim.world import SimSettings
 from flows.tracking import mlflow_run
 from tasks.artifacts import ConditionOutcomes, Repertoire
 from tasks.caching import stage_key
@@ -18,19 +19,31 @@ from tasks.conditions import collect_condition_outcomes, evaluate_condition, res
 INTACT = ConditionSpec().model_dump_json()
 
 
-def condition_table_path(cfg: ExperimentConfig, repertoire: Repertoire, spec_json: str):
-    """Where the repertoire's outcomes under one condition live (shared with the oracles)."""
-    sim = cfg.sim.settings()
+def condition_table_path(
+    cfg: ExperimentConfig,
+    repertoire: Repertoire,
+    spec_json: str,
+    settings: SimSettings | None = None,
+):
+    """Where the repertoire's outcomes under one condition live (shared with the oracles);
+    ``settings``: a deployed robot's physics (default: the design simulator's)."""
+    sim = settings or cfg.sim.settings()
     key = stage_key("tasks.conditions", sim, repertoire, spec_json)
     return cfg.stage_dir("conditions", repertoire.repertoire_id) / f"{key}.parquet"
 
 
-def submit_condition(cfg: ExperimentConfig, repertoire: Repertoire, spec_json: str, dask_address):
+def submit_condition(
+    cfg: ExperimentConfig,
+    repertoire: Repertoire,
+    spec_json: str,
+    dask_address,
+    settings: SimSettings | None = None,
+):
     return evaluate_condition.submit(
         spec_json,
         repertoire,
-        cfg.sim.settings(),
-        condition_table_path(cfg, repertoire, spec_json),
+        settings or cfg.sim.settings(),
+        condition_table_path(cfg, repertoire, spec_json, settings),
         cfg.workers,
         dask_address,
     )
@@ -43,9 +56,11 @@ def submit_reset_free(
     dask_address,
     all_policies: bool = False,
     n_chains: int | None = None,
+    settings: SimSettings | None = None,
 ):
     """Reset-free chains in one condition: over ``conditions.noise_policies`` policies (the
-    noise measurement) or, ``all_policies``, over the whole repertoire (the oracle_rf prior)."""
+    noise measurement) or, ``all_policies``, over the whole repertoire (the oracle_rf prior);
+    ``settings``: a deployed robot's physics (default: the design simulator's)."""
     c = cfg.conditions
     n_chains = c.noise_chains if n_chains is None else n_chains
     ids = (
@@ -56,7 +71,7 @@ def submit_reset_free(
         ).tolist()
     )
     seeds = chain_seeds(cfg.seed, n_chains)
-    sim = cfg.sim.settings()
+    sim = settings or cfg.sim.settings()
     key = stage_key("tasks.conditions", sim, repertoire, spec_json, ids, seeds)
     return reset_free_outcomes.submit(
         spec_json,

@@ -15,8 +15,9 @@ from prefect import flow
 
 from clusterte.cases import case_jobs, sample_test_cases
 from clusterte.config import ExperimentConfig
-from clusterte.fleet import TaskSettings
+from clusterte.fleet import TaskSettings, robot_reality
 from clusterte.sim.conditions import load_condition_list
+from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
 from flows.provenance import compare_with_committed, provenance
 from flows.tracking import mlflow_run
@@ -39,47 +40,54 @@ METRICS = (
 
 
 def oracle_priors(
-    cfg: ExperimentConfig, fleet: FleetArtifact, specs, methods, dask_address
-) -> dict[str, dict[str, str]]:
-    """Each test condition's own outcomes as a prior: method -> spec JSON -> ``.npz`` path.
+    cfg: ExperimentConfig,
+    fleet: FleetArtifact,
+    robots: list[tuple[str, SimSettings]],
+    methods,
+    dask_address,
+) -> dict[str, dict[tuple[str, SimSettings], str]]:
+    """Each test robot's own outcomes as a prior: method -> (spec JSON, physics) -> ``.npz``.
 
-    ``oracle``: the repertoire from a reset in the test condition plus its measured reset-free
-    noise; ``oracle_rf``: the mean of ``evaluation.oracle_rf_chains`` reset-free chains over
-    the whole repertoire (their spread is its noise).
+    A test robot is its condition and its physics (the design simulator's, or its reality's).
+    ``oracle``: the repertoire from a reset on that robot plus its measured reset-free noise;
+    ``oracle_rf``: the mean of ``evaluation.oracle_rf_chains`` reset-free chains over the whole
+    repertoire (their spread is its noise).
     """
     rep = fleet.repertoire
-    out: dict[str, dict[str, str]] = {}
+    out: dict[str, dict[tuple[str, SimSettings], str]] = {}
     if "oracle" in methods:
-        tables = {s: submit_condition(cfg, rep, s, dask_address) for s in specs}
+        tables = {r: submit_condition(cfg, rep, r[0], dask_address, r[1]) for r in robots}
         noise = (
-            {s: submit_reset_free(cfg, rep, s, dask_address) for s in specs}
+            {r: submit_reset_free(cfg, rep, r[0], dask_address, settings=r[1]) for r in robots}
             if cfg.conditions.noise_chains
             else {}
         )
         default_noise = tuple(cfg.clustering.kernel.noise_var)
         out["oracle"] = {}
-        for s in specs:
-            table, noise_table = tables[s].result(), noise[s].result() if noise else None
+        for r in robots:
+            table, noise_table = tables[r].result(), noise[r].result() if noise else None
             path = cfg.stage_dir("oracle", rep.repertoire_id) / (
                 stage_key(
                     "tasks.evaluate", table.stem, noise_table and noise_table.stem, default_noise
                 )
                 + ".npz"
             )
-            out["oracle"][s] = str(oracle_prior(table, noise_table, default_noise, path))
+            out["oracle"][r] = str(oracle_prior(table, noise_table, default_noise, path))
     if "oracle_rf" in methods:
         n = cfg.evaluation.oracle_rf_chains
         chains = {
-            s: submit_reset_free(cfg, rep, s, dask_address, all_policies=True, n_chains=n)
-            for s in specs
+            r: submit_reset_free(
+                cfg, rep, r[0], dask_address, all_policies=True, n_chains=n, settings=r[1]
+            )
+            for r in robots
         }
         out["oracle_rf"] = {}
-        for s in specs:
-            table = chains[s].result()
+        for r in robots:
+            table = chains[r].result()
             path = cfg.stage_dir("oracle", rep.repertoire_id) / (
                 stage_key("tasks.evaluate", table.stem, "rf") + ".npz"
             )
-            out["oracle_rf"][s] = str(oracle_rf_prior(table, path))
+            out["oracle_rf"][r] = str(oracle_rf_prior(table, path))
     return out
 
 
@@ -115,19 +123,28 @@ def evaluate(
     cases = sample_test_cases(cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.seed)
     methods = list(ev.methods)
     settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
+    reality = cfg.reality.model()
+    reality = None if reality.is_identity else reality
     key = stage_key(
         "tasks.evaluate",
         fleet.context,
         clusters,
         cases,
         methods,
-        cfg.section_hash("seed", "sim", "conditions", "arena", "mcts", "evaluation"),
+        cfg.section_hash("seed", "sim", "conditions", "reality", "arena", "mcts", "evaluation"),
     )
     base = Path(out_dir) if out_dir else cfg.stage_dir("evaluation", key)
     with mlflow_run(
         cfg, "evaluate", parent_run_id, sections=("evaluation", "arena", "mcts")
     ) as run:
-        oracles = oracle_priors(cfg, fleet, cases["spec"].unique(), methods, dask_address)
+        # Each case's test robot: its condition and its physics (its reality, if any).
+        robot = {
+            c.case: (c.spec, robot_reality(reality, settings, cfg.seed, int(c.seed))[0])
+            for c in cases.itertuples()
+        }
+        oracles = oracle_priors(
+            cfg, fleet, list(dict.fromkeys(robot.values())), methods, dask_address
+        )
         models = fraction_models(cfg, fleet, clusters) if "proposed" in methods else {}
         batches = []
         for case in cases.itertuples():
@@ -139,9 +156,11 @@ def evaluate(
                 task,
                 mcts.model_dump(),
                 models,
-                {m: paths[case.spec] for m, paths in oracles.items()},
+                {m: paths[robot[case.case]] for m, paths in oracles.items()},
                 ev.collab_fractions,
                 ev.planner_seeds,
+                reality,
+                cfg.seed,
             )
             runs = cfg.stage_dir("runs", stage_key("tasks.adapt", jobs) + ".parquet")
             batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))

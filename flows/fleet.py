@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pandas as pd
 from prefect import flow
 
@@ -43,6 +45,13 @@ def adaptation_context(
     return build_context(*inputs, out)
 
 
+def wave_actions_per_target(fleet: FleetArtifact) -> float:
+    """The mean actions per target of the robots of one deployment wave."""
+    return float(
+        pd.read_parquet(fleet.steps.parent / "robots.parquet")["actions_per_target"].mean()
+    )
+
+
 @flow(name="deploy-fleet", log_prints=True)
 def deploy_fleet(
     cfg: ExperimentConfig,
@@ -52,22 +61,39 @@ def deploy_fleet(
     model: ClusterArtifact | None = None,
     dask_address: str | None = None,
     parent_run_id: str | None = None,
+    wave: int = 0,
 ) -> FleetArtifact:
-    """Deploy ``fleet.n_robots`` robots; ``model`` is the cluster model a proposed fleet uses."""
+    """Deploy wave ``wave`` of the fleet (``fleet.n_robots`` over ``fleet.waves`` waves).
+
+    Wave 0 adapts with ``fleet.agent``; a later wave with ``proposed`` on ``model``, the model
+    re-clustered after the previous wave. Every wave adds to the one archive of the fleet
+    experiment; each robot is a deployed robot of the ``reality:`` section (if any).
+    """
     context = adaptation_context(cfg, repertoire, conditions, basis)
     world = cfg.world_distribution()
-    agent = cfg.fleet.agent if cfg.fleet.agent != "auto" else ("proposed" if model else "rte")
+    fc = cfg.fleet
+    if not 0 <= wave < fc.waves:
+        raise ValueError(f"wave {wave} outside the fleet's {fc.waves} waves")
+    agent = fc.agent if wave == 0 else "proposed"
+    agent = agent if agent != "auto" else ("proposed" if model else "rte")
     if agent == "proposed" and model is None:
         raise ValueError(
-            "fleet.agent is 'proposed' but no cluster model was given: re-cluster first or use 'rte'/'auto'"
+            f"wave {wave} adapts with 'proposed' but no cluster model was given: re-cluster "
+            "first, or use fleet.agent 'rte' / 'auto'"
         )
-    experiment = cfg.section_hash("seed", "sim", "arena", "mcts", "fleet")
+    experiment = cfg.section_hash("seed", "sim", "reality", "arena", "mcts", "fleet")
     # One archive per fleet experiment; later waves (with a newer model) add to it under new
     # experience ids.
     archive_root = cfg.stage_dir("archive", stage_key("tasks.adapt", context, experiment))
-    fleet_key = stage_key("tasks.adapt", context, experiment, model)
+    fleet_key = stage_key("tasks.adapt", context, experiment, model, wave)
     base = cfg.stage_dir("fleet", fleet_key)
-    truth = draw_situations(world, cfg.fleet.n_robots, cfg.seed)
+    per_wave = math.ceil(fc.n_robots / fc.waves)
+    start, stop = wave * per_wave, min((wave + 1) * per_wave, fc.n_robots)
+    # The ground truth of every robot deployed so far (scoring only); this wave's robots.
+    truth_so_far = draw_situations(world, stop, cfg.seed)
+    truth = truth_so_far.iloc[start:stop].reset_index(drop=True)
+    reality = cfg.reality.model()
+    reality = None if reality.is_identity else reality
     bounds = OutcomeBounds.from_repertoire(repertoire.load(), repertoire.repertoire_id)
     archive = ExperienceArchive(
         archive_root, repertoire.repertoire_id, repertoire.n_policies, bounds=bounds
@@ -88,6 +114,7 @@ def deploy_fleet(
                 cfg.seed,
                 fleet_key[:8],
                 str(model.model_dir) if model else None,
+                reality,
             )
             batches.append(
                 run_robot_batch.submit(
@@ -106,7 +133,7 @@ def deploy_fleet(
         result = FleetArtifact(
             archive_root, fleet_key, repertoire, context, base / "steps.parquet", 0
         )
-        write_parquet(truth, result.ground_truth)
+        write_parquet(truth_so_far, result.ground_truth)
         write_parquet(steps, result.steps)
         per_robot = pd.DataFrame(
             [
@@ -124,13 +151,17 @@ def deploy_fleet(
             )
         for situation, n in truth["situation"].value_counts().items():
             run.metrics({f"experiences.{situation}": int(n)})
+        mean_apt = float(per_robot["actions_per_target"].mean())
         run.metrics(
             {
                 "robots": len(truth),
                 "archive_experiences": archive.n_experiences,
-                "mean_actions_per_target": float(per_robot["actions_per_target"].mean()),
+                "mean_actions_per_target": mean_apt,
             }
         )
+        # The collaborative-learning curve over time: one point per wave.
+        run.metrics({"wave_actions_per_target": mean_apt}, step=wave)
+        run.params({"wave": wave, "agent": agent})
         run.artifact(base / "robots.parquet")
         run.artifact(result.steps)
     print(per_robot.groupby("situation")[["actions_per_target", "success_rate"]].mean().to_string())

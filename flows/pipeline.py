@@ -14,7 +14,7 @@ from flows.basis import build_basis
 from flows.conditions import evaluate_conditions
 from flows.evaluate import evaluate
 from flows.evolve import evolve_repertoire
-from flows.fleet import deploy_fleet
+from flows.fleet import deploy_fleet, wave_actions_per_target
 from flows.recluster import pointer_path, recluster
 from flows.tracking import mlflow_run
 from tasks.artifacts import (
@@ -72,6 +72,18 @@ def pipeline(
             return PipelineResult(rep, cond, basis, fleet)
         clusters = recluster(config_path, fleet, run.run_id)
         save_pointer(pointer_path(cfg), fleet, clusters)
+        waves = [fleet]
+        for wave in range(1, cfg.fleet.waves):
+            # Wave k adapts with the model re-clustered after wave k - 1, then the archive
+            # (now holding every wave) is re-clustered again.
+            fleet = deploy_fleet(
+                cfg, rep, cond, basis, clusters, dask_address, run.run_id, wave=wave
+            )
+            waves.append(fleet)
+            clusters = recluster(config_path, fleet, run.run_id)
+            save_pointer(pointer_path(cfg), fleet, clusters)
+        for wave, f in enumerate(waves):  # the collaborative-learning curve over time
+            run.metrics({"fleet.wave_actions_per_target": wave_actions_per_target(f)}, step=wave)
         if last < 5:
             return PipelineResult(rep, cond, basis, fleet, clusters)
         ev = evaluate(cfg, fleet, clusters, test_conditions, out_dir, dask_address, run.run_id)

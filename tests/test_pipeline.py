@@ -249,3 +249,26 @@ def test_summary_records_its_provenance(first_run, smoke_config):
     cfg = load_config(smoke_config)
     assert prov["config"] == "smoke" and len(prov["commit"]) >= 7
     assert prov["config_hash"] == cfg.section_hash(*type(cfg).model_fields.keys() - {"source"})
+
+
+def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, smoke_config):
+    """Fleet waves: wave 1 deploys the next robots with the model re-clustered after wave 0."""
+    from clusterte.config import load_config
+    from flows.fleet import deploy_fleet, wave_actions_per_target
+
+    results = first_run[0]
+    cfg = load_config(variant(smoke_config, "smoke_waves", fleet={"waves": 2}))
+    n = cfg.fleet.n_robots
+    second = deploy_fleet(
+        cfg, results.repertoire, results.conditions, results.basis, results.clusters, wave=1
+    )
+    steps = pd.read_parquet(second.steps)
+    assert set(steps["method"]) == {"proposed"}
+    assert sorted(steps["robot_id"].unique()) == [f"robot-{k:05d}" for k in range(n // 2, n)]
+    truth = pd.read_parquet(second.ground_truth)  # every robot deployed so far
+    assert list(truth["robot_id"]) == [f"robot-{k:05d}" for k in range(n)]
+    assert np.isfinite(wave_actions_per_target(second))
+    with pytest.raises(ValueError, match="no cluster model"):
+        deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, None, wave=1)
+    with pytest.raises(ValueError, match="outside the fleet's 2 waves"):
+        deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, wave=2)

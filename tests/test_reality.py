@@ -467,3 +467,84 @@ def test_the_benchmarks_proposed_reality_is_a_valid_config_section(repo, monkeyp
     g = reality_gap.gap(a, b)
     assert g["n_valid"] == 2 and g["xy_error_mean"] == pytest.approx(0.15)
     assert g["flip_rate"] == pytest.approx(1 / 3) and g["walk_design_mean"] == 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Deployed robots: the fleet's and the test cases' physics and odometry
+# ---------------------------------------------------------------------------------------------
+
+
+def test_robot_reality_is_the_design_without_a_model_and_keyed_by_the_robot():
+    from clusterte.fleet import robot_reality
+
+    design = SimSettings()
+    assert robot_reality(None, design, 0, 7)[0] is design
+    model = RealityModel({"mass_scale": 1.15}, {"mass_scale": 0.05})
+    a, _ = robot_reality(model, design, 0, 7)
+    b, _ = robot_reality(model, design, 0, 7)
+    c, _ = robot_reality(model, design, 0, 8)
+    assert a == b != c and a.mass_scale != 1.0
+    # The odometry generator continues after the physics draws of reality_rng.
+    rng = reality_rng(0, 7)
+    model.robot_settings(design, rng)
+    assert robot_reality(model, design, 0, 7)[1].random() == rng.random()
+
+
+def test_the_agent_and_the_log_see_the_odometry_not_the_physics():
+    from types import SimpleNamespace
+
+    from clusterte.adapt.agents import Component, MixtureAgent, kernels_from
+    from clusterte.adapt.episode import ArenaTask, run_episode
+    from clusterte.adapt.mcts import Arena, MCTSConfig
+    from clusterte.sim.world import Rollout
+
+    class StepWorld:
+        settings = SimpleNamespace(policy_duration=1.0, settle_duration=0.0)
+
+        def __init__(self):
+            self.p = (0.0, 0.0, 0.0)
+
+        def reset(self, pose=(0.0, 0.0, 0.0)):
+            self.p = tuple(pose)
+
+        def pose(self):
+            return self.p
+
+        def rollout(self, params):
+            end = (self.p[0] + 0.1, self.p[1], self.p[2])
+            r = Rollout(0.1, 0.0, 0.0, self.p, end, False, False, False, False)
+            self.p = end
+            return r
+
+    K = 8
+    X = np.linspace(-0.5, 0.5, 2 * K).reshape(K, 2)
+    agent = MixtureAgent(
+        "rte", [Component(np.zeros((K, 3)), kernels_from("se", 0.3, 2, 0.01, 1e-4))], X
+    )
+    seen = []
+    agent.observe = lambda a, y: seen.append(np.array(y))  # record what the agent is told
+    task = ArenaTask(Arena(-2, 2, -2, 2), np.array([[1.5, 0.0]]), 3)
+    steps = run_episode(
+        StepWorld(),
+        np.zeros((K, 36)),
+        agent,
+        task,
+        MCTSConfig(iterations=5, max_depth=1),
+        np.random.default_rng(0),
+        measure=lambda y: y + np.array([0.5, 0.0, 0.0]),
+    )
+    assert np.allclose([y[0] for y in seen], 0.6) and np.allclose(steps["dx"], 0.6)
+    assert np.allclose(np.diff(steps["end_x"]), 0.1)  # the poses are the physics'
+
+
+def test_every_job_of_a_case_is_the_same_deployed_robot():
+    from types import SimpleNamespace
+
+    from clusterte.cases import case_jobs
+    from clusterte.fleet import TaskSettings
+
+    model = RealityModel({"servo_gain_scale": 0.8}, {}, (0.01, 0.01, 0.02))
+    case = SimpleNamespace(case="seen-000", test_set="seen", condition="intact", spec="{}", seed=11)
+    task = TaskSettings((-1, 1, -1, 1), (), 0.25, 1, 2, 0.3)
+    jobs = case_jobs(case, ["rte"], "c.npz", SimSettings(), task, {}, {}, {}, (), 2, model, 3)
+    assert {(j.reality, j.reality_seed, j.seed) for j in jobs} == {(model, 3, 11)}

@@ -125,6 +125,7 @@ def run_episode(
     mcts: MCTSConfig,
     rng: np.random.Generator,
     on_step: Callable[[dict], None] | None = None,
+    measure: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> pd.DataFrame:
     """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action.
 
@@ -147,6 +148,9 @@ def run_episode(
         The planner's randomness.
     on_step : callable, optional
         Called with each row (a dict) as it is recorded.
+    measure : callable, optional
+        The robot's odometry: true outcome (3,) -> the measured one the agent observes and the
+        row records (``dx``, ``dy``, ``dyaw``); the poses stay the physics'. None: exact.
 
     Returns
     -------
@@ -175,7 +179,10 @@ def run_episode(
             # Flips are data: the agent learns where the action left the robot (a policy that
             # tumbles gets nowhere, or somewhere random, and the model must say so). A
             # non-finite rollout is put back where it started: a zero move.
-            agent.observe(a, roll.outcome if not roll.nonfinite else np.zeros(3))
+            observed = roll.outcome if not roll.nonfinite else np.zeros(3)
+            if measure is not None and not roll.nonfinite:
+                observed = measure(observed)
+            agent.observe(a, observed)
             if roll.flipped or roll.nonfinite:
                 # Reset-free, but a flipped robot is put back on its feet where it lies.
                 safe = end if np.all(np.isfinite(end)) else pose
@@ -201,9 +208,9 @@ def run_episode(
                 "pred_sd_dx": math.sqrt(var[a, 0]),
                 "pred_sd_dy": math.sqrt(var[a, 1]),
                 "pred_sd_dyaw": math.sqrt(var[a, 2]),
-                "dx": roll.dx,
-                "dy": roll.dy,
-                "dyaw": roll.dyaw,
+                "dx": float(observed[0]) if not roll.nonfinite else roll.dx,
+                "dy": float(observed[1]) if not roll.nonfinite else roll.dy,
+                "dyaw": float(observed[2]) if not roll.nonfinite else roll.dyaw,
                 "start_x": float(pose[0]),
                 "start_y": float(pose[1]),
                 "start_yaw": float(pose[2]),
