@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -33,3 +34,40 @@ def repo() -> Path:
 @pytest.fixture(scope="session")
 def tmp_root() -> Path:
     return _TMP
+
+
+class FakeWorld:
+    """A world without physics for episode tests: a policy moves the robot straight ahead.
+
+    ``move(params) -> (dx, flipped)`` gives each policy's forward displacement (m, in the
+    robot's frame; the fake keeps yaw 0) and whether it flips; ``collision`` flags every action.
+    The poses the robot was reset to are recorded in ``resets``.
+    """
+
+    settings = SimpleNamespace(policy_duration=1.0, settle_duration=0.0)
+
+    def __init__(self, move, collision: bool = False):
+        self.move, self.collision = move, collision
+        self.p, self.resets = (0.0, 0.0, 0.0), []
+
+    def reset(self, pose=(0.0, 0.0, 0.0)):
+        self.p = tuple(pose)
+        self.resets.append(self.p)
+
+    def pose(self):
+        return self.p
+
+    def rollout(self, params):
+        from clusterte.sim.world import Rollout
+
+        dx, flipped = self.move(params)
+        end = (self.p[0] + dx, self.p[1], self.p[2])
+        r = Rollout(dx, 0.0, 0.0, self.p, end, flipped, False, False, self.collision)
+        self.p = end
+        return r
+
+
+@pytest.fixture()
+def fake_world():
+    """The :class:`FakeWorld` class (construct it with the moves a test needs)."""
+    return FakeWorld

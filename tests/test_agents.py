@@ -146,49 +146,19 @@ def test_episode_summary_charges_missed_targets_the_budget():
     assert s["success_rate"] == pytest.approx(1 / 3) and s["collisions"] == 1
 
 
-def test_a_robot_thrown_out_of_the_arena_is_put_back_inside(setup):
+def test_a_robot_thrown_out_of_the_arena_is_put_back_inside(setup, fake_world):
     """Regression: flipped robots were reset where they lay, sometimes outside the walls."""
-    from types import SimpleNamespace
-
     from clusterte.adapt.episode import ArenaTask, run_episode
     from clusterte.adapt.mcts import MCTSConfig
-    from clusterte.sim.world import Rollout
 
     X, a, _, kernels = setup
-
-    class FlyingWorld:
-        settings = SimpleNamespace(policy_duration=3.0, settle_duration=1.0)
-
-        def __init__(self):
-            self.p = (0.0, 0.0, 0.0)
-
-        def reset(self, pose=(0.0, 0.0, 0.0)):
-            self.p = tuple(pose)
-
-        def pose(self):
-            return self.p
-
-        def rollout(self, params):
-            end = (self.p[0] + 2.0, self.p[1], self.p[2])
-            r = Rollout(
-                2.0,
-                0.0,
-                0.0,
-                self.p,
-                end,
-                flipped=len(params) % 2 == 0,
-                body_contact=False,
-                nonfinite=False,
-                collision=True,
-            )
-            self.p = end
-            return r
-
+    # Every action throws the robot 2 m (out of the arena) and flips it.
+    world = fake_world(lambda params: (2.0, True), collision=True)
     arena = Arena(-1.0, 1.0, -1.0, 1.0)
     task = ArenaTask(arena, np.array([[0.5, 0.5]]), max_actions_per_target=4)
     agent = MixtureAgent("rte", [Component(a, kernels)], X)
     steps = run_episode(
-        FlyingWorld(),
+        world,
         np.zeros((K, 36)),
         agent,
         task,

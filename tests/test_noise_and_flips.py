@@ -22,7 +22,7 @@ from clusterte.sim.reset_free import (
     noise_policies,
     run_chain,
 )
-from clusterte.sim.world import Rollout, SimSettings
+from clusterte.sim.world import SimSettings
 from tasks.conditions import read_reset_free, reset_free_frame
 
 K = 12
@@ -110,31 +110,13 @@ def test_noise_policies_and_chain_seeds_are_seeded():
     assert chain_seeds(0, 3)[:2] == chain_seeds(0, 2)
 
 
-class LineWorld:
-    """A fake world: policy k moves the robot k cm forward (and policy 0 flips it)."""
-
-    settings = SimpleNamespace(policy_duration=1.0, settle_duration=0.0)
-
-    def __init__(self):
-        self.p, self.resets = (0.0, 0.0, 0.0), []
-
-    def reset(self, pose=(0.0, 0.0, 0.0)):
-        self.p = tuple(pose)
-        self.resets.append(self.p)
-
-    def pose(self):
-        return self.p
-
-    def rollout(self, params):
-        k = int(params[0])
-        end = (self.p[0] + 0.01 * k, self.p[1], self.p[2])
-        r = Rollout(0.01 * k, 0.0, 0.0, self.p, end, k == 0, False, False, False)
-        self.p = end
-        return r
+def line_world(fake_world):
+    """Policy k moves the robot k cm forward; policy 0 flips it."""
+    return fake_world(lambda params: (0.01 * int(params[0]), int(params[0]) == 0))
 
 
-def test_a_chain_runs_back_to_back_from_one_reset():
-    world = LineWorld()
+def test_a_chain_runs_back_to_back_from_one_reset(fake_world):
+    world = line_world(fake_world)
     params = np.arange(K, dtype=float)[:, None] * np.ones((1, 36))
     out, flipped = run_chain(world, params, np.array([3, 0, 5]), warmup=2)
     np.testing.assert_allclose(out[:, 0], [0.03, 0.0, 0.05])
@@ -166,12 +148,12 @@ def test_tables_fill_only_nonfinite_entries_with_a_zero_move():
     np.testing.assert_array_equal(AdaptationContext.filled(y), [[[0.2, 0.1, 0.3], [0, 0, 0]]])
 
 
-def test_the_agent_learns_from_a_flipped_action():
+def test_the_agent_learns_from_a_flipped_action(fake_world):
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.5, 0.5, (K, 2))
     prior = np.tile([0.3, 0.0, 0.0], (K, 1))  # every policy looks like a good forward move
     agent = MixtureAgent("rte", [Component(prior, kernels())], X)
-    world = LineWorld()
+    world = line_world(fake_world)
     params = np.zeros((K, 36))  # every policy is "policy 0": it flips and goes nowhere
     task = ArenaTask(Arena(-1.0, 1.0, -1.0, 1.0), np.array([[0.8, 0.0]]), 3)
     steps = run_episode(

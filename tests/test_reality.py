@@ -490,31 +490,11 @@ def test_robot_reality_is_the_design_without_a_model_and_keyed_by_the_robot():
     assert robot_reality(model, design, 0, 7)[1].random() == rng.random()
 
 
-def test_the_agent_and_the_log_see_the_odometry_not_the_physics():
-    from types import SimpleNamespace
+def test_the_agent_and_the_log_see_the_odometry_not_the_physics(fake_world):
 
     from clusterte.adapt.agents import Component, MixtureAgent, kernels_from
     from clusterte.adapt.episode import ArenaTask, run_episode
     from clusterte.adapt.mcts import Arena, MCTSConfig
-    from clusterte.sim.world import Rollout
-
-    class StepWorld:
-        settings = SimpleNamespace(policy_duration=1.0, settle_duration=0.0)
-
-        def __init__(self):
-            self.p = (0.0, 0.0, 0.0)
-
-        def reset(self, pose=(0.0, 0.0, 0.0)):
-            self.p = tuple(pose)
-
-        def pose(self):
-            return self.p
-
-        def rollout(self, params):
-            end = (self.p[0] + 0.1, self.p[1], self.p[2])
-            r = Rollout(0.1, 0.0, 0.0, self.p, end, False, False, False, False)
-            self.p = end
-            return r
 
     K = 8
     X = np.linspace(-0.5, 0.5, 2 * K).reshape(K, 2)
@@ -525,7 +505,7 @@ def test_the_agent_and_the_log_see_the_odometry_not_the_physics():
     agent.observe = lambda a, y: seen.append(np.array(y))  # record what the agent is told
     task = ArenaTask(Arena(-2, 2, -2, 2), np.array([[1.5, 0.0]]), 3)
     steps = run_episode(
-        StepWorld(),
+        fake_world(lambda params: (0.1, False)),
         np.zeros((K, 36)),
         agent,
         task,
