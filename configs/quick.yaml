@@ -20,13 +20,23 @@ conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldo
 basis: {explained_variance: 0.9}
 arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}
+# Deployed robots differ from the design simulator (issue #13, benchmarks/reality_gap.py): every
+# fleet robot and every test robot, never MAP-Elites, the simulated conditions, the basis or the
+# simulated priors. The proposed reality's finer physics (1/480 s, 100 iterations) is left out:
+# it would make each deployed robot's rollout about 5x dearer than quick's 20 minutes allow.
+reality:
+  systematic: {mass_scale: 1.15, joint_damping: 0.025, servo_gain_scale: 0.8, actuation_delay: 2, link_friction_scale: 0.8, restitution: 0.1, contact_stiffness: 10000.0, contact_damping: 150.0}
+  jitter: {mass_scale: 0.03, joint_damping: 0.003, servo_gain_scale: 0.05, actuation_delay: 0.5, link_friction_scale: 0.1, contact_stiffness: 2000.0}
+  odometry_noise: [0.01, 0.01, 0.02]
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 clustering: {sweeps: 8, burn_in: 2}
-# Two planner seeds per case (paired spread and power: README "Positive control"); one seed per
-# novel condition and no no_adapt, to stay within 20 minutes (a run with both took 23 min).
+# Two planner seeds per case (paired spread and power: README "Positive control"); 16 seen cases
+# (the world has no slope: all 16 are primary), one seed per novel condition and no no_adapt, to
+# stay within 20 minutes (2 novel seeds and no_adapt took 23 min; each deployed robot's oracle
+# table is its own under the reality's per-robot jitter).
 # oracle_rf (2 x 213 reset-free rollouts per test condition) is left to paper.yaml.
 evaluation:
-  n_seen: 20
+  n_seen: 16
   novel: conditions/novel.yaml
   novel_seeds: 1
   collab_fractions: [0.0, 0.5, 1.0]

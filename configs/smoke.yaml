@@ -15,6 +15,11 @@ conditions: {distribution: conditions/evaluation.yaml, n_conditions: 3, n_heldou
 basis: {rank: 2}
 arena: {bounds: [-1.0, 1.0, -1.0, 1.0], n_targets: 1, max_actions_per_target: 3, target_min_distance: 0.3}
 mcts: {iterations: 30, max_depth: 3}
+# A reality gap (cheap factors only) so the end-to-end tests run deployed robots.
+reality:
+  systematic: {servo_gain_scale: 0.8, actuation_delay: 2, link_friction_scale: 0.8}
+  jitter: {servo_gain_scale: 0.05}
+  odometry_noise: [0.01, 0.01, 0.02]
 fleet: {world: conditions/world.yaml, n_robots: 6, batch_size: 3, agent: rte}
 clustering: {sweeps: 3, burn_in: 1}
 evaluation: {n_seen: 2, novel: conditions/novel.yaml, methods: [rte, proposed, oracle, oracle_rf], collab_fractions: [0.0, 1.0], bootstrap: 200, planner_seeds: 2}

@@ -14,7 +14,7 @@ from clusterte.adapt.mcts import Arena, MCTSConfig
 from clusterte.cases import case_jobs, case_test_set, sample_test_cases
 from clusterte.fleet import TaskSettings
 from clusterte.seeding import chain_seeds, episode_rng
-from clusterte.sim.conditions import ConditionSpec, load_distribution
+from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.reset_free import (
     NOISE_FLOOR,
     ResetFreeOutcomes,
@@ -223,7 +223,9 @@ def test_condition_components_take_one_kernel_triple_per_component():
 def test_slope_cases_form_their_own_test_set():
     assert case_test_set("seen", ConditionSpec(slope_deg=10.0)) == "seen_slope"
     assert case_test_set("novel", ConditionSpec(friction=0.2)) == "novel"
-    world = load_distribution("configs/conditions/world.yaml")
+    world = ConditionDistribution.model_validate(
+        {"conditions": [{"spec": {"name": "flat"}}, {"spec": {"name": "slope", "slope_deg": 8}}]}
+    )
     cases = sample_test_cases(world, [], 30, 1, 0)
     slope = cases["condition"] == "slope"
     assert slope.any() and (cases.loc[slope, "test_set"] == "seen_slope").all()

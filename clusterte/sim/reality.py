@@ -243,12 +243,12 @@ class RealityModel:
             if sd > 0:
                 lo, hi = FACTOR_RANGES[name]
                 v = min(max(v, lo), hi)
-            values[name] = int(round(v)) if name in _INTEGER else v
+            values[name] = int(round(v)) if name in _INTEGER else float(v)
         fields: dict = {}
         for name, v in values.items():
             if name in _SCALES:
                 target = _SCALES[name]
-                fields[target] = getattr(design, target) * v
+                fields[target] = float(getattr(design, target) * v)
             else:
                 fields[name] = v
         if "joint_damping" in fields and jittered:  # a draw may cross the stability bound
