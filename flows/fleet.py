@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pandas as pd
 from prefect import flow
 
+from clusterte import report
 from clusterte.adapt.episode import episode_summary
 from clusterte.archive import ExperienceArchive, OutcomeBounds, upload_fleet_steps
 from clusterte.config import ExperimentConfig
@@ -22,7 +24,7 @@ from tasks.artifacts import (
     Repertoire,
 )
 from tasks.caching import stage_key
-from tasks.common import write_parquet
+from tasks.common import save_figure, write_parquet
 
 
 def adaptation_context(
@@ -50,6 +52,19 @@ def wave_actions_per_target(fleet: FleetArtifact) -> float:
     return float(
         pd.read_parquet(fleet.steps.parent / "robots.parquet")["actions_per_target"].mean()
     )
+
+
+def wave_curve(waves: list[FleetArtifact], out: Path) -> Path:
+    """Plot (and table, ``.parquet`` beside it) every wave's robots: the curve over time."""
+    robots = pd.concat(
+        [
+            pd.read_parquet(f.steps.parent / "robots.parquet").assign(wave=w)
+            for w, f in enumerate(waves)
+        ],
+        ignore_index=True,
+    )
+    write_parquet(robots, out.with_suffix(".parquet"))
+    return save_figure(report.plot_wave_curve(robots), out)
 
 
 @flow(name="deploy-fleet", log_prints=True)

@@ -14,7 +14,7 @@ from flows.basis import build_basis
 from flows.conditions import evaluate_conditions
 from flows.evaluate import evaluate
 from flows.evolve import evolve_repertoire
-from flows.fleet import deploy_fleet, wave_actions_per_target
+from flows.fleet import deploy_fleet, wave_actions_per_target, wave_curve
 from flows.recluster import pointer_path, recluster
 from flows.tracking import mlflow_run
 from tasks.artifacts import (
@@ -84,6 +84,9 @@ def pipeline(
             save_pointer(pointer_path(cfg), fleet, clusters)
         for wave, f in enumerate(waves):  # the collaborative-learning curve over time
             run.metrics({"fleet.wave_actions_per_target": wave_actions_per_target(f)}, step=wave)
+        if len(waves) > 1:
+            png = wave_curve(waves, cfg.stage_dir("fleet", f"waves-{fleet.key}.png"))
+            run.artifact(png, "plots")
         if last < 5:
             return PipelineResult(rep, cond, basis, fleet, clusters)
         ev = evaluate(cfg, fleet, clusters, test_conditions, out_dir, dask_address, run.run_id)

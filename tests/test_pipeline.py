@@ -254,7 +254,7 @@ def test_summary_records_its_provenance(first_run, smoke_config):
 def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, smoke_config):
     """Fleet waves: wave 1 deploys the next robots with the model re-clustered after wave 0."""
     from clusterte.config import load_config
-    from flows.fleet import deploy_fleet, wave_actions_per_target
+    from flows.fleet import deploy_fleet, wave_actions_per_target, wave_curve
 
     results = first_run[0]
     cfg = load_config(variant(smoke_config, "smoke_waves", fleet={"waves": 2}))
@@ -268,6 +268,9 @@ def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, s
     truth = pd.read_parquet(second.ground_truth)  # every robot deployed so far
     assert list(truth["robot_id"]) == [f"robot-{k:05d}" for k in range(n)]
     assert np.isfinite(wave_actions_per_target(second))
+    png = wave_curve([results.fleet, second], Path(second.steps).parent / "waves.png")
+    assert png.stat().st_size > 1000
+    assert set(pd.read_parquet(png.with_suffix(".parquet"))["wave"]) == {0, 1}
     with pytest.raises(ValueError, match="no cluster model"):
         deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, None, wave=1)
     with pytest.raises(ValueError, match="outside the fleet's 2 waves"):

@@ -696,3 +696,19 @@ def test_plot_by_condition_draws_one_bar_per_situation_and_method():
     assert widths == [2.0, 2.0, 3.0, 6.0]  # ice: rte mean(5, 7) = 6, oracle 3; intact 2, 2
     assert [t.get_text() for t in ax.get_yticklabels()] == ["ice (n=2)", "intact (n=1)"]
     assert "no novel cases" in report.plot_by_condition(cases, "novel").axes[0].texts[0].get_text()
+
+
+def test_plot_wave_curve_has_one_point_per_wave():
+    robots = pd.DataFrame(
+        {
+            "wave": [0, 0, 1, 1, 2, 2],
+            "situation": ["ice", "intact"] * 3,
+            "actions_per_target": [6.0, 4.0, 5.0, 3.0, 4.0, 3.0],
+        }
+    )
+    fig = report.plot_wave_curve(robots)
+    ax = fig.axes[0]
+    fleet = [line for line in ax.get_lines() if line.get_linewidth() == 2][0]
+    np.testing.assert_allclose(np.asarray(fleet.get_xdata(), float), [1, 2, 3])
+    np.testing.assert_allclose(np.asarray(fleet.get_ydata(), float), [5.0, 4.0, 3.5])
+    assert "no fleet robots" in report.plot_wave_curve(robots.iloc[:0]).axes[0].texts[0].get_text()

@@ -79,6 +79,7 @@ from clusterte.report._plots import (
     plot_learning_curves,
     plot_paths,
     plot_prediction_error,
+    plot_wave_curve,
 )
 from clusterte.report._stats import (
     CONTROL_METRICS,
@@ -123,6 +124,7 @@ __all__ = [
     "plot_learning_curves",
     "plot_paths",
     "plot_prediction_error",
+    "plot_wave_curve",
     "prediction_error_by_index",
     "summarize",
 ]

@@ -36,6 +36,7 @@ __all__ = [
     "plot_learning_curves",
     "plot_paths",
     "plot_prediction_error",
+    "plot_wave_curve",
 ]
 
 
@@ -391,5 +392,54 @@ def plot_by_condition(
     ax.invert_yaxis()
     ax.set(xlabel=metric.replace("_", " "), title=f"{test_set}: per situation")
     ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_wave_curve(robots: pd.DataFrame) -> Figure:
+    """The fleet's collaborative-learning curve over time: actions per target per wave.
+
+    Parameters
+    ----------
+    robots : DataFrame
+        One row per deployed robot: ``wave`` (0-based), ``situation``, ``actions_per_target``.
+
+    Returns
+    -------
+    Figure
+        The mean over each wave's robots (95 % bootstrap CI) and, thin, each situation's mean.
+    """
+    if robots.empty:
+        return _empty_figure("no fleet robots")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    rng = np.random.default_rng(0)
+    waves = sorted(robots["wave"].unique())
+    for situation, g in robots.groupby("situation"):
+        per = g.groupby("wave")["actions_per_target"].mean()
+        ax.plot(per.index + 1, per.to_numpy(), lw=0.8, alpha=0.5, label=situation)
+    means, lo, hi = [], [], []
+    for w in waves:
+        v = robots.loc[robots["wave"] == w, "actions_per_target"].to_numpy(float)
+        ci = bootstrap_ci(v, 1000, rng)
+        means.append(v.mean())
+        lo.append(v.mean() - ci[0])
+        hi.append(ci[1] - v.mean())
+    ax.errorbar(
+        np.array(waves) + 1,
+        means,
+        yerr=[lo, hi],
+        fmt="o-",
+        color="k",
+        lw=2,
+        capsize=4,
+        label="fleet (95% CI)",
+    )
+    ax.set(
+        xlabel="deployment wave (1: RTE; later: proposed on the previous model)",
+        ylabel="actions per target",
+        xticks=np.array(waves) + 1,
+        title="collaborative learning over time",
+    )
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
