@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import tempfile
 from pathlib import Path
 
@@ -41,3 +42,29 @@ def jsonable(x):
     if isinstance(x, Path):
         return str(x)
     return x
+
+
+def machine_info() -> dict:
+    """CPU count and load, platform, Python, numpy and pybullet versions (every benchmark's JSON)."""
+    import pybullet as pb
+
+    try:
+        from importlib.metadata import version
+
+        pb_version = version("pybullet")
+    except Exception:  # noqa: BLE001
+        pb_version = None
+    info = {
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "pybullet": pb_version,
+        "pybullet_api_version": pb.getAPIVersion(),
+    }
+    if hasattr(os, "sched_getaffinity"):
+        info["cpus_available"] = len(os.sched_getaffinity(0))
+    if hasattr(os, "getloadavg"):
+        info["loadavg_start"] = list(os.getloadavg())
+    return info

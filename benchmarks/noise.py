@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import re
 import sys
 import time
@@ -46,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _results import jsonable, write_json_atomic  # noqa: E402
+from _results import jsonable, machine_info, write_json_atomic  # noqa: E402
 from anchor import FIXTURE, load_archives  # noqa: E402
 
 from clusterte._angles import wrap_angle  # noqa: E402
@@ -342,13 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             "noise_floor": NOISE_FLOOR,
             "n_rollouts": n_roll,
         },
-        "machine": {
-            "platform": platform.platform(),
-            "machine": platform.machine(),
-            "processor": platform.processor(),
-            "python": platform.python_version(),
-            "node": platform.node(),
-        },
+        "machine": machine_info(),
         "conditions": {r["name"]: r for r in rows},
         "table_markdown": table,
         "wall_seconds": wall,

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import platform
 import sys
 import textwrap
 import time
@@ -67,7 +66,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _results import jsonable, write_json_atomic  # noqa: E402
+from _results import jsonable, machine_info, write_json_atomic  # noqa: E402
 from anchor import CEILING_POSE, FIXTURE, load_archives, run  # noqa: E402
 
 from clusterte._angles import wrap_angle  # noqa: E402
@@ -281,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "settings": settings_of,
         "table_markdown": table,
-        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "machine": machine_info(),
         "total_seconds": total,
     }
     write_json_atomic(args.out, jsonable(result), allow_nan=False)

@@ -34,7 +34,6 @@ import dataclasses
 import math
 import multiprocessing as mp
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -46,7 +45,7 @@ import pybullet as pb
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _results import jsonable, write_json_atomic  # noqa: E402
+from _results import jsonable, machine_info, write_json_atomic  # noqa: E402
 
 from clusterte.sim.conditions import ConditionSpec  # noqa: E402
 from clusterte.sim.controller import N_SAMPLES, joint_table  # noqa: E402
@@ -562,29 +561,6 @@ def bench_parallel(args, params: np.ndarray) -> dict:
 
 
 # --- main --------------------------------------------------------------------------------------
-def machine_info() -> dict:
-    try:
-        from importlib.metadata import version
-
-        pb_version = version("pybullet")
-    except Exception:  # noqa: BLE001
-        pb_version = None
-    info = {
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "pybullet": pb_version,
-        "pybullet_api_version": pb.getAPIVersion(),
-    }
-    if hasattr(os, "sched_getaffinity"):
-        info["cpus_available"] = len(os.sched_getaffinity(0))
-    if hasattr(os, "getloadavg"):
-        info["loadavg_start"] = list(os.getloadavg())
-    return info
-
-
 def print_selection(sel: dict) -> None:
     print()
     print(

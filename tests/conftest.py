@@ -71,3 +71,19 @@ class FakeWorld:
 def fake_world():
     """The :class:`FakeWorld` class (construct it with the moves a test needs)."""
     return FakeWorld
+
+
+def forward_gait():
+    """A tripod gait: hips sweep back while the other tripod lifts, so the robot walks forward.
+
+    Shared by the simulator and reality tests (``from conftest import forward_gait``).
+    """
+    import numpy as np
+
+    p = np.zeros((6, 2, 3))
+    for leg in range(6):
+        group = 0.0 if leg in (0, 2, 4) else 0.5
+        side = 0.0 if leg < 3 else 0.5
+        p[leg, 0] = (1.0, (group + side) % 1.0, 0.5)
+        p[leg, 1] = (1.0, (group + 0.75) % 1.0, 0.5)
+    return p.ravel()

@@ -8,6 +8,7 @@ import numpy as np
 import pybullet as pb
 import pytest
 import yaml
+from conftest import forward_gait
 
 from clusterte.config import ExperimentConfig, RealityConfig, load_config
 from clusterte.seeding import reality_rng
@@ -25,17 +26,6 @@ ALL_DEFAULTS = dict(
     contact_stiffness=None,
     contact_damping=None,
 )
-
-
-def forward_gait() -> np.ndarray:
-    """The tripod gait of tests/test_sim.py: walks forward."""
-    p = np.zeros((6, 2, 3))
-    for leg in range(6):
-        group = 0.0 if leg in (0, 2, 4) else 0.5
-        side = 0.0 if leg < 3 else 0.5
-        p[leg, 0] = (1.0, (group + side) % 1.0, 0.5)
-        p[leg, 1] = (1.0, (group + 0.75) % 1.0, 0.5)
-    return p.ravel()
 
 
 def short(**kw) -> SimSettings:

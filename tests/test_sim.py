@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import forward_gait
 
 from clusterte.sim.conditions import (
     ConditionSpec,
@@ -25,17 +26,6 @@ FAST_PHYSICS = SimpleNamespace(
 FAST_ANCHOR = SimSettings.anchor(
     timestep=1 / 100, solver_iterations=10, policy_duration=2.0, settle_duration=0.5
 )
-
-
-def forward_gait() -> np.ndarray:
-    """A tripod gait: hips sweep back while the other tripod lifts, so the robot walks forward."""
-    p = np.zeros((6, 2, 3))
-    for leg in range(6):
-        group = 0.0 if leg in (0, 2, 4) else 0.5
-        side = 0.0 if leg < 3 else 0.5
-        p[leg, 0] = (1.0, (group + side) % 1.0, 0.5)
-        p[leg, 1] = (1.0, (group + 0.75) % 1.0, 0.5)
-    return p.ravel()
 
 
 # --- controller ---------------------------------------------------------------------------
