@@ -46,6 +46,7 @@ bench: setup
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/adapt.py
 	$(BIN)/python benchmarks/dp.py
+	$(BIN)/python benchmarks/dp.py --subclusters --sizes 1000 2000 --out benchmarks/results/dp_subclusters.json
 	$(BIN)/python benchmarks/noise.py
 
 ui: setup  ## MLflow UI on http://127.0.0.1:5000

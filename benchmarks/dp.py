@@ -8,6 +8,13 @@ fastest of ``--repeats`` runs is reported (robust to a loaded machine).
 
     python benchmarks/dp.py --sizes 500 1000 2000 --out benchmarks/results/dp.json
 
+With ``--subclusters`` every situation holds ``--environments`` environments (seed §5) and the
+second DP (``clusterte.dp.fit_subclusters``, ``--sweeps`` sweeps after its sequential
+placement) runs on the first DP's model; a sweep then costs a first-level sweep plus a
+sub-cluster sweep (summed over clusters, median over the sweeps after the placement):
+
+    python benchmarks/dp.py --subclusters --sizes 1000 2000 --out benchmarks/results/dp_subclusters.json
+
 Target: time per sweep grows linearly, i.e. the 1000 -> 2000 ratio is at most ~2.3.
 """
 
@@ -24,7 +31,13 @@ import numpy as np
 from _results import write_json_atomic  # noqa: E402
 from sklearn.metrics import adjusted_rand_score
 
-from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
+from clusterte.dp import (
+    DPConfig,
+    SubclusterConfig,
+    fit_subclusters,
+    gibbs_cluster,
+    synthetic_problem,
+)
 
 
 def bench_one(n: int, args: argparse.Namespace) -> dict:
@@ -37,6 +50,7 @@ def bench_one(n: int, args: argparse.Namespace) -> dict:
         per_cluster=per,
         n_obs=(args.obs, args.obs),
         seed=args.seed,
+        sub_per_cluster=args.environments if args.subclusters else 1,
     )
     cap = args.mle_max_experiences
     cfg = DPConfig(
@@ -48,11 +62,41 @@ def bench_one(n: int, args: argparse.Namespace) -> dict:
     )
     total = time.perf_counter() - t0
     later = trace[1:] if len(trace) > 1 else trace
+    extra = {}
+    if args.subclusters:
+        records: list[dict] = []
+        t1 = time.perf_counter()
+        subs = fit_subclusters(
+            model,
+            prob.experiences,
+            prob.features,
+            prob.intact,
+            prob.vectors,
+            SubclusterConfig(sweeps=args.sweeps, seed=args.seed),
+            trace=records,
+        )
+        per_sweep: dict[int, float] = {}
+        for rec in records:
+            per_sweep[rec["sweep"]] = per_sweep.get(rec["sweep"], 0.0) + rec["seconds"]
+        where = {m: j for j, sub in enumerate(subs) for m in sub.members}
+        environment = prob.labels * 1000 + prob.sub_labels
+        sub_sweep = statistics.median(v for k, v in per_sweep.items() if k > 0)
+        extra = {
+            "seconds_subcluster_sweep": sub_sweep,
+            "seconds_subcluster_placement": per_sweep.get(0, 0.0),
+            "seconds_subclusters_total": time.perf_counter() - t1,
+            "n_subclusters": len(subs),
+            "subcluster_ari": float(
+                adjusted_rand_score(environment, [where[e.id] for e in prob.experiences])
+            ),
+        }
+    first = statistics.median(r["seconds"] for r in later)
     return {
         "experiences": n,
         "observations_per_experience": args.obs,
         "sweeps": args.sweeps,
-        "seconds_per_sweep": statistics.median(r["seconds"] for r in later),
+        "seconds_per_sweep": first + extra.get("seconds_subcluster_sweep", 0.0),
+        "seconds_first_level_sweep": first,
         "seconds_moves_per_sweep": statistics.median(r["seconds_moves"] for r in later),
         "seconds_kernel_mle_per_sweep": statistics.median(r["seconds_kernels"] for r in later),
         "seconds_first_sweep": trace[0]["seconds"],
@@ -60,6 +104,7 @@ def bench_one(n: int, args: argparse.Namespace) -> dict:
         "sweep_seconds": [r["seconds"] for r in trace],
         "n_clusters": model.n_clusters,
         "ari": float(adjusted_rand_score(prob.labels, model.assignment())),
+        **extra,
     }
 
 
@@ -82,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--repeats", type=int, default=2, help="runs per size; the fastest run is reported"
     )
+    ap.add_argument("--subclusters", action="store_true", help="also run the second DP (seed §5)")
+    ap.add_argument(
+        "--environments", type=int, default=2, help="environments per situation (--subclusters)"
+    )
     args = ap.parse_args(argv)
 
     rows = []
@@ -90,10 +139,16 @@ def main(argv: list[str] | None = None) -> int:
         row = min(runs, key=lambda r: r["seconds_per_sweep"])
         row["seconds_per_sweep_all_repeats"] = [r["seconds_per_sweep"] for r in runs]
         rows.append(row)
+        sub = (
+            f"; sub-clusters {row['seconds_subcluster_sweep']:.3f} s/sweep, "
+            f"{row['n_subclusters']} sub-clusters, ARI {row['subcluster_ari']:.3f}"
+            if args.subclusters
+            else ""
+        )
         print(
             f"  {n:6d} experiences: {row['seconds_per_sweep']:.3f} s/sweep "
             f"(kernel MLE {row['seconds_kernel_mle_per_sweep']:.3f} s), "
-            f"{row['n_clusters']} clusters, ARI {row['ari']:.3f}",
+            f"{row['n_clusters']} clusters, ARI {row['ari']:.3f}{sub}",
             flush=True,
         )
     by_n = {r["experiences"]: r["seconds_per_sweep"] for r in rows}
@@ -120,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"growth 1000 -> 2000: {growth:.2f}x (target <= 2.3x): {verdict}")
 
     result = {
-        "benchmark": "dp_gibbs_seconds_per_sweep",
+        "benchmark": "dp_gibbs_seconds_per_sweep"
+        + ("_with_subclusters" if args.subclusters else ""),
         "settings": vars(args) | {"out": str(args.out)},
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
         "numpy": np.__version__,

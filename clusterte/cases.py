@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 import pandas as pd
 
 from clusterte.fleet import RobotJob, TaskSettings
-from clusterte.methods import ORACLES
+from clusterte.methods import FLEET_METHODS, ORACLES
 from clusterte.seeding import TEST_SITUATIONS, test_case_seed
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.reality import RealityModel
@@ -132,7 +132,7 @@ def case_jobs(
             settings,
             task,
             mcts,
-            models.get(fraction) if method == "proposed" else None,
+            models.get(fraction) if method in FLEET_METHODS else None,
             oracle_paths.get(method) if method in ORACLES else None,
             tags,
             replicate,

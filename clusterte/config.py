@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from clusterte.methods import METHODS, Method
+from clusterte.methods import METHODS, VARIANTS, Method
 from clusterte.sim.conditions import (
     ConditionDistribution,
     ConditionSpec,
@@ -172,6 +172,34 @@ class FleetConfig(_Section):
         return self
 
 
+class SubclustersConfig(_Section):
+    """The second DP within each cluster (seed §5, :mod:`clusterte.dp`): ``proposed_sub``."""
+
+    enabled: bool = False
+    alpha: float = Field(1.0, gt=0, description="CRP concentration within a cluster")
+    sweeps: int = Field(5, ge=0)
+    # A sub-cluster's posterior conditions on this many members: linear-time sweeps.
+    max_pooled: int = Field(8, ge=1)
+
+
+class FinetuneConfig(_Section):
+    """The SVD basis fine-tuned on fleet outcomes (seed §5, :mod:`clusterte.basis_finetune`):
+    ``proposed_ft``."""
+
+    enabled: bool = False
+    # Pull toward the SVD basis, in observations' worth; the best on validation experiences
+    # is used (or the SVD basis, if none is better).
+    penalties: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0, 30.0)
+    holdout_fraction: float = Field(0.25, gt=0, lt=1)
+    iterations: int = Field(10, ge=1)
+
+    @model_validator(mode="after")
+    def _penalties(self) -> FinetuneConfig:
+        if not self.penalties or min(self.penalties) <= 0:
+            raise ValueError("finetune.penalties must be a non-empty list of positive numbers")
+        return self
+
+
 class ClusteringConfig(_Section):
     # GP inputs of the cluster priors: the policies' SVD loadings (seed §2.3: the 2-D descriptor
     # is an inadequate input space) or RTE's 2-D intact descriptor.
@@ -191,6 +219,8 @@ class ClusteringConfig(_Section):
     coefficient_prior_scale: float = Field(2.0, gt=0)
     mle_max_experiences: int | None = Field(60, ge=1)
     schedule_cron: str = "0 * * * *"
+    subclusters: SubclustersConfig = SubclustersConfig()
+    finetune: FinetuneConfig = FinetuneConfig()
 
     @model_validator(mode="after")
     def _burn(self) -> ClusteringConfig:
@@ -205,7 +235,7 @@ class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
     novel_seeds: int = Field(2, ge=1, description="test cases (seeds) per novel condition")
-    methods: tuple[Method, ...] = METHODS
+    methods: tuple[Method, ...] = tuple(m for m in METHODS if m not in VARIANTS)
     collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
     intact_prior_weight: float = Field(0.05, ge=0, lt=1)
     bootstrap: int = Field(2000, ge=100)
@@ -233,6 +263,20 @@ class ExperimentConfig(_Section):
     evaluation: EvaluationConfig = EvaluationConfig()
     output_dir: str = "outputs"
     source: str = Field("", exclude=True, description="the file this config was read from")
+
+    @model_validator(mode="after")
+    def _variants_have_models(self) -> ExperimentConfig:
+        for method in self.evaluation.methods:
+            finetuned, sub = VARIANTS.get(method, (False, False))
+            if finetuned and not self.clustering.finetune.enabled:
+                raise ValueError(
+                    f"evaluation.methods has {method}: set clustering.finetune.enabled"
+                )
+            if sub and not self.clustering.subclusters.enabled:
+                raise ValueError(
+                    f"evaluation.methods has {method}: set clustering.subclusters.enabled"
+                )
+        return self
 
     def stage_dir(self, stage: str, *parts: str) -> Path:
         """``<output_dir>/<stage>/<parts...>``: where a stage writes its artifacts."""

@@ -256,7 +256,7 @@ class GaussianProcess:
             a[:n], idx[:n], y[:n] = self._a[:n], self._idx[:n], self._y[:n]
         self._L, self._Vt, self._a, self._idx, self._y = L, Vt, a, idx, y
 
-    def observe(self, i: int, y: float) -> None:
+    def observe(self, i: int, y: float, noise_var: float | None = None) -> None:
         """Condition on a noisy observation ``y`` of the latent function at candidate ``i``.
 
         The same index may be observed any number of times.
@@ -267,6 +267,9 @@ class GaussianProcess:
             Candidate index in ``[0, K)``.
         y : float
             Observed value (latent function plus noise).
+        noise_var : float, optional
+            This observation's noise variance (e.g. a mean of several observations); default:
+            the kernel's.
 
         Raises
         ------
@@ -289,7 +292,10 @@ class GaussianProcess:
         diff = self._Xs - self._Xs[i]
         d2 = np.einsum("kj,kj->k", diff, diff)
         k_col = _k_of_r2(self.kernel.kind, d2, self.kernel.signal_var)  # (K,)
-        k_ii = self.kernel.signal_var + self.kernel.noise_var
+        noise = self.kernel.noise_var if noise_var is None else float(noise_var)
+        if not noise >= 0:
+            raise ValueError(f"noise_var must be >= 0; got {noise_var}")
+        k_ii = self.kernel.signal_var + noise
         if n:
             L = self._L[:n, :n]
             l_row = dtrsv(L, k_col[self._idx[:n]], lower=1)  # L^-1 k(X_obs, x_i)

@@ -5,6 +5,11 @@
 - ``aprol``: APROL-style selection of the best simulated condition as the prior.
 - ``sim_mixture``: a mixture over the simulated conditions (no fleet data).
 - ``proposed``: the mixture over the fleet's cluster priors (seed eqs. 25-28).
+- ``proposed_sub``: clusters x sub-clusters, each sub-cluster's prior conditioned on its pooled
+  fleet observations (a second DP, seed §5; ``clustering.subclusters``).
+- ``proposed_ft``: ``proposed`` on the model clustered with the SVD basis fine-tuned on fleet
+  outcomes (seed §5; ``clustering.finetune``).
+- ``proposed_ft_sub``: both.
 - ``oracle``: the test condition's own outcomes (from a reset) as the prior (a positive control).
 - ``oracle_rf``: each policy's mean reset-free outcome in the test condition (a positive control).
 """
@@ -13,7 +18,37 @@ from __future__ import annotations
 
 from typing import Literal
 
-METHODS = ("no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle", "oracle_rf")
-Method = Literal["no_adapt", "rte", "aprol", "sim_mixture", "proposed", "oracle", "oracle_rf"]
+METHODS = (
+    "no_adapt",
+    "rte",
+    "aprol",
+    "sim_mixture",
+    "proposed",
+    "proposed_sub",
+    "proposed_ft",
+    "proposed_ft_sub",
+    "oracle",
+    "oracle_rf",
+)
+Method = Literal[
+    "no_adapt",
+    "rte",
+    "aprol",
+    "sim_mixture",
+    "proposed",
+    "proposed_sub",
+    "proposed_ft",
+    "proposed_ft_sub",
+    "oracle",
+    "oracle_rf",
+]
+#: ``proposed`` built on the seed's §5 extensions: method -> (fine-tuned basis, sub-clusters).
+VARIANTS = {
+    "proposed_sub": (False, True),
+    "proposed_ft": (True, False),
+    "proposed_ft_sub": (True, True),
+}
+#: Methods that adapt with the fleet's cluster model.
+FLEET_METHODS = ("proposed", *VARIANTS)
 #: Methods whose prior is the test condition's own outcomes.
 ORACLES = ("oracle", "oracle_rf")

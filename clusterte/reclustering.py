@@ -14,7 +14,8 @@ import pandas as pd
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
 from clusterte.adapt.context import AdaptationContext
-from clusterte.dp import DPConfig, gibbs_cluster
+from clusterte.basis_finetune import TooFewExperiences, finetune_basis
+from clusterte.dp import DPConfig, SubclusterConfig, fit_subclusters, gibbs_cluster
 from clusterte.priors import ClusterModel
 
 if TYPE_CHECKING:
@@ -51,6 +52,7 @@ def cluster_experiences(
     progress: Callable[[dict], None] | None = None,
     repertoire_id: str | None = None,
     feature_spec: Any = None,
+    vectors: np.ndarray | None = None,
 ) -> tuple[ClusterModel, list[dict]]:
     """Cluster archived experiences with the Dirichlet-process Gibbs sampler.
 
@@ -63,17 +65,19 @@ def cluster_experiences(
     clustering : the ``clustering:`` config section.
     seed : the experiment seed.
     init : warm start from a previous model (matched by experience id).
+    vectors : array of shape (3, r, K), optional
+        A basis other than the context's (e.g. fine-tuned); recorded in the model.
 
     Returns
     -------
     The model of the best state and one trace record per sweep (see
     :func:`clusterte.dp.gibbs_cluster`).
     """
-    return gibbs_cluster(
+    model, trace = gibbs_cluster(
         experiences,
         ctx.features(),
         ctx.intact,
-        ctx.vectors,
+        ctx.vectors if vectors is None else vectors,
         ctx.sim_outcomes_filled(),
         dp_config(clustering, ctx, seed),
         init=init,
@@ -81,6 +85,84 @@ def cluster_experiences(
         repertoire_id=repertoire_id,
         feature_spec=feature_spec,
     )
+    if vectors is not None:
+        model.vectors = np.asarray(vectors, dtype=float)
+    return model, trace
+
+
+def add_subclusters(
+    model: ClusterModel,
+    experiences: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    ctx: AdaptationContext,
+    clustering: ClusteringConfig,
+    seed: int,
+) -> ClusterModel:
+    """``model`` with the second DP's sub-clusters (``clustering.subclusters``; in place)."""
+    sc = clustering.subclusters
+    config = SubclusterConfig(alpha=sc.alpha, sweeps=sc.sweeps, max_pooled=sc.max_pooled, seed=seed)
+    vectors = ctx.vectors if model.vectors is None else model.vectors
+    model.subclusters = fit_subclusters(
+        model, experiences, ctx.features(), ctx.intact, vectors, config
+    )
+    model.subcluster_alpha = sc.alpha
+    return model
+
+
+def extend_model(
+    model: ClusterModel,
+    experiences: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    ctx: AdaptationContext,
+    clustering: ClusteringConfig,
+    seed: int,
+    *,
+    init: ClusterModel | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> ClusterModel:
+    """The seed's §5 extensions that ``clustering`` enables, added to ``model`` (in place).
+
+    ``clustering.finetune``: the basis fine-tuned on the experiences
+    (:func:`clusterte.basis_finetune.finetune_basis`), the experiences clustered again on it
+    (warm-started from ``init.finetuned``) into ``model.finetuned`` (its ``vectors`` and
+    ``basis_fit`` say how; with fewer than 4 usable experiences the SVD basis is kept).
+    ``clustering.subclusters``: sub-clusters of ``model`` (and of
+    ``model.finetuned``).
+    """
+    if clustering.finetune.enabled:
+        ft = clustering.finetune
+        try:
+            fit = finetune_basis(
+                ctx.intact,
+                ctx.vectors,
+                experiences,
+                penalties=ft.penalties,
+                holdout_fraction=ft.holdout_fraction,
+                iterations=ft.iterations,
+                seed=seed,
+            )
+            vectors, basis_fit = fit.vectors, fit.to_json()
+        except TooFewExperiences as exc:  # a young archive: keep the SVD basis for now
+            vectors, basis_fit = (
+                ctx.vectors,
+                {"penalty": None, "svd_kept": True, "reason": str(exc)},
+            )
+        finetuned, _ = cluster_experiences(
+            experiences,
+            ctx,
+            clustering,
+            seed,
+            init=init.finetuned if init is not None else None,
+            progress=progress,
+            repertoire_id=model.repertoire_id,
+            feature_spec=model.feature_spec,
+            vectors=vectors,
+        )
+        finetuned.basis_fit = basis_fit
+        model.finetuned = finetuned
+    if clustering.subclusters.enabled:
+        add_subclusters(model, experiences, ctx, clustering, seed)
+        if model.finetuned is not None:
+            add_subclusters(model.finetuned, experiences, ctx, clustering, seed)
+    return model
 
 
 def robot_of(experience_id: str) -> str:
@@ -123,3 +205,21 @@ def cluster_scores(
         "merged": merges,
     }
     return df, table, scores
+
+
+def subcluster_purity(model: ClusterModel, truth: pd.DataFrame) -> float:
+    """Fraction of experiences whose sub-cluster's most common hidden situation is their own
+    (evaluation only; NaN without sub-clusters).
+
+    Parameters
+    ----------
+    model : the cluster model.
+    truth : robot_id, situation (the fleet's ground truth).
+    """
+    situation = truth.set_index("robot_id")["situation"]
+    total = agree = 0
+    for sub in model.subclusters:
+        labels = pd.Series([situation.get(robot_of(e), "unknown") for e in sub.members])
+        total += len(labels)
+        agree += int(labels.value_counts().iloc[0]) if len(labels) else 0
+    return agree / total if total else float("nan")

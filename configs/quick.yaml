@@ -29,7 +29,9 @@ reality:
   jitter: {mass_scale: 0.03, joint_damping: 0.003, servo_gain_scale: 0.05, actuation_delay: 0.5, link_friction_scale: 0.1, contact_stiffness: 2000.0}
   odometry_noise: [0.01, 0.01, 0.02]
 fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
-clustering: {sweeps: 8, burn_in: 2}
+# The seed's §5 extensions (issue #16): proposed_sub and proposed_ft here, and both together in
+# the study config.
+clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}
 # Two planner seeds per case (paired spread and power: README "Positive control"); 16 seen cases
 # (the world has no slope: all 16 are primary), one seed per novel condition and no no_adapt, to
 # stay within 20 minutes (2 novel seeds and no_adapt took 23 min; each deployed robot's oracle
@@ -41,4 +43,4 @@ evaluation:
   novel_seeds: 1
   collab_fractions: [0.0, 0.5, 1.0]
   planner_seeds: 2
-  methods: [rte, aprol, sim_mixture, proposed, oracle]
+  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, oracle]

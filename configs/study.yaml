@@ -36,11 +36,13 @@ reality:
 # 96 robots in 4 waves of 24: wave 1 adapts with RTE, waves 2-4 with proposed on the model
 # re-clustered after the wave before (the collaborative-learning curve over time).
 fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, waves: 4}
-clustering: {sweeps: 8, burn_in: 2}
+# The seed's §5 extensions (issue #16), each its own method row: sub-clusters (a second DP) and
+# the SVD basis fine-tuned on the fleet's outcomes.
+clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}
 evaluation:
   n_seen: 48
   novel: conditions/novel.yaml
   novel_seeds: 3
   collab_fractions: [0.0, 0.25, 0.5, 0.75, 1.0]
   planner_seeds: 2
-  methods: [rte, aprol, sim_mixture, proposed, oracle]
+  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, proposed_ft_sub, oracle]

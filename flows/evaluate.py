@@ -16,6 +16,7 @@ from prefect import flow
 from clusterte.cases import case_jobs, sample_test_cases
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, robot_reality
+from clusterte.methods import FLEET_METHODS, VARIANTS
 from clusterte.sim.conditions import load_condition_list
 from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
@@ -104,8 +105,12 @@ def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: Clust
 
 
 def _prefixed(summary: dict) -> dict:
-    """The positive-control tests under ``<test_set>.control`` (MLflow metric names)."""
-    return {f"{ts}.control": tests for ts, tests in summary.get("controls", {}).items()}
+    """The positive-control tests under ``<test_set>.control`` and the variants' under
+    ``<test_set>.variant`` (MLflow metric names)."""
+    return {
+        **{f"{ts}.control": tests for ts, tests in summary.get("controls", {}).items()},
+        **{f"{ts}.variant": tests for ts, tests in summary.get("variants", {}).items()},
+    }
 
 
 @flow(name="evaluate", log_prints=True)
@@ -145,7 +150,8 @@ def evaluate(
         oracles = oracle_priors(
             cfg, fleet, list(dict.fromkeys(robot.values())), methods, dask_address
         )
-        models = fraction_models(cfg, fleet, clusters) if "proposed" in methods else {}
+        fleet_methods = [m for m in methods if m in FLEET_METHODS]
+        models = fraction_models(cfg, fleet, clusters) if fleet_methods else {}
         batches = []
         for case in cases.itertuples():
             jobs = case_jobs(
@@ -167,9 +173,10 @@ def evaluate(
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         write_parquet(actions, base / "actions.parquet")
         write_parquet(cases, base / "cases.parquet")
-        baselines = [m for m in methods if m != "proposed"]
+        baselines = [m for m in methods if m not in FLEET_METHODS]
+        variants = tuple(m for m in fleet_methods if m in VARIANTS)
         summary = write_report(
-            base / "actions.parquet", cfg.arena, baselines, ev.bootstrap, cfg.seed, base
+            base / "actions.parquet", cfg.arena, baselines, ev.bootstrap, cfg.seed, base, variants
         )
         summary = {**summary, "provenance": provenance(cfg)}
         write_json(summary, base / "summary.json")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
+import pandas as pd
 from mlflow.exceptions import MlflowException
 from prefect import flow
 
@@ -16,6 +17,7 @@ from clusterte.condition_outcomes import DIMS
 from clusterte.config import ExperimentConfig, load_config
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
+from clusterte.reclustering import cluster_scores, subcluster_purity
 from flows.tracking import mlflow_run
 from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
 from tasks.caching import stage_key
@@ -61,6 +63,41 @@ def register(run, model: ClusterArtifact, name: str) -> str:
         newest = max(same_store, key=lambda v: int(v.tags.get("store_version", 0)))
         client.set_registered_model_alias(name, CURRENT, newest.version)
     return version.version
+
+
+def log_extensions(run, model: ClusterModel, ground_truth: Path) -> None:
+    """MLflow metrics of the seed's §5 extensions, if the model has them: sub-clusters (count,
+    purity against the hidden situations) and the fine-tuned basis (held-out reconstruction
+    error of fleet outcomes vs the SVD basis; its model's ARI)."""
+    truth = pd.read_parquet(ground_truth)
+    if model.subclusters:
+        purity = subcluster_purity(model, truth)
+        run.metrics({"n_subclusters": len(model.subclusters), "subcluster_purity": purity})
+        print(f"{len(model.subclusters)} sub-clusters, purity {purity:.3f}")
+    ft = model.finetuned
+    if ft is not None:
+        fit = ft.basis_fit or {}
+        _, _, scores = cluster_scores(ft, truth)
+        metrics = {"ft_ari": scores["ari"], "ft_n_clusters": ft.n_clusters}
+        run.params({"ft_penalty": fit.get("penalty")})
+        if "heldout_error" not in fit:
+            run.metrics(metrics)
+            print(f"fine-tuned basis: SVD kept ({fit.get('reason')})")
+            return
+        for d, dim in enumerate(DIMS):
+            metrics[f"ft_heldout_error_{dim}"] = fit["heldout_error"][d]
+            metrics[f"svd_heldout_error_{dim}"] = fit["heldout_error_svd"][d]
+        run.metrics(metrics)
+        print(
+            "fine-tuned basis (penalty {}): held-out fleet reconstruction error {} m vs SVD {} m; "
+            "{} clusters, ARI {:.3f}".format(
+                fit.get("penalty"),
+                ", ".join(f"{v:.4f}" for v in fit["heldout_error"]),
+                ", ".join(f"{v:.4f}" for v in fit["heldout_error_svd"]),
+                ft.n_clusters,
+                scores["ari"],
+            )
+        )
 
 
 @flow(name="recluster", log_prints=True)
@@ -115,6 +152,7 @@ def recluster(
                 f"cluster {c} (weight {cluster.weight:.2f}): learned noise sd "
                 + ", ".join(f"{d} {v:.3f}" for d, v in sd.items())
             )
+        log_extensions(run, learned, fleet.ground_truth)
         version = register(run, model, f"clusterte-{cfg.name}-clusters")
         run.tags({"model_version": version})
     print(

@@ -78,6 +78,7 @@ def write_report(
     n_boot: int,
     seed: int,
     out_dir: Path,
+    variants: tuple[str, ...] = (),
 ) -> dict:
     """Metrics, paired tests, plots and Markdown of every method (``summary.json``)."""
     out = Path(out_dir)
@@ -89,7 +90,9 @@ def write_report(
     write_parquet(cap, out / "cases_metrics.parquet")
     calibration = report.calibration(actions)
     write_parquet(calibration, out / "calibration.parquet")
-    summary = report.summarize(cap, baselines, n_boot=n_boot, seed=seed, calibration=calibration)
+    summary = report.summarize(
+        cap, baselines, n_boot=n_boot, seed=seed, calibration=calibration, variants=variants
+    )
     (out / "results.md").write_text(report.markdown_table(summary))
     main = report.main_fraction(actions[actions["test_set"] != "reference"])
     save_figure(report.plot_learning_curves(main, arena.n_targets), out / "learning_curves.png")

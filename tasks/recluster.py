@@ -15,7 +15,7 @@ from clusterte.archive import ExperienceArchive
 from clusterte.model_store import ModelStore
 from clusterte.plotting import plt
 from clusterte.priors import ClusterModel
-from clusterte.reclustering import cluster_experiences, cluster_scores
+from clusterte.reclustering import cluster_experiences, cluster_scores, extend_model
 from tasks.artifacts import ClusterArtifact, FleetArtifact
 from tasks.common import save_figure, write_json, write_parquet
 
@@ -77,6 +77,18 @@ def recluster_task(
         repertoire_id=fleet.repertoire.repertoire_id,
         feature_spec={"kind": ctx.features_kind},
     )
+    extend_model(model, experiences, ctx, clustering, seed, init=previous, progress=progress)
+    if model.finetuned is not None:
+        fit = model.finetuned.basis_fit or {}
+        logger.info(
+            "fine-tuned basis (penalty %s): held-out error %s m vs SVD %s m; %s clusters",
+            fit.get("penalty"),
+            fit.get("heldout_error"),
+            fit.get("heldout_error_svd"),
+            model.finetuned.n_clusters,
+        )
+    if model.subclusters:
+        logger.info("%d sub-clusters in %d clusters", len(model.subclusters), model.n_clusters)
 
     def write(directory: Path) -> None:
         model.save(directory)

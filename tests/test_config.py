@@ -62,6 +62,27 @@ def test_one_list_of_methods():
     from typing import get_args
 
     from clusterte.config import EvaluationConfig
-    from clusterte.methods import METHODS, Method
+    from clusterte.methods import METHODS, VARIANTS, Method
 
-    assert get_args(Method) == METHODS == EvaluationConfig().methods
+    assert get_args(Method) == METHODS
+    # the defaults: every method but the §5 variants (they need clustering options on)
+    assert EvaluationConfig().methods == tuple(m for m in METHODS if m not in VARIANTS)
+
+
+def test_variant_methods_need_their_clustering_options():
+    from clusterte.config import ExperimentConfig
+
+    with pytest.raises(ValueError, match="clustering.subclusters.enabled"):
+        ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]})
+    with pytest.raises(ValueError, match="clustering.finetune.enabled"):
+        ExperimentConfig(
+            name="x",
+            evaluation={"methods": ["proposed_ft_sub"]},
+            clustering={"subclusters": {"enabled": True}},
+        )
+    cfg = ExperimentConfig(
+        name="x",
+        evaluation={"methods": ["proposed_ft_sub"]},
+        clustering={"subclusters": {"enabled": True}, "finetune": {"enabled": True}},
+    )
+    assert cfg.clustering.finetune.penalties

@@ -69,6 +69,30 @@ def test_pipeline_outputs(first_run):
     assert "| proposed |" in (out / "results.md").read_text()
 
 
+def test_seed_section5_variants_end_to_end(first_run):
+    """Sub-clusters and the fine-tuned basis reach the model, the agents and the report."""
+    from clusterte.priors import ClusterModel
+
+    results = first_run[0]
+    model = ClusterModel.load(results.clusters.model_dir)
+    assert model.subclusters and model.subcluster_alpha == 1.0
+    members = sorted(m for s in model.subclusters for m in s.members)
+    assert members == sorted(model.experience_ids)  # a partition of every experience
+    ft = model.finetuned
+    assert ft is not None and ft.vectors is not None and ft.subclusters
+    assert set(ft.basis_fit) >= {"penalty", "heldout_error", "heldout_error_svd"}
+    summary = json.loads((results.evaluation.out_dir / "summary.json").read_text())
+    seen = summary["methods"]["seen"]
+    assert {"proposed_sub", "proposed_ft", "proposed_ft_sub"} <= set(seen)
+    tests = summary["variants"]["seen"]
+    assert {"proposed_sub_vs_proposed", "proposed_sub_vs_rte", "proposed_ft_sub_vs_rte"} <= set(
+        tests
+    )
+    assert "prediction_error_first5" in tests["proposed_sub_vs_proposed"]
+    # proposed's own tests do not list the variants as baselines
+    assert not any("vs_proposed_" in name for name in summary["tests"]["seen"])
+
+
 def test_fleet_archive_and_ground_truth_are_separate(first_run):
     from clusterte.archive import SCHEMA, ExperienceArchive
 

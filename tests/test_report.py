@@ -712,3 +712,28 @@ def test_plot_wave_curve_has_one_point_per_wave():
     np.testing.assert_allclose(np.asarray(fleet.get_xdata(), float), [1, 2, 3])
     np.testing.assert_allclose(np.asarray(fleet.get_ydata(), float), [5.0, 4.0, 3.5])
     assert "no fleet robots" in report.plot_wave_curve(robots.iloc[:0]).axes[0].texts[0].get_text()
+
+
+def test_variants_are_tested_against_proposed_and_rte_and_change_nothing_else():
+    cases = study_cases(oracles=("oracle", "proposed_sub"))  # proposed_sub: a better prior
+    without = report.summarize(cases[cases["method"] != "proposed_sub"], ["rte"], n_boot=50)
+    summary = report.summarize(cases, ["rte"], n_boot=50, variants=("proposed_sub", "proposed_ft"))
+    json.dumps(summary, allow_nan=False)
+    assert set(summary["variants"]["seen"]) == {"proposed_sub_vs_proposed", "proposed_sub_vs_rte"}
+    vs = summary["variants"]["seen"]["proposed_sub_vs_proposed"]
+    assert set(vs) == set(report.VARIANT_METRICS)
+    assert vs["actions_per_target"]["better"] == "proposed_sub"
+    assert vs["actions_per_target"]["n_pairs"] == 4
+    # the early prediction error: the study's proposed_sub errs by 0.01 on every action, proposed
+    # by 0
+    assert summary["methods"]["seen"]["proposed_sub"]["n"] == 4
+    early = vs["prediction_error_first5"]
+    assert early["mean_difference"] == pytest.approx(0.01) and early["better"] == "proposed"
+    # every other number is the same as without the variant
+    for key in ("tests", "controls"):
+        assert summary[key] == without[key]
+    for ts, per_method in without["methods"].items():
+        for m, entry in per_method.items():
+            assert summary["methods"][ts][m] == entry
+    assert "Beyond the seed" in report.markdown_table(summary)
+    assert "Beyond the seed" not in report.markdown_table(without)

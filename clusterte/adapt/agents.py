@@ -12,6 +12,12 @@ the policies' features; a single-component mixture is RTE's GP.
 - ``sim_mixture``: the same priors as aprol, mixed with weights p(D | c) / C (seed eq. 25-27).
 - ``proposed``: one component per fleet cluster (prior mean and kernel from the cluster model),
   weights p(D | c) N_c / N (seed eqs. 26-28), plus the intact prior as one more component.
+- ``proposed_sub``: one component per sub-cluster (seed §5): the cluster's GP conditioned on the
+  sub-cluster's pooled fleet observations, weight N_c / N * N_s / (N_c + alpha), and per cluster
+  its plain prior for a new sub-cluster (weight N_c / N * alpha / (N_c + alpha)): a robot starts
+  from what the fleet observed and falls back to the prior when that fails to explain it.
+- ``proposed_ft``, ``proposed_ft_sub``: the same on the model clustered with the basis fine-tuned
+  on fleet outcomes (:mod:`clusterte.basis_finetune`).
 - ``oracle``: prior = the test condition's own outcomes from a reset (the positive control).
 - ``oracle_rf``: prior = each policy's mean outcome over reset-free chains in the test condition.
 
@@ -31,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clusterte.gp import GaussianProcess, Kernel
+from clusterte.priors import PooledData, Subcluster
 
 __all__ = [
     "Component",
@@ -39,6 +46,7 @@ __all__ = [
     "kernels_from",
     "proposed_components",
     "single_prior_agent",
+    "subcluster_components",
 ]
 
 D_OUT = 3
@@ -57,12 +65,16 @@ class Component:
     log_weight : float, default=0.0
         Prior log weight (unnormalised).
     label : str, default=""
+    pooled : PooledData, optional
+        Fleet observations the prior is conditioned on before the robot's own (a sub-cluster's
+        posterior); its evidence is then ``p(robot's data | pooled)``.
     """
 
     mean: np.ndarray
     kernels: tuple[Kernel, ...]
     log_weight: float = 0.0
     label: str = ""
+    pooled: PooledData | None = None
 
 
 class MixtureAgent:
@@ -105,12 +117,21 @@ class MixtureAgent:
             [[c.kernels[d].noise_var for d in range(D_OUT)] for c in components]
         )  # (C, 3)
         self.log_prior = np.array([c.log_weight for c in components], dtype=float)
+        self._pooled_lml = np.zeros(len(components))
+        for c, comp in enumerate(components):
+            if comp.pooled is not None and comp.pooled.n:
+                noise = comp.pooled.noise_var(self.noise[c])
+                for d, gp in enumerate(self.gps[c]):
+                    for j, i in enumerate(comp.pooled.policy_ids):
+                        gp.observe(int(i), float(comp.pooled.mean[j, d]), float(noise[j, d]))
+                self._pooled_lml[c] = sum(gp.log_marginal() for gp in self.gps[c])
         self.n_obs = 0
 
     def log_evidence(self) -> np.ndarray:
-        """Log evidence ``log p(D | c)`` of the robot's own observations, shape (C,)."""
+        """Log evidence ``log p(D | c)`` of the robot's own observations, shape (C,) (given a
+        component's pooled fleet observations, if it has any)."""
         return (
-            np.array([sum(gp.log_marginal() for gp in gps) for gps in self.gps])
+            np.array([sum(gp.log_marginal() for gp in gps) for gps in self.gps]) - self._pooled_lml
             if self.n_obs
             else np.zeros(len(self.gps))
         )
@@ -273,3 +294,62 @@ def proposed_components(
             )
         )
     return comps
+
+
+def subcluster_components(
+    cluster_means: np.ndarray,
+    cluster_kernels,
+    cluster_weights: np.ndarray,
+    subclusters: list[Subcluster],
+    alpha: float,
+    intact: np.ndarray,
+    intact_kernels,
+    intact_weight: float,
+) -> list[Component]:
+    """Clusters x sub-clusters (seed §5), plus the intact prior with weight ``w0``.
+
+    Cluster ``c`` (weight ``w_c = (1 - w0) N_c / N``) contributes one component per
+    sub-cluster ``s``: its prior conditioned on the pooled observations of ``s``, weight
+    ``w_c N_s / (N_c + alpha)``; and its plain prior (a new sub-cluster), weight
+    ``w_c alpha / (N_c + alpha)``.
+
+    Parameters
+    ----------
+    cluster_means : array of shape (C, K, 3)
+    cluster_kernels : sequence of C sequences of 3 Kernel
+    cluster_weights : array of shape (C,)
+    subclusters : list of Subcluster
+        Their ``weight`` is ``N_s / (N_c + alpha)``.
+    alpha : float
+        The second DP's concentration.
+    intact, intact_kernels, intact_weight : as :func:`proposed_components`.
+
+    Returns
+    -------
+    list of Component
+        ``"cluster<c>.sub<j>"`` and ``"cluster<c>.new"`` components, then ``"intact"``.
+    """
+    base = proposed_components(
+        cluster_means, cluster_kernels, cluster_weights, intact, intact_kernels, intact_weight
+    )
+    comps: list[Component] = []
+    for c, comp in enumerate(base[: len(cluster_weights)]):
+        subs = [s for s in subclusters if s.cluster == c]
+        n_c = sum(len(s.members) for s in subs)
+        for j, sub in enumerate(subs):
+            comps.append(
+                Component(
+                    comp.mean,
+                    comp.kernels,
+                    comp.log_weight + float(np.log(max(sub.weight, 1e-300))),
+                    f"{comp.label}.sub{j}",
+                    sub.pooled,
+                )
+            )
+        new = alpha / (n_c + alpha) if subs else 1.0
+        comps.append(
+            Component(
+                comp.mean, comp.kernels, comp.log_weight + float(np.log(new)), comp.label + ".new"
+            )
+        )
+    return comps + base[len(cluster_weights) :]

@@ -15,8 +15,9 @@ from clusterte.adapt.agents import (
     kernels_from,
     proposed_components,
     single_prior_agent,
+    subcluster_components,
 )
-from clusterte.methods import METHODS
+from clusterte.methods import FLEET_METHODS, METHODS, VARIANTS
 from clusterte.priors import ClusterModel
 
 
@@ -180,24 +181,41 @@ class AdaptationContext:
             return MixtureAgent(
                 method, comps, feats, select="argmax" if method == "aprol" else "mixture"
             )
-        if method == "proposed":
+        if method in FLEET_METHODS:
+            intact_k = self.kernels("cluster", q, self.intact_noise)
+            finetuned, sub = VARIANTS.get(method, (False, False))
+            if finetuned:
+                if model is None or model.finetuned is None:
+                    raise ValueError(
+                        f"{method} needs a model with a fine-tuned basis: enable "
+                        "clustering.finetune and re-cluster"
+                    )
+                model = model.finetuned
             if model is None or model.n_clusters == 0:
                 comps = proposed_components(
-                    np.zeros((0, self.K, 3)),
-                    [],
-                    np.zeros(0),
-                    self.intact,
-                    self.kernels("cluster", q, self.intact_noise),
-                    1.0,
+                    np.zeros((0, self.K, 3)), [], np.zeros(0), self.intact, intact_k, 1.0
+                )
+                return MixtureAgent(method, comps, feats)
+            vectors = self.vectors if model.vectors is None else model.vectors
+            args = (
+                model.prior_means(self.intact, vectors),
+                [c.kernels for c in model.clusters],
+                model.weights,
+            )
+            if not sub:
+                comps = proposed_components(*args, self.intact, intact_k, self.intact_prior_weight)
+            elif model.subcluster_alpha is None:
+                raise ValueError(
+                    f"{method} needs a model with sub-clusters: enable clustering.subclusters "
+                    "and re-cluster"
                 )
             else:
-                means = model.prior_means(self.intact, self.vectors)
-                comps = proposed_components(
-                    means,
-                    [c.kernels for c in model.clusters],
-                    model.weights,
+                comps = subcluster_components(
+                    *args,
+                    model.subclusters,
+                    model.subcluster_alpha,
                     self.intact,
-                    self.kernels("cluster", q, self.intact_noise),
+                    intact_k,
                     self.intact_prior_weight,
                 )
             return MixtureAgent(method, comps, feats)

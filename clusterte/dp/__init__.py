@@ -63,19 +63,32 @@ Layout (private modules; import everything from ``clusterte.dp``):
 * ``_config``: :class:`DPConfig`, :func:`default_kernels_for`.
 * ``_sampler``: the sampler state and its moves (internal).
 * ``_gibbs``: :func:`gibbs_cluster`.
-* ``_synthetic``: :class:`SyntheticProblem`, :func:`synthetic_problem`.
+* ``_subclusters``: the second DP within each cluster (seed §5): :class:`SubclusterConfig`,
+  :class:`PooledPosterior`, :func:`fit_subclusters`, :func:`batch_posterior`.
+* ``_synthetic``: :class:`SyntheticProblem`, :func:`synthetic_problem` (one or
+  several environments per situation).
 """
 
 from clusterte.dp._config import DPConfig, default_kernels_for
 from clusterte.dp._crp import concentration_from, log_crp_prior
 from clusterte.dp._gibbs import gibbs_cluster
+from clusterte.dp._subclusters import (
+    PooledPosterior,
+    SubclusterConfig,
+    batch_posterior,
+    fit_subclusters,
+)
 from clusterte.dp._synthetic import SyntheticProblem, synthetic_problem
 
 __all__ = [
     "DPConfig",
+    "PooledPosterior",
+    "SubclusterConfig",
     "SyntheticProblem",
+    "batch_posterior",
     "concentration_from",
     "default_kernels_for",
+    "fit_subclusters",
     "gibbs_cluster",
     "log_crp_prior",
     "synthetic_problem",

@@ -31,6 +31,11 @@ class SyntheticProblem:
         Hidden cluster of each experience.
     cluster_outcomes : array of shape (C, K, 3)
         Noise-free outcomes of the hidden situations.
+    sub_labels : int array of shape (E,)
+        Hidden environment of each experience within its situation (all 0 with one
+        environment per situation).
+    sub_outcomes : array of shape (C, S, K, 3)
+        Noise-free outcomes of each situation's S environments.
     """
 
     features: np.ndarray
@@ -41,6 +46,8 @@ class SyntheticProblem:
     experiences: list[Experience] = field(default_factory=list)
     labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     cluster_outcomes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    sub_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    sub_outcomes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 3)))
 
 
 def synthetic_problem(
@@ -54,6 +61,8 @@ def synthetic_problem(
     env_scale: float = 0.1,
     noise: float = 0.02,
     seed: int = 0,
+    sub_per_cluster: int = 1,
+    sub_scale: float = 0.05,
 ) -> SyntheticProblem:
     """Generate outcomes ``x_d = beta_d(pi)^T eps + beta0_d(pi) + eps0_d + c_d`` (seed eq. 15).
 
@@ -64,7 +73,10 @@ def synthetic_problem(
     simulated shifts per dimension (rank ``rank``, default ``min(n_sim, env_dim + 1)``).
     Each experience executes policies drawn uniformly from the repertoire and observes the
     hidden situation's outcome plus N(0, noise^2) noise; lengths are uniform in ``n_obs``
-    (inclusive).
+    (inclusive). With ``sub_per_cluster = S > 1`` each situation holds S environments (a
+    two-level structure, seed §5): environment ``s`` adds ``sub_scale`` times a random smooth
+    function of the descriptor (outside the linear model of eq. 15) to its situation's
+    outcome, and the situation's experiences are dealt to its environments in turn.
 
     Parameters
     ----------
@@ -83,6 +95,10 @@ def synthetic_problem(
     env_scale : float, default=0.1
     noise : float, default=0.02
     seed : int, default=0
+    sub_per_cluster : int, default=1
+        Environments per situation.
+    sub_scale : float, default=0.05
+        Amplitude of an environment's deviation from its situation.
 
     Returns
     -------
@@ -119,16 +135,27 @@ def synthetic_problem(
             _, s, Vt = np.linalg.svd(sim[:, :, d] - intact[:, d], full_matrices=False)
             vectors[d] = Vt[:r]
             svals[d] = s
-    truth = np.stack([outcome(*draw_env()) for _ in range(n_clusters)])
+    envs = [draw_env() for _ in range(n_clusters)]
+    truth = np.stack([outcome(*env) for env in envs])
+    if sub_per_cluster > 1:
+        # smooth deviations outside the linear model: a cluster's one prior mean cannot tell
+        # its environments apart, a GP posterior of each can
+        sub = np.stack(
+            [[t + sub_scale * smooth(D_OUT) for _ in range(sub_per_cluster)] for t in truth]
+        )
+    else:
+        sub = truth[:, None]
     sizes = [per_cluster] * n_clusters if np.isscalar(per_cluster) else list(per_cluster)
-    exps, labels = [], []
+    exps, labels, sub_labels = [], [], []
     for c, size in enumerate(sizes):
-        for _ in range(int(size)):
+        for j in range(int(size)):
             n = int(rng.integers(n_obs[0], n_obs[1] + 1))
             p = rng.integers(0, K, size=n)
-            y = truth[c, p] + rng.normal(0.0, noise, size=(n, D_OUT))
+            s_env = j % sub.shape[1]
+            y = sub[c, s_env, p] + rng.normal(0.0, noise, size=(n, D_OUT))
             exps.append(Experience(f"exp{len(exps):05d}", p, y))
             labels.append(c)
+            sub_labels.append(s_env)
     return SyntheticProblem(
         features=X,
         intact=intact,
@@ -138,4 +165,6 @@ def synthetic_problem(
         experiences=exps,
         labels=np.array(labels, dtype=np.int64),
         cluster_outcomes=truth,
+        sub_labels=np.array(sub_labels, dtype=np.int64),
+        sub_outcomes=sub,
     )

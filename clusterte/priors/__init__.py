@@ -34,6 +34,7 @@ Layout (private modules; import everything from ``clusterte.priors``):
   :func:`solve_coefficients`, :class:`CoefficientFit`, :func:`condition_logliks`,
   :func:`collapsed_loglik`.
 * ``_model``: :class:`ClusterPrior`, :class:`ClusterModel` (save / load), :func:`prior_mean`.
+* ``_pooled``: :class:`PooledData`, :class:`Subcluster` (the second DP's sub-clusters, seed §5).
 """
 
 from clusterte.priors._blocks import BlockStats, ExperienceBlocks, design_matrix, loglik_from_stats
@@ -47,6 +48,7 @@ from clusterte.priors._coefficients import (
 )
 from clusterte.priors._experience import D_OUT, Experience, as_experiences
 from clusterte.priors._model import MODEL_FORMAT, ClusterModel, ClusterPrior, prior_mean
+from clusterte.priors._pooled import PooledData, Subcluster
 
 __all__ = [
     "D_OUT",
@@ -57,6 +59,8 @@ __all__ = [
     "CoefficientFit",
     "Experience",
     "ExperienceBlocks",
+    "PooledData",
+    "Subcluster",
     "as_experiences",
     "coefficient_prior_variance",
     "collapsed_loglik",

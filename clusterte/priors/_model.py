@@ -6,7 +6,9 @@ A cluster's prior mean for output dimension ``d`` over all ``K`` policies is (se
 
 and each dimension has its own :class:`~clusterte.gp.Kernel`. A :class:`ClusterModel` is
 saved as ``model.json`` + ``model.npz`` (written atomically; the json records the npz's
-sha256, so a torn pair is detected on load).
+sha256, so a torn pair is detected on load). Optional parts (seed §5): the second DP's
+sub-clusters, the basis the coefficients refer to when it is not the context's (a basis
+fine-tuned on fleet outcomes), and a model clustered on such a basis (``finetuned/``).
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ from clusterte._io import atomic_write_bytes
 from clusterte.gp import Kernel
 from clusterte.priors._blocks import _check_basis
 from clusterte.priors._experience import D_OUT
+from clusterte.priors._pooled import PooledData, Subcluster
 
 __all__ = ["MODEL_FORMAT", "ClusterModel", "ClusterPrior", "prior_mean"]
 
-#: Version of the ``model.json`` / ``model.npz`` layout written by :meth:`ClusterModel.save`.
-MODEL_FORMAT = 1
+#: Version of the ``model.json`` / ``model.npz`` layout written by :meth:`ClusterModel.save`
+#: (format 1, without the optional parts, is still read).
+MODEL_FORMAT = 2
 
 
 def prior_mean(alpha: np.ndarray, intact: np.ndarray, vectors: np.ndarray) -> np.ndarray:
@@ -128,6 +132,10 @@ class ClusterPrior:
 # ------------------------------------------------------------------- cluster model
 
 
+def _arrays_equal(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -172,6 +180,16 @@ class ClusterModel:
         Index of the sweep whose state this is (None if not from a sampler).
     config : dict
         JSON-able sampler configuration.
+    subclusters : list of Subcluster
+        The second DP's sub-clusters (grouped by cluster), or empty.
+    subcluster_alpha : float, optional
+        Its concentration (None without sub-clusters).
+    vectors : array of shape (3, r, K), optional
+        The basis the coefficients refer to, if not the adaptation context's.
+    basis_fit : dict, optional
+        JSON-able record of how :attr:`vectors` were fitted.
+    finetuned : ClusterModel, optional
+        The same experiences clustered on a basis fine-tuned on them (saved in ``finetuned/``).
     """
 
     clusters: list[ClusterPrior]
@@ -185,9 +203,15 @@ class ClusterModel:
     prior_var: np.ndarray | None = None
     best_sweep: int | None = None
     config: dict = field(default_factory=dict)
+    subclusters: list[Subcluster] = field(default_factory=list)
+    subcluster_alpha: float | None = None
+    vectors: np.ndarray | None = None
+    basis_fit: dict | None = None
+    finetuned: ClusterModel | None = None
 
     JSON_NAME = "model.json"
     NPZ_NAME = "model.npz"
+    FINETUNED_DIR = "finetuned"
 
     def __post_init__(self) -> None:
         self.clusters = list(self.clusters)
@@ -200,6 +224,16 @@ class ClusterModel:
                 )
         if self.prior_var is not None:
             self.prior_var = np.asarray(self.prior_var, dtype=float)
+        self.subclusters = list(self.subclusters)
+        for sub in self.subclusters:
+            if not 0 <= sub.cluster < len(self.clusters):
+                raise ValueError(f"sub-cluster of cluster {sub.cluster}: no such cluster")
+        if self.vectors is not None:
+            self.vectors = np.asarray(self.vectors, dtype=float)
+            if self.vectors.ndim != 3 or self.vectors.shape[:2] != (D_OUT, self.rank):
+                raise ValueError(
+                    f"vectors must have shape ({D_OUT}, {self.rank}, K); got {self.vectors.shape}"
+                )
 
     @property
     def n_clusters(self) -> int:
@@ -291,6 +325,16 @@ class ClusterModel:
         }
         if self.prior_var is not None:
             arrays["prior_var"] = self.prior_var
+        if self.vectors is not None:
+            arrays["vectors"] = self.vectors
+        if self.subclusters:
+            subs = self.subclusters
+            arrays["sub_cluster"] = np.array([s.cluster for s in subs], dtype=np.int64)
+            arrays["sub_weight"] = np.array([s.weight for s in subs], dtype=float)
+            arrays["sub_offsets"] = np.cumsum([0] + [s.pooled.n for s in subs]).astype(np.int64)
+            arrays["sub_policy"] = np.concatenate([s.pooled.policy_ids for s in subs])
+            arrays["sub_mean"] = np.concatenate([s.pooled.mean for s in subs]).reshape(-1, D_OUT)
+            arrays["sub_count"] = np.concatenate([s.pooled.count for s in subs])
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         npz_bytes = buf.getvalue()
@@ -307,6 +351,13 @@ class ClusterModel:
             "best_sweep": self.best_sweep,
             "config": self.config,
             "trace": self.trace,
+            "subcluster_alpha": self.subcluster_alpha,
+            "subclusters": [
+                {"members": list(s.members), "pooled_members": list(s.pooled_members)}
+                for s in self.subclusters
+            ],
+            "basis_fit": self.basis_fit,
+            "finetuned": self.finetuned is not None,
             "clusters": [
                 {
                     "weight": c.weight,
@@ -318,6 +369,8 @@ class ClusterModel:
             ],
         }
         json_bytes = json.dumps(_jsonable(meta), indent=1, allow_nan=True).encode()
+        if self.finetuned is not None:  # before this json: a torn save is detected on load
+            self.finetuned.save(directory / self.FINETUNED_DIR)
         atomic_write_bytes(directory / self.NPZ_NAME, npz_bytes)
         atomic_write_bytes(directory / self.JSON_NAME, json_bytes)
         return directory
@@ -333,7 +386,7 @@ class ClusterModel:
         """
         directory = Path(directory)
         meta = json.loads((directory / cls.JSON_NAME).read_text())
-        if meta.get("format") != MODEL_FORMAT:
+        if meta.get("format") not in (1, MODEL_FORMAT):
             raise ValueError(f"{directory}: unsupported model format {meta.get('format')!r}")
         npz_bytes = (directory / cls.NPZ_NAME).read_bytes()
         if hashlib.sha256(npz_bytes).hexdigest() != meta["npz_sha256"]:
@@ -360,6 +413,24 @@ class ClusterModel:
                     source=cm["source"],
                 )
             )
+        subclusters = []
+        for j, sm in enumerate(meta.get("subclusters", [])):
+            lo, hi = arr["sub_offsets"][j], arr["sub_offsets"][j + 1]
+            pooled = PooledData(
+                arr["sub_policy"][lo:hi], arr["sub_mean"][lo:hi], arr["sub_count"][lo:hi]
+            )
+            subclusters.append(
+                Subcluster(
+                    int(arr["sub_cluster"][j]),
+                    tuple(sm["members"]),
+                    tuple(sm["pooled_members"]),
+                    pooled,
+                    float(arr["sub_weight"][j]),
+                )
+            )
+        finetuned = None
+        if meta.get("finetuned"):
+            finetuned = cls.load(directory / cls.FINETUNED_DIR)
         return cls(
             clusters=clusters,
             rank=meta["rank"],
@@ -372,6 +443,11 @@ class ClusterModel:
             prior_var=arr.get("prior_var"),
             best_sweep=meta["best_sweep"],
             config=meta["config"],
+            subclusters=subclusters,
+            subcluster_alpha=meta.get("subcluster_alpha"),
+            vectors=arr.get("vectors"),
+            basis_fit=meta.get("basis_fit"),
+            finetuned=finetuned,
         )
 
     def __eq__(self, other: object) -> bool:
@@ -397,6 +473,11 @@ class ClusterModel:
             and pv_eq
             and self.best_sweep == other.best_sweep
             and _jsonable(self.config) == _jsonable(other.config)
+            and self.subclusters == other.subclusters
+            and self.subcluster_alpha == other.subcluster_alpha
+            and _arrays_equal(self.vectors, other.vectors)
+            and _jsonable(self.basis_fit) == _jsonable(other.basis_fit)
+            and self.finetuned == other.finetuned
         )
 
     __hash__ = None  # type: ignore[assignment]

@@ -59,6 +59,7 @@ EPISODE_COLUMNS = (
     "n_actions",
     "progress_per_action",
     "prediction_error",
+    "prediction_error_first5",
 )
 
 
@@ -139,6 +140,14 @@ def _action_errors(actions: pd.DataFrame) -> pd.Series:
     return err
 
 
+#: Actions the early prediction error (``prediction_error_first5``) averages over.
+EARLY_ACTIONS = 5
+
+
+def _first_actions(ep: pd.DataFrame, n: int) -> pd.DataFrame:
+    return ep.sort_values("step", kind="stable").head(n) if "step" in ep else ep.head(n)
+
+
 def _mean(values) -> float:
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
@@ -169,6 +178,7 @@ def _one_episode(ep: pd.DataFrame, n_targets: int, max_actions: int, key) -> dic
         "n_actions": len(ep),
         "progress_per_action": _mean(progress),
         "prediction_error": _mean(_action_errors(ep)),
+        "prediction_error_first5": _mean(_action_errors(_first_actions(ep, EARLY_ACTIONS))),
     }
 
 
@@ -179,8 +189,9 @@ def episode_metrics(actions: pd.DataFrame, n_targets: int, max_actions: int) -> 
     cost ``max_actions``), ``actions_per_reached_target`` (mean actions over the reached targets;
     NaN if none), ``success_rate``, ``miss_rate`` (``1 - success_rate``), ``targets_reached``,
     ``targets_started``, ``collisions``, ``flips``, ``n_actions``, ``progress_per_action`` (mean
-    of ``distance_before - distance_after``) and ``prediction_error`` (mean over the observed
-    actions: ``valid`` or ``flipped``, finite numbers).  A frame without ``replicate`` is one
+    of ``distance_before - distance_after``), ``prediction_error`` (mean over the observed
+    actions: ``valid`` or ``flipped``, finite numbers) and ``prediction_error_first5`` (the same
+    over the first :data:`EARLY_ACTIONS` actions: how good the prior was).  A frame without ``replicate`` is one
     replicate, ``"0"``.
 
     Parameters
@@ -307,6 +318,7 @@ CONDITION_METRICS = (
     "miss_rate",
     "flips",
     "prediction_error",
+    "prediction_error_first5",
 )
 
 

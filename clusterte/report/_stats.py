@@ -29,6 +29,7 @@ __all__ = [
     "LOWER_IS_BETTER",
     "SUMMARY_METRICS",
     "TEST_METRICS",
+    "VARIANT_METRICS",
     "bootstrap_ci",
     "detectable_difference",
     "paired_test",
@@ -43,6 +44,7 @@ LOWER_IS_BETTER = frozenset(
         "flips",
         "collisions",
         "prediction_error",
+        "prediction_error_first5",
         "n_actions",
     }
 )
@@ -63,6 +65,9 @@ TEST_METRICS = ("actions_per_target", "success_rate", "capability_recovered")
 #: Metrics of the positive controls (each oracle against ``rte``).
 CONTROL_METRICS = (*TEST_METRICS, "prediction_error")
 CONTROL_BASELINE = "rte"
+#: Metrics of each ``proposed`` variant against ``proposed`` and ``rte`` (seed §5).
+VARIANT_METRICS = (*TEST_METRICS, "prediction_error_first5", "prediction_error")
+VARIANT_REFERENCES = ("proposed", "rte")
 ALPHA = 0.05
 _CASE_HINT = "average the replicates with report.case_metrics first"
 
@@ -314,6 +319,7 @@ def summarize(
     seed: int = 0,
     *,
     calibration: pd.DataFrame | None = None,
+    variants: Sequence[str] = (),
 ) -> dict:
     """JSON-able summary of the main comparison (largest fleet fraction only).
 
@@ -327,6 +333,10 @@ def summarize(
     with ``rte`` in a test set against ``rte`` on :data:`CONTROL_METRICS`; a test set without
     such a pair has no ``controls`` entry.  A comparison of priors means something only where
     the oracle significantly beats ``rte``.  ``capability_recovered`` is computed if absent.
+    ``variants`` (e.g. ``proposed_sub``) are each tested against :data:`VARIANT_REFERENCES` on
+    :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``
+    (their intervals and tests are drawn after everything else, so adding variants leaves every
+    other number as it was).
 
     Parameters
     ----------
@@ -375,21 +385,25 @@ def summarize(
         "proposed": proposed,
         "baselines": list(baseline_methods),
     }
+
+    def method_entry(ep: pd.DataFrame) -> dict[str, Any]:
+        entry: dict[str, Any] = {"n": len(ep), "n_cases": int(ep["case"].nunique())}
+        for metric in SUMMARY_METRICS:
+            if metric not in ep.columns:
+                continue
+            v = ep[metric].astype(float).to_numpy()
+            entry[metric] = _mean(v)
+            entry[f"{metric}_ci"] = list(bootstrap_ci(v, n_boot, rng))
+            entry[f"{metric}_n"] = int(np.isfinite(v).sum())
+        return entry
+
     for ts in _order_test_sets(main["test_set"].unique()):
         sub = main[main["test_set"] == ts]
-        per_method: dict[str, Any] = {}
-        for m in _order_methods(sub["method"].unique()):
-            ep = sub[sub["method"] == m]
-            entry: dict[str, Any] = {"n": len(ep), "n_cases": int(ep["case"].nunique())}
-            for metric in SUMMARY_METRICS:
-                if metric not in ep.columns:
-                    continue
-                v = ep[metric].astype(float).to_numpy()
-                entry[metric] = _mean(v)
-                entry[f"{metric}_ci"] = list(bootstrap_ci(v, n_boot, rng))
-                entry[f"{metric}_n"] = int(np.isfinite(v).sum())
-            per_method[m] = entry
-        summary["methods"][ts] = per_method
+        summary["methods"][ts] = {
+            m: method_entry(sub[sub["method"] == m])
+            for m in _order_methods(sub["method"].unique())
+            if m not in variants
+        }
         present = set(sub["method"])
         if proposed in present:
             tests: dict[str, Any] = {}
@@ -415,4 +429,26 @@ def summarize(
             }
             if controls:
                 summary["controls"][ts] = controls
+    summary["variants"] = {}
+    for ts in _order_test_sets(main["test_set"].unique()):
+        sub = main[main["test_set"] == ts]
+        present = set(sub["method"])
+        entries = {**summary["methods"].get(ts, {})}
+        for v in variants:
+            if v in present:
+                entries[v] = method_entry(sub[sub["method"] == v])
+        summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
+        tests = {
+            f"{v}_vs_{ref}": {
+                metric: paired_test(main, metric, v, ref, ts, n_boot=n_boot, rng=rng)
+                for metric in VARIANT_METRICS
+                if metric in main.columns
+            }
+            for v in variants
+            if v in present
+            for ref in VARIANT_REFERENCES
+            if ref in present and ref != v
+        }
+        if tests:
+            summary["variants"][ts] = tests
     return _jsonable(summary)

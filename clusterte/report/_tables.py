@@ -22,6 +22,7 @@ _CONDITION_METRICS = (
     ("miss_rate", "Miss rate", 2),
     ("flips", "Flips", 2),
     ("prediction_error", "Prediction error (m)", 3),
+    ("prediction_error_first5", "Prediction error, first 5 (m)", 3),
 )
 _CALIBRATION_DIMS = ("dx", "dy", "dyaw")
 
@@ -74,7 +75,8 @@ def markdown_table(summary: dict) -> str:
     """Markdown: per test set a methods table (mean [95% CI]) and the paired-test tables.
 
     Per test set: the methods table; ``### Positive control`` (each oracle against ``rte``,
-    from ``summary["controls"]``) before ``### Paired tests``; ``### Per situation`` (condition x
+    from ``summary["controls"]``) before ``### Paired tests``, then the variants' tests
+    (``summary["variants"]``); ``### Per situation`` (condition x
     method, from ``summary["by_condition"]``) and ``### Calibration`` (rms z of dx, dy, dyaw per
     method, from ``summary["calibration"]``) when present.  Keys missing from older summaries
     leave their section or cell out ('–').
@@ -124,6 +126,16 @@ def markdown_table(summary: dict) -> str:
         if tests:
             lines += ["", f"### Paired tests ({ts})", ""]
             lines += _paired_rows(tests)
+        variants = (summary.get("variants") or {}).get(ts) or {}
+        if variants:
+            lines += ["", f"### Beyond the seed: proposed's variants ({ts})", ""]
+            lines.append(
+                "Sub-clusters (``_sub``) and the basis fine-tuned on fleet outcomes (``_ft``), "
+                "each against proposed and rte; prediction_error_first5 averages the first 5 "
+                "actions (the prior's quality)."
+            )
+            lines.append("")
+            lines += _paired_rows(variants)
         situations = (summary.get("by_condition") or {}).get(ts) or {}
         if situations:
             lines += ["", f"### Per situation ({ts})", ""]

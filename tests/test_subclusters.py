@@ -1,0 +1,243 @@
+"""The second DP (sub-clusters) and its pooled GP posteriors (seed §5)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+from sklearn.metrics import adjusted_rand_score
+
+from clusterte.adapt.agents import Component, MixtureAgent, subcluster_components
+from clusterte.dp import (
+    DPConfig,
+    PooledPosterior,
+    SubclusterConfig,
+    batch_posterior,
+    fit_subclusters,
+    gibbs_cluster,
+    synthetic_problem,
+)
+from clusterte.gp import GaussianProcess, Kernel
+from clusterte.priors import ClusterModel, Experience, PooledData
+
+
+def first_level(prob):
+    model, _ = gibbs_cluster(
+        prob.experiences,
+        prob.features,
+        prob.intact,
+        prob.vectors,
+        prob.sim_outcomes,
+        DPConfig(sweeps=5, burn_in=1, seed=0),
+    )
+    return model
+
+
+@pytest.fixture(scope="module")
+def two_level():
+    """3 situations x 2 environments each (smooth deviations outside the linear model)."""
+    prob = synthetic_problem(
+        n_policies=200,
+        n_clusters=3,
+        per_cluster=16,
+        sub_per_cluster=2,
+        sub_scale=0.02,
+        env_scale=0.3,
+        noise=0.01,
+        seed=2,
+    )
+    return prob, first_level(prob)
+
+
+def _kernel(d: int = 0) -> Kernel:
+    return Kernel("matern52", np.array([0.6, 0.9]), 0.04 + 0.01 * d, 1e-3)
+
+
+def test_pooled_data_pools_per_policy():
+    a = Experience("a", [3, 1, 3], [[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    b = Experience("b", [1], [[4.0, 1, 1]])
+    pooled = PooledData.from_experiences([a, b])
+    np.testing.assert_array_equal(pooled.policy_ids, [1, 3])
+    np.testing.assert_array_equal(pooled.count, [2, 2])
+    np.testing.assert_allclose(pooled.mean[:, 0], [3.0, 2.0])
+    assert pooled.n_observations == 4
+    np.testing.assert_allclose(pooled.noise_var(np.array([0.2, 0.2, 0.2]))[:, 0], [0.1, 0.1])
+    with pytest.raises(ValueError, match="distinct"):
+        PooledData([1, 1], np.zeros((2, 3)), [1, 1])
+
+
+def test_pooled_posterior_equals_batch_gp_posterior_on_pooled_data():
+    rng = np.random.default_rng(0)
+    K = 40
+    X = rng.uniform(-1, 1, (K, 2))
+    prior = rng.normal(0, 0.1, (K, 3))
+    kernels = tuple(_kernel(d) for d in range(3))
+    # three experiences with repeated policies (within and across experiences)
+    exps = [
+        Experience(f"e{i}", p, rng.normal(0, 0.2, (len(p), 3)))
+        for i, p in enumerate([[0, 1, 2, 2], [2, 5, 7], [1, 1, 9, 30]])
+    ]
+    post = PooledPosterior(kernels, X, prior, PooledData.from_experiences(exps))
+    ids = np.concatenate([e.policy_ids for e in exps])
+    ys = np.concatenate([e.outcomes for e in exps])
+    for d in range(3):
+        mean, cov = batch_posterior(kernels[d], X, prior[:, d], ids, ys[:, d])
+        np.testing.assert_allclose(post.mean[:, d], mean, atol=1e-10)
+        np.testing.assert_allclose(post.var[:, d], np.diag(cov), atol=1e-10)
+        np.testing.assert_allclose(post.covariance(np.arange(K))[d], cov, atol=1e-10)
+        # ... and scikit-learn's GP on the raw pooled points (fixed kernel, zero-mean residual)
+        k = kernels[d]
+        sk = GaussianProcessRegressor(
+            ConstantKernel(k.signal_var, "fixed")
+            * Matern(length_scale=k.lengthscales, length_scale_bounds="fixed", nu=2.5)
+            + WhiteKernel(k.noise_var, "fixed"),
+            optimizer=None,
+        ).fit(X[ids], ys[:, d] - prior[ids, d])
+        np.testing.assert_allclose(post.mean[:, d], sk.predict(X) + prior[:, d], atol=1e-8)
+
+
+def test_log_predictive_is_the_ratio_of_batch_marginals():
+    """log p(y_new | pooled) = log p(pooled + new) - log p(pooled) of the raw observations."""
+    rng = np.random.default_rng(1)
+    K = 30
+    X = rng.uniform(-1, 1, (K, 2))
+    prior = rng.normal(0, 0.1, (K, 3))
+    kernels = tuple(_kernel(d) for d in range(3))
+    old = [Experience("a", [0, 3, 3, 8], rng.normal(0, 0.2, (4, 3)))]
+    new = Experience("b", [3, 4, 8], rng.normal(0, 0.2, (3, 3)))
+
+    def raw_lml(exps):
+        total = 0.0
+        for d in range(3):
+            gp = GaussianProcess(kernels[d], X, prior[:, d])
+            for e in exps:
+                for i, y in zip(e.policy_ids, e.outcomes[:, d], strict=True):
+                    gp.observe(int(i), float(y))
+            total += gp.log_marginal()
+        return total
+
+    post = PooledPosterior(kernels, X, prior, PooledData.from_experiences(old))
+    expected = raw_lml(old + [new]) - raw_lml(old)
+    assert post.log_predictive(new.policy_ids, new.outcomes) == pytest.approx(expected, abs=1e-8)
+
+
+def test_subclusters_recover_a_planted_two_level_structure(two_level):
+    prob, model = two_level
+    ids = [e.id for e in prob.experiences]
+    assert adjusted_rand_score(prob.labels, model.assignment(ids)) >= 0.9
+    subs = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    where = {m: j for j, s in enumerate(subs) for m in s.members}
+    assert sorted(where) == sorted(ids)  # a partition of every experience
+    sub_of = np.array([where[i] for i in ids])
+    environment = prob.labels * 10 + prob.sub_labels
+    assert adjusted_rand_score(environment, sub_of) >= 0.9
+    # the weights of a cluster's sub-clusters and its "new" share sum to 1
+    for c in range(model.n_clusters):
+        mine = [s for s in subs if s.cluster == c]
+        n_c = sum(len(s.members) for s in mine)
+        assert sum(s.weight for s in mine) + 1.0 / (n_c + 1.0) == pytest.approx(1.0)
+        assert all(len(s.pooled_members) <= SubclusterConfig().max_pooled for s in mine)
+
+
+def test_one_environment_per_situation_changes_little():
+    """Nothing beyond the cluster's mean to learn: the pooled posteriors stay near the prior.
+
+    (The partition itself may fragment then: the CRP is nearly indifferent when pooling does
+    not help.)"""
+    prob = synthetic_problem(
+        n_policies=200, n_clusters=3, per_cluster=16, env_scale=0.3, noise=0.01, seed=2
+    )
+    model = first_level(prob)
+    subs = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    means = model.prior_means(prob.intact, prob.vectors)
+    for sub in subs:
+        c = sub.cluster
+        post = PooledPosterior(model.clusters[c].kernels, prob.features, means[c], sub.pooled)
+        truth = prob.cluster_outcomes[np.bincount(prob.labels[model.assignment() == c]).argmax()]
+        err_post = np.sqrt(((post.mean - truth) ** 2).mean())
+        err_prior = np.sqrt(((means[c] - truth) ** 2).mean())
+        assert abs(err_post - err_prior) < 0.1 * 0.01  # a tenth of the noise sd
+
+
+def test_model_with_subclusters_round_trips(two_level, tmp_path):
+    prob, model = two_level
+    model.subclusters = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    model.subcluster_alpha = 1.0
+    model.vectors = prob.vectors
+    model.finetuned = ClusterModel(model.clusters, model.rank, vectors=prob.vectors * 1.01)
+    model.save(tmp_path / "m")
+    back = ClusterModel.load(tmp_path / "m")
+    assert back == model
+    assert back.finetuned.vectors is not None
+    assert back.subclusters[0].pooled.n == model.subclusters[0].pooled.n
+
+
+def test_subcluster_agent_starts_from_the_fleet_posterior_and_can_reject_it(two_level):
+    prob, model = two_level
+    subs = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    means = model.prior_means(prob.intact, prob.vectors)
+    kernels = [c.kernels for c in model.clusters]
+    comps = subcluster_components(
+        means, kernels, model.weights, subs, 1.0, prob.intact, kernels[0], 0.05
+    )
+    assert [c.label for c in comps][-1] == "intact"
+    w = np.exp([c.log_weight for c in comps])
+    assert w.sum() == pytest.approx(1.0)
+    agent = MixtureAgent("proposed_sub", comps, prob.features)
+    # before any observation: the sub-cluster components predict their pooled posterior
+    j = next(i for i, c in enumerate(comps) if c.pooled is not None)
+    cluster_label, sub_label = comps[j].label.split(".sub")
+    c = int(cluster_label.removeprefix("cluster"))
+    sub = [s for s in subs if s.cluster == c][int(sub_label)]
+    post = PooledPosterior(kernels[sub.cluster], prob.features, means[sub.cluster], sub.pooled)
+    gp_mean = np.stack([gp.predict()[0] for gp in agent.gps[j]], axis=1)
+    np.testing.assert_allclose(gp_mean, post.mean, atol=1e-8)
+    assert agent.log_evidence().tolist() == [0.0] * len(comps)
+    # a robot in a situation no cluster knows (outcomes far off): the pooled components lose
+    # weight to the plain priors (new sub-cluster) / intact prior
+    for i in range(12):
+        agent.observe(i, prob.intact[i] + np.array([0.5, -0.5, 0.3]))
+    weights = agent.weights()
+    pooled_w = sum(weights[i] for i, c in enumerate(comps) if c.pooled is not None)
+    assert pooled_w < 0.5
+
+
+def test_component_without_pooled_data_is_unchanged():
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1, 1, (20, 2))
+    mean = rng.normal(0, 0.1, (20, 3))
+    kernels = tuple(_kernel(d) for d in range(3))
+    a = MixtureAgent("a", [Component(mean, kernels)], X)
+    b = MixtureAgent("b", [Component(mean, kernels, pooled=PooledData.from_experiences([]))], X)
+    for i in range(5):
+        y = rng.normal(0, 0.1, 3)
+        a.observe(i, y)
+        b.observe(i, y)
+    np.testing.assert_array_equal(a.predict()[0], b.predict()[0])
+    np.testing.assert_array_equal(a.log_evidence(), b.log_evidence())
+
+
+def test_gp_observe_with_own_noise_equals_repeated_observations():
+    """One mean of n observations with noise / n = the n observations (same posterior)."""
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1, 1, (15, 2))
+    k = _kernel()
+    ys = rng.normal(0, 0.1, 4)
+    many = GaussianProcess(k, X, np.zeros(15))
+    for y in ys:
+        many.observe(2, float(y))
+    one = GaussianProcess(k, X, np.zeros(15))
+    one.observe(2, float(ys.mean()), k.noise_var / len(ys))
+    np.testing.assert_allclose(one.predict()[0], many.predict()[0], atol=1e-12)
+    np.testing.assert_allclose(one.predict()[1], many.predict()[1], atol=1e-12)
+    with pytest.raises(ValueError, match="noise_var"):
+        one.observe(1, 0.0, -1.0)
