@@ -207,6 +207,32 @@ def cluster_scores(
     return df, table, scores
 
 
+def subcluster_table(model: ClusterModel, truth: pd.DataFrame) -> pd.DataFrame:
+    """Members of each sub-cluster per hidden situation (evaluation only).
+
+    Returns
+    -------
+    DataFrame with columns cluster, subcluster (index within its cluster), situation, n,
+    pooled (members its posterior conditions on).
+    """
+    situation = truth.set_index("robot_id")["situation"]
+    rows, index = [], {}
+    for sub in model.subclusters:
+        j = index[sub.cluster] = index.get(sub.cluster, -1) + 1
+        labels = pd.Series([situation.get(robot_of(e), "unknown") for e in sub.members])
+        for name, n in labels.value_counts().sort_index().items():
+            rows.append(
+                {
+                    "cluster": sub.cluster,
+                    "subcluster": j,
+                    "situation": str(name),
+                    "n": int(n),
+                    "pooled": len(sub.pooled_members),
+                }
+            )
+    return pd.DataFrame(rows, columns=["cluster", "subcluster", "situation", "n", "pooled"])
+
+
 def subcluster_purity(model: ClusterModel, truth: pd.DataFrame) -> float:
     """Fraction of experiences whose sub-cluster's most common hidden situation is their own
     (evaluation only; NaN without sub-clusters).

@@ -15,7 +15,12 @@ from clusterte.archive import ExperienceArchive
 from clusterte.model_store import ModelStore
 from clusterte.plotting import plt
 from clusterte.priors import ClusterModel
-from clusterte.reclustering import cluster_experiences, cluster_scores, extend_model
+from clusterte.reclustering import (
+    cluster_experiences,
+    cluster_scores,
+    extend_model,
+    subcluster_table,
+)
 from tasks.artifacts import ClusterArtifact, FleetArtifact
 from tasks.common import save_figure, write_json, write_parquet
 
@@ -129,7 +134,35 @@ def score_clusters(model_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
     save_figure(fig, out / "contingency.png")
     write_json(scores, out / "scores.json")
     (out / "contingency.txt").write_text(table.to_string())
+    model = ClusterModel.load(model_dir)
+    truth = pd.read_parquet(ground_truth)
+    for name, m in (("subclusters", model), ("finetuned_subclusters", model.finetuned)):
+        if m is not None and m.subclusters:
+            subs = subcluster_table(m, truth)
+            write_parquet(subs, out / f"{name}.parquet")
+            save_figure(subcluster_plot(subs), out / f"{name}.png")
     return scores
+
+
+def subcluster_plot(subs: pd.DataFrame):
+    """Stacked bars: each sub-cluster's members by hidden situation, grouped by cluster."""
+    wide = subs.pivot_table(
+        index=["cluster", "subcluster"], columns="situation", values="n", fill_value=0
+    )
+    fig, ax = plt.subplots(figsize=(1.5 + 0.35 * len(wide), 3.6))
+    bottom = np.zeros(len(wide))
+    for k, situation in enumerate(wide.columns):
+        ax.bar(
+            range(len(wide)), wide[situation], bottom=bottom, label=situation, color=f"C{k % 10}"
+        )
+        bottom += wide[situation].to_numpy()
+    ax.set_xticks(range(len(wide)), [f"{c}.{j}" for c, j in wide.index], rotation=90, fontsize=7)
+    ax.set(
+        xlabel="cluster.sub-cluster", ylabel="experiences", title="sub-clusters by hidden situation"
+    )
+    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    fig.tight_layout()
+    return fig
 
 
 def trace_plot(trace: list[dict], path: Path) -> Path:

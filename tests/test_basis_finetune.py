@@ -9,7 +9,12 @@ import zlib
 import numpy as np
 import pytest
 
-from clusterte.basis_finetune import FinetunedBasis, finetune_basis, reconstruction_error
+from clusterte.basis_finetune import (
+    FinetunedBasis,
+    TooFewExperiences,
+    finetune_basis,
+    reconstruction_error,
+)
 
 K, R = 120, 3
 
@@ -229,8 +234,8 @@ def test_input_validation():
         reconstruction_error(intact, V0, [(exps[0][0], exps[0][1], exps[0][2][:, :2])])
     with pytest.raises(ValueError, match="occurs twice"):
         finetune_basis(intact, V0, [*exps, exps[0]])
-    with pytest.raises(ValueError, match="at least 4 experiences.*got 3"):
-        finetune_basis(intact, V0, exps[:3])
+    with pytest.raises(TooFewExperiences, match="at least 4 experiences.*got 3"):
+        finetune_basis(intact, V0, exps[:3])  # a ValueError the re-clustering can tell apart
     # Experiences without 2 finite rows do not count toward the 4 needed.
     nan_rows = np.full_like(exps[3][2], np.nan)
     with pytest.raises(ValueError, match="at least 4 experiences.*got 3"):

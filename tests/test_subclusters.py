@@ -241,3 +241,29 @@ def test_gp_observe_with_own_noise_equals_repeated_observations():
     np.testing.assert_allclose(one.predict()[1], many.predict()[1], atol=1e-12)
     with pytest.raises(ValueError, match="noise_var"):
         one.observe(1, 0.0, -1.0)
+
+
+def test_subcluster_table_purity_and_plot(two_level):
+    import pandas as pd
+
+    from clusterte.reclustering import subcluster_purity, subcluster_table
+    from tasks.recluster import subcluster_plot
+
+    prob, model = two_level
+    model.subclusters = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    truth = pd.DataFrame(
+        {
+            "robot_id": [e.id for e in prob.experiences],
+            "situation": [f"s{c}" for c in prob.labels],
+        }
+    )
+    table = subcluster_table(model, truth)
+    assert table["n"].sum() == len(prob.experiences)
+    assert set(table["situation"]) == {"s0", "s1", "s2"}
+    assert subcluster_purity(model, truth) == 1.0  # sub-clusters never mix situations here
+    rng = np.random.default_rng(0)  # a truth the sub-clusters cannot follow
+    wrong = truth.assign(situation=rng.choice(["s0", "s1", "s2"], len(truth)))
+    assert subcluster_purity(model, wrong) < 0.9
+    assert subcluster_plot(table).axes
