@@ -166,7 +166,8 @@ def kernel_matrix(kernel: Kernel, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
 class GaussianProcess:
     """Exact GP posterior over a fixed finite candidate set, grown one observation at a time.
 
-    The Cholesky factor ``L`` of ``k(X_obs, X_obs) + noise_var I`` (n x n) grows by one row
+    The Cholesky factor ``L`` of ``k(X_obs, X_obs) + diag(noise)`` (n x n; each observation's
+    noise is the kernel's ``noise_var`` unless :meth:`observe` is given its own) grows by one row
     per :meth:`observe` (a triangular solve, O(n^2)). Alongside it the solved cross
     covariance ``V = k(X_all, X_obs) L^-T`` (K x n, stored transposed) grows by one column
     (O(K n)), and the posterior mean ``m + V L^-1 r`` and variance ``s2 - rowsum(V^2)`` over
@@ -226,7 +227,7 @@ class GaussianProcess:
 
     @property
     def chol(self) -> np.ndarray:
-        """Lower Cholesky factor of ``k(X_obs, X_obs) + noise_var I``, shape (n_obs, n_obs)."""
+        """Lower Cholesky factor of ``k(X_obs, X_obs) + diag(noise)``, shape (n_obs, n_obs)."""
         return self._L[: self._n, : self._n].copy()
 
     def reset(self) -> None:
@@ -293,7 +294,7 @@ class GaussianProcess:
         d2 = np.einsum("kj,kj->k", diff, diff)
         k_col = _k_of_r2(self.kernel.kind, d2, self.kernel.signal_var)  # (K,)
         noise = self.kernel.noise_var if noise_var is None else float(noise_var)
-        if not noise >= 0:
+        if not (np.isfinite(noise) and noise >= 0):
             raise ValueError(f"noise_var must be >= 0; got {noise_var}")
         k_ii = self.kernel.signal_var + noise
         if n:

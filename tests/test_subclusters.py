@@ -177,6 +177,12 @@ def test_model_with_subclusters_round_trips(two_level, tmp_path):
     assert back == model
     assert back.finetuned.vectors is not None
     assert back.subclusters[0].pooled.n == model.subclusters[0].pooled.n
+    # a fine-tuned part from another save (a torn pair) is detected
+    other = tmp_path / "other"
+    ClusterModel(model.clusters[:1], model.rank).save(other)
+    (tmp_path / "m" / "finetuned" / "model.json").write_bytes((other / "model.json").read_bytes())
+    with pytest.raises(ValueError, match="finetuned/ does not match"):
+        ClusterModel.load(tmp_path / "m")
 
 
 def test_subcluster_agent_starts_from_the_fleet_posterior_and_can_reject_it(two_level):

@@ -347,6 +347,10 @@ def subcluster_components(
                 )
             )
         new = alpha / (n_c + alpha) if subs else 1.0
+        if not np.isclose(new + sum(s.weight for s in subs), 1.0):
+            raise ValueError(
+                f"cluster {c}: sub-cluster weights do not match alpha = {alpha} (re-cluster)"
+            )
         comps.append(
             Component(
                 comp.mean, comp.kernels, comp.log_weight + float(np.log(new)), comp.label + ".new"

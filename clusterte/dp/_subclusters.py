@@ -138,6 +138,11 @@ class PooledPosterior:
             self.var[:, d] -= np.einsum("nk,nk->k", V, V)
         self.var = np.maximum(self.var, 0.0)
 
+    def solved_cross(self, policy_ids: np.ndarray) -> np.ndarray:
+        """``L^-1 k(pooled, policy_ids)`` per dimension, shape (3, n, m): the posterior
+        covariance between policies ``a`` and ``b`` is ``k(a, b) - W[:, :, a]^T W[:, :, b]``."""
+        return self._V[:, :, np.asarray(policy_ids, dtype=np.int64)]
+
     def covariance(self, policy_ids: np.ndarray) -> np.ndarray:
         """Posterior latent covariance between ``policy_ids`` (m,), shape (3, m, m)."""
         idx = np.asarray(policy_ids, dtype=np.int64)
@@ -244,7 +249,7 @@ class _ClusterSampler:
 
     def _score(self, i: int, post: PooledPosterior) -> float:
         idx = self.exps[i].policy_ids
-        W = post._V[:, :, idx]  # (3, n, m)
+        W = post.solved_cross(idx)  # (3, n, m)
         cov = self.cov[i] - np.einsum("dnm,dnk->dmk", W, W)
         return _batched_log_normal(self.y[i], post.mean[idx].T, cov)
 

@@ -368,9 +368,12 @@ class ClusterModel:
                 for c in self.clusters
             ],
         }
+        if self.finetuned is not None:
+            # written first; this json (written last) records the child's json hash, which
+            # covers the child's npz: a torn save of the pair is detected on load
+            child = self.finetuned.save(directory / self.FINETUNED_DIR) / self.JSON_NAME
+            meta["finetuned_json_sha256"] = hashlib.sha256(child.read_bytes()).hexdigest()
         json_bytes = json.dumps(_jsonable(meta), indent=1, allow_nan=True).encode()
-        if self.finetuned is not None:  # before this json: a torn save is detected on load
-            self.finetuned.save(directory / self.FINETUNED_DIR)
         atomic_write_bytes(directory / self.NPZ_NAME, npz_bytes)
         atomic_write_bytes(directory / self.JSON_NAME, json_bytes)
         return directory
@@ -430,6 +433,11 @@ class ClusterModel:
             )
         finetuned = None
         if meta.get("finetuned"):
+            child = directory / cls.FINETUNED_DIR / cls.JSON_NAME
+            if hashlib.sha256(child.read_bytes()).hexdigest() != meta.get("finetuned_json_sha256"):
+                raise ValueError(
+                    f"{directory}: {cls.FINETUNED_DIR}/ does not match {cls.JSON_NAME}"
+                )
             finetuned = cls.load(directory / cls.FINETUNED_DIR)
         return cls(
             clusters=clusters,

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from clusterte.methods import ORACLES
+from clusterte.methods import ORACLES, VARIANTS
 from clusterte.report._metrics import (
     _duplicated_cases,
     _fractions,
@@ -319,7 +319,7 @@ def summarize(
     seed: int = 0,
     *,
     calibration: pd.DataFrame | None = None,
-    variants: Sequence[str] = (),
+    variants: Sequence[str] | None = None,
 ) -> dict:
     """JSON-able summary of the main comparison (largest fleet fraction only).
 
@@ -333,7 +333,7 @@ def summarize(
     with ``rte`` in a test set against ``rte`` on :data:`CONTROL_METRICS`; a test set without
     such a pair has no ``controls`` entry.  A comparison of priors means something only where
     the oracle significantly beats ``rte``.  ``capability_recovered`` is computed if absent.
-    ``variants`` (e.g. ``proposed_sub``) are each tested against :data:`VARIANT_REFERENCES` on
+    ``variants`` (default: those of :data:`clusterte.methods.VARIANTS` present) are each tested against :data:`VARIANT_REFERENCES` on
     :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``
     (their intervals and tests are drawn after everything else, so adding variants leaves every
     other number as it was).
@@ -371,6 +371,8 @@ def summarize(
     main = main_fraction(episodes)
     if _duplicated_cases(main):
         raise ValueError(f"several rows per (test_set, method, case); {_CASE_HINT}")
+    if variants is None:
+        variants = [v for v in VARIANTS if v in set(main["method"])]
     rng = np.random.default_rng(seed)
     fractions = _fractions(main) if len(main) else pd.Series(dtype=float)
     summary: dict[str, Any] = {
