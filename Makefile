@@ -48,6 +48,7 @@ bench: setup
 	$(BIN)/python benchmarks/dp.py
 	$(BIN)/python benchmarks/dp.py --subclusters --sizes 1000 2000 --out benchmarks/results/dp_subclusters.json
 	$(BIN)/python benchmarks/noise.py
+	$(BIN)/python benchmarks/subclusters.py
 
 ui: setup  ## MLflow UI on http://127.0.0.1:5000
 	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) --host 127.0.0.1 --port 5000

@@ -476,7 +476,8 @@ class FinetunedBasis:
         penalty (equal to ``heldout_error_svd`` when the SVD basis was kept).
     validation : tuple of dict
         One record per candidate penalty, in the given order:
-        ``{"penalty": float, "error": [3 floats], "mean_error": float}`` on the inner
+        ``{"penalty": float, "error": [3 floats], "mean_error": float, "relative_error":
+        float}`` on the inner
         validation experiences.
     n_train : int
         Training experiences (inner fit + inner validation).
@@ -487,7 +488,7 @@ class FinetunedBasis:
         policies observed in the fleet, unless the SVD basis was kept).
     validation_error_svd : array of shape (3,)
         The SVD basis's error on the inner validation experiences (the bar the penalties had
-        to beat by 1 % in mean).
+        to beat by 1 % in relative error).
     """
 
     vectors: np.ndarray
@@ -534,6 +535,7 @@ class FinetunedBasis:
                     "penalty": float(v["penalty"]),
                     "error": [float(x) for x in v["error"]],
                     "mean_error": float(v["mean_error"]),
+                    "relative_error": float(v["relative_error"]),
                 }
                 for v in self.validation
             ],
@@ -561,8 +563,8 @@ def finetune_basis(
     training ones again into inner fit (75 %) and inner validation (25 %, at least 1). Every
     penalty is fine-tuned on the inner fit and scored (:func:`reconstruction_error` with
     ``fit_fraction=0.5``) on the inner validation, as is the SVD basis. The penalty with the
-    lowest mean error is chosen if it beats the SVD's by at least 1 % (relative); otherwise the
-    SVD basis is kept. The held-out error is that of the basis fine-tuned on all training
+    lowest relative error (the mean over dimensions of its error over the SVD's, so that no
+    unit outvotes another) is chosen if that is below 0.99; otherwise the SVD basis is kept. The held-out error is that of the basis fine-tuned on all training
     experiences; the returned vectors are fine-tuned on all usable experiences. Method and
     penalty scale: see the module docstring.
 
@@ -631,9 +633,17 @@ def finetune_basis(
         err = _pool_error(
             intact, _finetune(intact, V0, inner, penalty, iterations, ridge), val, ridge
         )
-        records.append({"penalty": penalty, "error": err.tolist(), "mean_error": float(err.mean())})
-    best = int(np.argmin([rec["mean_error"] for rec in records]))
-    keep_svd = records[best]["mean_error"] > (1.0 - _MIN_RELATIVE_GAIN) * val_error_svd.mean()
+        records.append(
+            {
+                "penalty": penalty,
+                "error": err.tolist(),
+                "mean_error": float(err.mean()),
+                # scale-free: dyaw (rad) must not outvote dx and dy (m)
+                "relative_error": float(np.mean(err / np.maximum(val_error_svd, 1e-300))),
+            }
+        )
+    best = int(np.argmin([rec["relative_error"] for rec in records]))
+    keep_svd = records[best]["relative_error"] > 1.0 - _MIN_RELATIVE_GAIN
 
     heldout_error_svd = _pool_error(intact, V0, held, ridge)
     if keep_svd:

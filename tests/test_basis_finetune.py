@@ -99,8 +99,13 @@ def test_planted_shift_lowers_heldout_error(shifted):
     assert res.changed_policies > 0
     assert res.n_heldout == 50 and res.n_train == 150
     assert len(res.validation) == 5
-    best = min(v["mean_error"] for v in res.validation)
-    assert best <= 0.99 * res.validation_error_svd.mean()
+    best = min(v["relative_error"] for v in res.validation)
+    assert best <= 0.99
+    chosen = next(v for v in res.validation if v["penalty"] == res.penalty)
+    assert chosen["relative_error"] == best
+    assert chosen["relative_error"] == pytest.approx(
+        np.mean(np.array(chosen["error"]) / res.validation_error_svd)
+    )
 
 
 def test_planted_shift_moves_basis_toward_truth():

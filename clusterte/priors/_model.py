@@ -434,7 +434,8 @@ class ClusterModel:
         finetuned = None
         if meta.get("finetuned"):
             child = directory / cls.FINETUNED_DIR / cls.JSON_NAME
-            if hashlib.sha256(child.read_bytes()).hexdigest() != meta.get("finetuned_json_sha256"):
+            expected = meta.get("finetuned_json_sha256")  # absent: written before it was kept
+            if expected and hashlib.sha256(child.read_bytes()).hexdigest() != expected:
                 raise ValueError(
                     f"{directory}: {cls.FINETUNED_DIR}/ does not match {cls.JSON_NAME}"
                 )
