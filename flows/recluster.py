@@ -89,8 +89,8 @@ def log_extensions(run, model: ClusterModel, ground_truth: Path) -> None:
             metrics[f"svd_heldout_error_{dim}"] = fit["heldout_error_svd"][d]
         run.metrics(metrics)
         print(
-            "fine-tuned basis (penalty {}): held-out fleet reconstruction error {} m vs SVD {} m; "
-            "{} clusters, ARI {:.3f}".format(
+            "fine-tuned basis (penalty {}): held-out fleet reconstruction error (dx m, dy m, "
+            "dyaw rad) {} vs SVD {}; {} clusters, ARI {:.3f}".format(
                 fit.get("penalty"),
                 ", ".join(f"{v:.4f}" for v in fit["heldout_error"]),
                 ", ".join(f"{v:.4f}" for v in fit["heldout_error_svd"]),
