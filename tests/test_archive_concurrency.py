@@ -177,9 +177,11 @@ def test_stress_concurrent_ingests_lose_nothing(tmp_path):
         reader = ExperienceArchive(root, REP, K)
         stats = reader.stats()
         df = reader.read(columns=["experience_id"])
-        assert len(df) == stats["n_rows"]
-        assert df["experience_id"].nunique() == stats["n_experiences"]
-        reads += 1
+        # a writer may commit between the two reads: compare only when both saw one state
+        if reader.stats() == stats:
+            assert len(df) == stats["n_rows"]
+            assert df["experience_id"].nunique() == stats["n_experiences"]
+            reads += 1
         time.sleep(0.01)  # leave the CPU to the writers
     outputs = [p.communicate() for p in procs]
     for p, (_, err) in zip(procs, outputs, strict=True):
