@@ -54,6 +54,14 @@ def _kernel(d: int = 0) -> Kernel:
     return Kernel("matern52", np.array([0.6, 0.9]), 0.04 + 0.01 * d, 1e-3)
 
 
+def small_gp(seed: int, K: int):
+    """A generator, K random 2-D inputs, a random prior mean (K, 3) and 3 kernels."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (K, 2))
+    prior = rng.normal(0, 0.1, (K, 3))
+    return rng, X, prior, tuple(_kernel(d) for d in range(3))
+
+
 def test_pooled_data_pools_per_policy():
     a = Experience("a", [3, 1, 3], [[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
     b = Experience("b", [1], [[4.0, 1, 1]])
@@ -68,11 +76,8 @@ def test_pooled_data_pools_per_policy():
 
 
 def test_pooled_posterior_equals_batch_gp_posterior_on_pooled_data():
-    rng = np.random.default_rng(0)
     K = 40
-    X = rng.uniform(-1, 1, (K, 2))
-    prior = rng.normal(0, 0.1, (K, 3))
-    kernels = tuple(_kernel(d) for d in range(3))
+    rng, X, prior, kernels = small_gp(0, K)
     # three experiences with repeated policies (within and across experiences)
     exps = [
         Experience(f"e{i}", p, rng.normal(0, 0.2, (len(p), 3)))
@@ -99,11 +104,7 @@ def test_pooled_posterior_equals_batch_gp_posterior_on_pooled_data():
 
 def test_log_predictive_is_the_ratio_of_batch_marginals():
     """log p(y_new | pooled) = log p(pooled + new) - log p(pooled) of the raw observations."""
-    rng = np.random.default_rng(1)
-    K = 30
-    X = rng.uniform(-1, 1, (K, 2))
-    prior = rng.normal(0, 0.1, (K, 3))
-    kernels = tuple(_kernel(d) for d in range(3))
+    rng, X, prior, kernels = small_gp(1, 30)
     old = [Experience("a", [0, 3, 3, 8], rng.normal(0, 0.2, (4, 3)))]
     new = Experience("b", [3, 4, 8], rng.normal(0, 0.2, (3, 3)))
 

@@ -144,10 +144,6 @@ def _action_errors(actions: pd.DataFrame) -> pd.Series:
 EARLY_ACTIONS = 5
 
 
-def _first_actions(ep: pd.DataFrame, n: int) -> pd.DataFrame:
-    return ep.sort_values("step", kind="stable").head(n) if "step" in ep else ep.head(n)
-
-
 def _mean(values) -> float:
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
@@ -178,7 +174,8 @@ def _one_episode(ep: pd.DataFrame, n_targets: int, max_actions: int, key) -> dic
         "n_actions": len(ep),
         "progress_per_action": _mean(progress),
         "prediction_error": _mean(_action_errors(ep)),
-        "prediction_error_first5": _mean(_action_errors(_first_actions(ep, EARLY_ACTIONS))),
+        # episode_metrics hands over each episode in step order
+        "prediction_error_first5": _mean(_action_errors(ep.head(EARLY_ACTIONS))),
     }
 
 
