@@ -12,10 +12,19 @@ rank r, replace only the missing entries, repeat until they change by < 1e-6 or 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["DIMS", "Basis", "choose_rank", "fit_basis", "impute_low_rank", "reconstruction_error"]
+__all__ = [
+    "DIMS",
+    "Basis",
+    "check_basis",
+    "choose_rank",
+    "fit_basis",
+    "impute_low_rank",
+    "projection_error",
+]
 
 DIMS = ("dx", "dy", "dyaw")
 
@@ -47,10 +56,6 @@ class Basis:
         """(3, min(M, K)) cumulative fraction of ||A_d||^2 kept by the first i+1 vectors."""
         power = self.singular_values**2
         return np.cumsum(power, axis=1) / np.maximum(power.sum(axis=1, keepdims=True), 1e-300)
-
-    def coordinates(self) -> np.ndarray:
-        """(K, 3 r) policy features: each policy's loadings on every dim's basis vectors."""
-        return np.concatenate([self.vectors[d].T for d in range(3)], axis=1)
 
     def save_arrays(self) -> dict[str, np.ndarray]:
         """Arrays for ``np.savez`` (read back with :meth:`from_arrays`)."""
@@ -169,7 +174,7 @@ def fit_basis(
     return Basis(vectors, svals, intact, r)
 
 
-def reconstruction_error(
+def projection_error(
     basis: Basis, outcomes: np.ndarray, valid: np.ndarray, max_rank: int | None = None
 ) -> np.ndarray:
     """Relative squared error of held-out shifts projected on the first r vectors, r = 0..R.
@@ -208,3 +213,27 @@ def reconstruction_error(
                 resid = s[ok] - Vr.T @ coef
                 err[r, d] += float(resid @ resid) / max(total, 1e-300) / shifts.shape[0]
     return err
+
+
+def check_basis(intact: Any, vectors: Any, *, copy: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Validated float arrays (copies with ``copy``) of ``intact`` (K, 3) and ``vectors``
+    (3, r, K), r >= 1, both finite; a ValueError says which shape or value is wrong."""
+    intact = np.array(intact, dtype=float, copy=copy or None)
+    vectors = np.array(vectors, dtype=float, copy=copy or None)
+    if intact.ndim != 2 or intact.shape[1] != 3 or intact.shape[0] < 1:
+        raise ValueError(
+            f"intact must have shape (K, 3) (one (dx, dy, dyaw) row per policy), got {intact.shape}"
+        )
+    K = intact.shape[0]
+    if vectors.ndim != 3 or vectors.shape[0] != 3 or vectors.shape[2] != K:
+        raise ValueError(
+            f"vectors must have shape (3, r, K) with K = {K} (intact has {K} policies), "
+            f"got {vectors.shape}"
+        )
+    if vectors.shape[1] < 1:
+        raise ValueError("vectors must hold at least one basis vector per dim (r >= 1), got r = 0")
+    if not np.all(np.isfinite(intact)):
+        raise ValueError("intact must be finite (replace missing intact outcomes first)")
+    if not np.all(np.isfinite(vectors)):
+        raise ValueError("vectors must be finite")
+    return intact, vectors

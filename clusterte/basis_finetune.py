@@ -32,8 +32,9 @@ large and experiences are short, and fine-tuning can then gain partly by inflati
 columns to undo that shrinkage rather than by following a genuine shift.
 
 The held-out reconstruction error (:func:`reconstruction_error`) splits each experience's finite
-rows into a fit part and a scored part with a generator seeded by ``(seed, crc32(id))``, so two
-bases are always scored on identical splits.
+rows into a fit part and a scored part with a generator seeded by ``(seed, key)``, the key being
+the experience's seed key (``seed_keys``, e.g. from its robot) or ``crc32(id)``, so two bases
+are always scored on identical splits.
 """
 
 from __future__ import annotations
@@ -41,12 +42,14 @@ from __future__ import annotations
 import math
 import numbers
 import zlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy import sparse
+
+from clusterte.basis import check_basis
 
 __all__ = ["FinetunedBasis", "TooFewExperiences", "finetune_basis", "reconstruction_error"]
 
@@ -83,6 +86,8 @@ class _Pool:
     fit : bool array of shape (N,)
         Row belongs to the fit part of the experience's scoring split (every experience has at
         least one fit and one scored row).
+    keys : tuple of int, length E
+        Each experience's seed key (its split and its place in the shuffles).
     """
 
     ids: tuple[str, ...]
@@ -90,6 +95,7 @@ class _Pool:
     policy: np.ndarray
     outcome: np.ndarray
     fit: np.ndarray
+    keys: tuple[int, ...] = ()
 
     @property
     def n_experiences(self) -> int:
@@ -107,30 +113,8 @@ class _Pool:
             policy=self.policy[rows],
             outcome=self.outcome[rows],
             fit=self.fit[rows],
+            keys=tuple(self.keys[i] for i in index) if self.keys else (),
         )
-
-
-def _check_basis(intact: Any, vectors: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Validated float copies of ``intact`` (K, 3) and ``vectors`` (3, r, K)."""
-    intact = np.array(intact, dtype=float)
-    vectors = np.array(vectors, dtype=float)
-    if intact.ndim != 2 or intact.shape[1] != 3 or intact.shape[0] < 1:
-        raise ValueError(
-            f"intact must have shape (K, 3) (one (dx, dy, dyaw) row per policy), got {intact.shape}"
-        )
-    K = intact.shape[0]
-    if vectors.ndim != 3 or vectors.shape[0] != 3 or vectors.shape[2] != K:
-        raise ValueError(
-            f"vectors must have shape (3, r, K) with K = {K} (intact has {K} policies), "
-            f"got {vectors.shape}"
-        )
-    if vectors.shape[1] < 1:
-        raise ValueError("vectors must hold at least one basis vector per dim (r >= 1), got r = 0")
-    if not np.all(np.isfinite(intact)):
-        raise ValueError("intact must be finite (replace missing intact outcomes first)")
-    if not np.all(np.isfinite(vectors)):
-        raise ValueError("vectors must be finite")
-    return intact, vectors
 
 
 def _check_seed(seed: Any) -> int:
@@ -153,23 +137,38 @@ def _check_ridge(ridge: Any) -> float:
     return ridge
 
 
-def _split_rows(experience_id: str, n: int, fit_fraction: float, seed: int) -> np.ndarray:
-    """(n,) bool fit mask: the first ``n_fit`` entries of a permutation seeded by the id."""
+def _seed_key(experience_id: str, seed_keys: Mapping[str, int] | None) -> int:
+    """The experience's integer seed key: ``seed_keys[id]``, or ``crc32(id)`` without keys."""
+    if seed_keys is None:
+        return zlib.crc32(experience_id.encode())
+    try:
+        return int(seed_keys[experience_id])
+    except KeyError:
+        raise ValueError(f"seed_keys has no key for experience {experience_id!r}") from None
+
+
+def _split_rows(key: int, n: int, fit_fraction: float, seed: int) -> np.ndarray:
+    """(n,) bool fit mask: the first ``n_fit`` entries of a permutation seeded by the key."""
     n_fit = min(max(round(fit_fraction * n), 1), n - 1)
-    order = np.random.default_rng([seed, zlib.crc32(experience_id.encode())]).permutation(n)
+    order = np.random.default_rng([seed, key]).permutation(n)
     fit = np.zeros(n, dtype=bool)
     fit[order[:n_fit]] = True
     return fit
 
 
 def _build_pool(
-    experiences: Iterable[tuple[str, Any, Any]], K: int, fit_fraction: float, seed: int
+    experiences: Iterable[tuple[str, Any, Any]],
+    K: int,
+    fit_fraction: float,
+    seed: int,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> _Pool:
     """Validate the experiences and keep their finite rows (see :class:`_Pool`)."""
     ids: list[str] = []
     policies: list[np.ndarray] = []
     outcomes: list[np.ndarray] = []
     fits: list[np.ndarray] = []
+    keys: list[int] = []
     seen: set[str] = set()
     for i, item in enumerate(experiences):
         try:
@@ -216,12 +215,14 @@ def _build_pool(
         ids.append(experience_id)
         policies.append(p[finite].astype(np.intp))
         outcomes.append(y[finite])
-        fits.append(_split_rows(experience_id, n, fit_fraction, seed))
+        keys.append(_seed_key(experience_id, seed_keys))
+        fits.append(_split_rows(keys[-1], n, fit_fraction, seed))
     if not ids:
         empty = np.zeros(0, dtype=np.intp)
-        return _Pool((), empty, empty, np.zeros((0, 3)), np.zeros(0, dtype=bool))
+        return _Pool((), empty, empty, np.zeros((0, 3)), np.zeros(0, dtype=bool), ())
     return _Pool(
         ids=tuple(ids),
+        keys=tuple(keys),
         exp=np.repeat(np.arange(len(ids)), [len(p) for p in policies]),
         policy=np.concatenate(policies),
         outcome=np.concatenate(outcomes),
@@ -408,6 +409,7 @@ def reconstruction_error(
     fit_fraction: float = 0.5,
     ridge: float = 1e-3,
     seed: int = 0,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> np.ndarray:
     """Held-out reconstruction error of a basis on the fleet's experiences.
 
@@ -434,6 +436,8 @@ def reconstruction_error(
         >= 0.
     seed : int, default=0
         Non-negative.
+    seed_keys : mapping of str to int, optional
+        Seed key per experience, in place of ``crc32(id)`` (see :func:`finetune_basis`).
 
     Returns
     -------
@@ -445,11 +449,11 @@ def reconstruction_error(
     ValueError
         On malformed inputs, or if no experience has at least two finite rows.
     """
-    intact, vectors = _check_basis(intact, vectors)
+    intact, vectors = check_basis(intact, vectors, copy=True)
     fit_fraction = _check_fraction("fit_fraction", fit_fraction)
     ridge = _check_ridge(ridge)
     seed = _check_seed(seed)
-    pool = _build_pool(experiences, intact.shape[0], fit_fraction, seed)
+    pool = _build_pool(experiences, intact.shape[0], fit_fraction, seed, seed_keys)
     if pool.n_experiences == 0:
         raise ValueError(
             "no experience can be scored: each needs at least 2 observations with finite outcomes"
@@ -555,10 +559,12 @@ def finetune_basis(
     iterations: int = 10,
     ridge: float = 1e-3,
     seed: int = 0,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> FinetunedBasis:
     """Fine-tune the SVD basis on the fleet's experiences, choosing the penalty by validation.
 
-    The usable experiences (>= 2 finite rows), sorted by id and shuffled with ``seed``, are
+    The usable experiences (>= 2 finite rows), sorted by seed key (by id without
+    ``seed_keys``) and shuffled with ``seed``, are
     split into held-out (``holdout_fraction``, at least 1) and training experiences; the
     training ones again into inner fit (75 %) and inner validation (25 %, at least 1). Every
     penalty is fine-tuned on the inner fit and scored (:func:`reconstruction_error` with
@@ -587,6 +593,10 @@ def finetune_basis(
         Ridge on the per-experience coefficients (not the offset), >= 0.
     seed : int, default=0
         Non-negative; the result is a deterministic function of the inputs and ``seed``.
+    seed_keys : mapping of str to int, optional
+        Each experience's seed key (``clusterte.seeding.experience_key``): its scoring split and
+        its place in the held-out shuffle are drawn from it instead of from its id, so
+        renaming experiences changes nothing. Must cover every usable experience.
 
     Returns
     -------
@@ -597,7 +607,7 @@ def finetune_basis(
     ValueError
         On malformed inputs, or fewer than 4 usable experiences.
     """
-    intact, V0 = _check_basis(intact, vectors)
+    intact, V0 = check_basis(intact, vectors, copy=True)
     holdout_fraction = _check_fraction("holdout_fraction", holdout_fraction)
     ridge = _check_ridge(ridge)
     seed = _check_seed(seed)
@@ -611,15 +621,18 @@ def finetune_basis(
             f"penalties must be a non-empty list of finite values > 0, got {penalties}"
         )
 
-    pool = _build_pool(experiences, intact.shape[0], _SCORE_FIT_FRACTION, seed)
+    pool = _build_pool(experiences, intact.shape[0], _SCORE_FIT_FRACTION, seed, seed_keys)
     E = pool.n_experiences
     if E < 4:
         raise TooFewExperiences(
             f"finetune_basis needs at least 4 experiences with >= 2 finite observations each "
             f"(held-out, inner fit and inner validation sets), got {E}"
         )
-    by_id = np.array(sorted(range(E), key=pool.ids.__getitem__), dtype=np.intp)
-    shuffled = by_id[np.random.default_rng(seed).permutation(E)]
+    if seed_keys is None:
+        ordered = sorted(range(E), key=pool.ids.__getitem__)
+    else:
+        ordered = sorted(range(E), key=lambda i: (pool.keys[i], pool.ids[i]))
+    shuffled = np.array(ordered, dtype=np.intp)[np.random.default_rng(seed).permutation(E)]
     n_heldout = min(max(round(holdout_fraction * E), 1), E - 2)
     held_idx, train_idx = shuffled[:n_heldout], shuffled[n_heldout:]
     n_val = min(max(round(_INNER_VALIDATION_FRACTION * len(train_idx)), 1), len(train_idx) - 1)

@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from clusterte.methods import METHODS, VARIANTS, Method
+from clusterte.methods import METHODS, VARIANTS, FleetMethod, Method
 from clusterte.sim.conditions import (
     ConditionDistribution,
     ConditionSpec,
@@ -162,8 +162,9 @@ class FleetConfig(_Section):
     agent: Literal["rte", "proposed", "auto"] = "rte"
     # Deployment in waves (the seed's periodic re-clustering as it would run in production):
     # the n_robots are split over the waves; wave 1 adapts with `agent`, every later wave with
-    # `proposed` on the model re-clustered after the wave before.
+    # `wave_agent` (a fleet method) on the model re-clustered after the wave before.
     waves: int = Field(1, ge=1, le=100)
+    wave_agent: FleetMethod = "proposed"
 
     @model_validator(mode="after")
     def _waves(self) -> FleetConfig:
@@ -266,16 +267,15 @@ class ExperimentConfig(_Section):
 
     @model_validator(mode="after")
     def _variants_have_models(self) -> ExperimentConfig:
-        for method in self.evaluation.methods:
+        used = [("evaluation.methods has", m) for m in self.evaluation.methods]
+        if self.fleet.waves > 1:
+            used.append(("fleet.wave_agent is", self.fleet.wave_agent))
+        for where, method in used:
             finetuned, sub = VARIANTS.get(method, (False, False))
             if finetuned and not self.clustering.finetune.enabled:
-                raise ValueError(
-                    f"evaluation.methods has {method}: set clustering.finetune.enabled"
-                )
+                raise ValueError(f"{where} {method}: set clustering.finetune.enabled")
             if sub and not self.clustering.subclusters.enabled:
-                raise ValueError(
-                    f"evaluation.methods has {method}: set clustering.subclusters.enabled"
-                )
+                raise ValueError(f"{where} {method}: set clustering.subclusters.enabled")
         return self
 
     def stage_dir(self, stage: str, *parts: str) -> Path:

@@ -221,11 +221,6 @@ class GaussianProcess:
         return self._idx[: self._n].copy()
 
     @property
-    def obs_y(self) -> np.ndarray:
-        """Observed values, shape (n_obs,), in observation order."""
-        return self._y[: self._n].copy()
-
-    @property
     def chol(self) -> np.ndarray:
         """Lower Cholesky factor of ``k(X_obs, X_obs) + diag(noise)``, shape (n_obs, n_obs)."""
         return self._L[: self._n, : self._n].copy()

@@ -16,39 +16,19 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
-METHODS = (
-    "no_adapt",
-    "rte",
-    "aprol",
-    "sim_mixture",
-    "proposed",
-    "proposed_sub",
-    "proposed_ft",
-    "proposed_ft_sub",
-    "oracle",
-    "oracle_rf",
-)
-Method = Literal[
-    "no_adapt",
-    "rte",
-    "aprol",
-    "sim_mixture",
-    "proposed",
-    "proposed_sub",
-    "proposed_ft",
-    "proposed_ft_sub",
-    "oracle",
-    "oracle_rf",
-]
+#: Methods that adapt with the fleet's cluster model.
+FleetMethod = Literal["proposed", "proposed_sub", "proposed_ft", "proposed_ft_sub"]
+Method = Literal["no_adapt", "rte", "aprol", "sim_mixture", FleetMethod, "oracle", "oracle_rf"]
+#: Every method, in report order (the one list: ``Method`` is its type).
+METHODS: tuple[str, ...] = get_args(Method)
+FLEET_METHODS: tuple[str, ...] = get_args(FleetMethod)
 #: ``proposed`` built on the seed's §5 extensions: method -> (fine-tuned basis, sub-clusters).
 VARIANTS = {
     "proposed_sub": (False, True),
     "proposed_ft": (True, False),
     "proposed_ft_sub": (True, True),
 }
-#: Methods that adapt with the fleet's cluster model.
-FLEET_METHODS = ("proposed", *VARIANTS)
 #: Methods whose prior is the test condition's own outcomes.
 ORACLES = ("oracle", "oracle_rf")

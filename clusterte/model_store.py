@@ -54,12 +54,14 @@ __all__ = [
     "DEFAULT_MARKER",
     "FAULT_ENV",
     "FAULT_POINTS",
+    "KEY_NAME",
     "LATEST_NAME",
     "LOCK_NAME",
     "ModelStore",
 ]
 
 LATEST_NAME = "LATEST"
+KEY_NAME = "store_key"  # in a version directory: the key it was saved under (see find)
 LOCK_NAME = "LATEST.lock"
 DEFAULT_MARKER = "model.json"  # ClusterModel.JSON_NAME: written last by ClusterModel.save
 
@@ -248,7 +250,18 @@ class ModelStore:
         with holding(self._filelock):
             yield
 
-    def save(self, write: Callable[[Path], None]) -> tuple[int, Path]:
+    def find(self, key: str) -> tuple[int, Path] | None:
+        """The oldest complete version saved under ``key`` (see :meth:`save`), or None."""
+        for version in self.versions():
+            path = self.path(version)
+            try:
+                if (path / KEY_NAME).read_text().strip() == key:
+                    return version, path
+            except FileNotFoundError:
+                continue
+        return None
+
+    def save(self, write: Callable[[Path], None], key: str | None = None) -> tuple[int, Path]:
         """Write a new version with ``write(directory)`` and publish it.
 
         Parameters
@@ -256,11 +269,16 @@ class ModelStore:
         write : callable
             Writes the model into the (empty, temporary) directory it is given, e.g.
             ``lambda d: model.save(d)``. It must write :attr:`marker`.
+        key : str, optional
+            What the model is a function of (its inputs' content key), recorded in the version
+            as ``store_key``. If a complete version with this key exists when the save claims,
+            nothing new is written and that version is returned: two processes fitting the same
+            inputs at once agree on one version.
 
         Returns
         -------
         (version, path)
-            The version number claimed and its directory ``root/vNNNN``.
+            The version number claimed (or found under ``key``) and its directory.
 
         Raises
         ------
@@ -279,9 +297,13 @@ class ModelStore:
                 raise ValueError(
                     f"the model writer did not write {self.marker} into {tmp}: nothing saved"
                 )
+            if key is not None:
+                (tmp / KEY_NAME).write_text(key)
             _fsync_tree(tmp)
             _fault_point("after-write")
             with self.lock():
+                if key is not None and (found := self.find(key)) is not None:
+                    return found
                 self._remove_abandoned()
                 version, target = self._claim(tmp)
                 _fault_point("after-claim")

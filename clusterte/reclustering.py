@@ -6,7 +6,7 @@ and its Gibbs trace out. Versioning is :class:`clusterte.model_store.ModelStore`
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -17,6 +17,7 @@ from clusterte.adapt.context import AdaptationContext
 from clusterte.basis_finetune import TooFewExperiences, finetune_basis
 from clusterte.dp import DPConfig, SubclusterConfig, fit_subclusters, gibbs_cluster
 from clusterte.priors import ClusterModel
+from clusterte.seeding import experience_key
 
 if TYPE_CHECKING:
     from clusterte.config import ClusteringConfig
@@ -90,19 +91,50 @@ def cluster_experiences(
     return model, trace
 
 
+def robot_seed_keys(records: pd.DataFrame) -> dict[str, int]:
+    """Each archived experience's seed key, from its robot and its ordinal (never its id).
+
+    Parameters
+    ----------
+    records : experience_id, robot_id, ordinal, as
+        :meth:`clusterte.archive.ExperienceArchive.records` returns them.
+    """
+    return {
+        str(e): experience_key(str(r), int(o))
+        for e, r, o in zip(
+            records["experience_id"], records["robot_id"], records["ordinal"], strict=True
+        )
+    }
+
+
+def robot_order(
+    experiences: Sequence[tuple[str, np.ndarray, np.ndarray]], records: pd.DataFrame
+) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``experiences`` sorted by (robot id, ordinal): the Gibbs sampler's order follows robots,
+    not experience ids (for fleet robots, whose id starts with the robot's, this is id order)."""
+    rank = {
+        e: (r, int(o))
+        for e, r, o in zip(
+            records["experience_id"], records["robot_id"], records["ordinal"], strict=True
+        )
+    }
+    return sorted(experiences, key=lambda x: rank[x[0]])
+
+
 def add_subclusters(
     model: ClusterModel,
     experiences: Sequence[tuple[str, np.ndarray, np.ndarray]],
     ctx: AdaptationContext,
     clustering: ClusteringConfig,
     seed: int,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> ClusterModel:
     """``model`` with the second DP's sub-clusters (``clustering.subclusters``; in place)."""
     sc = clustering.subclusters
     config = SubclusterConfig(alpha=sc.alpha, sweeps=sc.sweeps, max_pooled=sc.max_pooled, seed=seed)
     vectors = ctx.vectors if model.vectors is None else model.vectors
     model.subclusters = fit_subclusters(
-        model, experiences, ctx.features(), ctx.intact, vectors, config
+        model, experiences, ctx.features(), ctx.intact, vectors, config, seed_keys=seed_keys
     )
     model.subcluster_alpha = sc.alpha
     return model
@@ -117,6 +149,7 @@ def extend_model(
     *,
     init: ClusterModel | None = None,
     progress: Callable[[dict], None] | None = None,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> ClusterModel:
     """The seed's §5 extensions that ``clustering`` enables, added to ``model`` (in place).
 
@@ -125,7 +158,8 @@ def extend_model(
     (warm-started from ``init.finetuned``) into ``model.finetuned`` (its ``vectors`` and
     ``basis_fit`` say how; with fewer than 4 usable experiences the SVD basis is kept).
     ``clustering.subclusters``: sub-clusters of ``model`` (and of
-    ``model.finetuned``).
+    ``model.finetuned``). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
+    per experience; without them the experience ids do.
     """
     if clustering.finetune.enabled:
         ft = clustering.finetune
@@ -138,6 +172,7 @@ def extend_model(
                 holdout_fraction=ft.holdout_fraction,
                 iterations=ft.iterations,
                 seed=seed,
+                seed_keys=seed_keys,
             )
             vectors, basis_fit = fit.vectors, fit.to_json()
         except TooFewExperiences as exc:  # a young archive: keep the SVD basis for now
@@ -159,9 +194,9 @@ def extend_model(
         finetuned.basis_fit = basis_fit
         model.finetuned = finetuned
     if clustering.subclusters.enabled:
-        add_subclusters(model, experiences, ctx, clustering, seed)
+        add_subclusters(model, experiences, ctx, clustering, seed, seed_keys)
         if model.finetuned is not None:
-            add_subclusters(model.finetuned, experiences, ctx, clustering, seed)
+            add_subclusters(model.finetuned, experiences, ctx, clustering, seed, seed_keys)
     return model
 
 

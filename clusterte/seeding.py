@@ -8,6 +8,8 @@ changing one changes every number downstream.
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
 #: Draws of the simulated training conditions (design time).
@@ -19,12 +21,35 @@ FLEET_SITUATIONS = 10
 #: The seen test cases, case k = draw k of the fleet's world.
 TEST_SITUATIONS = 20
 
+# Kept as they were when they lived in their modules, so no number moves. Known: [seed, 1] is
+# also the generator of the held-out conditions' stratified order (ConditionDistribution.draw
+# with stream HELDOUT_CONDITIONS): the MAP-Elites variation and that order share their bits.
+# Harmless for the results (one permutes conditions, the other mutates policies), and giving
+# MAP-Elites its own stream would move every repertoire and so every number at once.
+_MAP_ELITES = 1
+_RANDOM_SEARCH = 2
+_SUBCLUSTERS = 5
 _TARGETS = 7
 _EPISODE = 11
 _NOISE_POLICIES = 13
 _CHAIN = 17
 #: A deployed robot's reality: its jittered physics, then its odometry noise.
 _REALITY = 19
+
+
+def map_elites_rng(seed: int) -> np.random.Generator:
+    """The generator of MAP-Elites' variation (its CVT archive is seeded apart)."""
+    return np.random.default_rng([seed, _MAP_ELITES])
+
+
+def random_search_rng(seed: int) -> np.random.Generator:
+    """The generator of the random-search baseline's policies."""
+    return np.random.default_rng([seed, _RANDOM_SEARCH])
+
+
+def subcluster_rng(seed: int) -> np.random.Generator:
+    """The generator of the second DP's sweeps (one stream through every cluster in turn)."""
+    return np.random.default_rng([seed, _SUBCLUSTERS])
 
 
 def fleet_robot_seed(seed: int, robot_index: int) -> int:
@@ -66,3 +91,16 @@ def reality_rng(seed: int, robot_key: int) -> np.random.Generator:
     execution order. ``robot_key`` names the robot: its job seed (:func:`fleet_robot_seed`,
     :func:`test_case_seed`), so a robot keeps its reality whatever else is drawn."""
     return np.random.default_rng([seed, _REALITY, robot_key])
+
+
+def experience_key(robot_id: str, ordinal: int) -> int:
+    """A stable integer naming one robot's ``ordinal``-th archived experience (ingest order).
+
+    Every seeded order or split of the re-clustering (sub-cluster sweeps, held-out and
+    validation experiences) is drawn from this key, never from the experience id: a fleet
+    robot's experience id carries its stage's cache key, which hashes code, so seeding by the id
+    would reshuffle the results of a code change that leaves every outcome as it was.
+    """
+    if ordinal < 0:
+        raise ValueError(f"ordinal must be >= 0, got {ordinal}")
+    return zlib.crc32(f"{robot_id}#{int(ordinal)}".encode())

@@ -33,9 +33,12 @@ reality:
   systematic: {mass_scale: 1.15, joint_damping: 0.025, servo_gain_scale: 0.8, actuation_delay: 2, link_friction_scale: 0.8, restitution: 0.1, contact_stiffness: 10000.0, contact_damping: 150.0}
   jitter: {mass_scale: 0.03, joint_damping: 0.003, servo_gain_scale: 0.05, actuation_delay: 0.5, link_friction_scale: 0.1, contact_stiffness: 2000.0}
   odometry_noise: [0.01, 0.01, 0.02]
-# 96 robots in 4 waves of 24: wave 1 adapts with RTE, waves 2-4 with proposed on the model
-# re-clustered after the wave before (the collaborative-learning curve over time).
-fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, waves: 4}
+# 96 robots in 4 waves of 24: wave 1 adapts with RTE, waves 2-4 with the best fleet method
+# measured, on the model re-clustered after the wave before (the collaborative-learning curve
+# over time). proposed_sub: in the study at ae08645 (seen cases) 4.41 actions per target against
+# proposed 4.90 (-0.48, p < 0.001) and proposed_ft 4.68; proposed_ft_sub (4.37) ties it within
+# noise but needs a second clustering on the fine-tuned basis each wave (issue #21).
+fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, waves: 4, wave_agent: proposed_sub}
 # The seed's §5 extensions (issue #16), each its own method row: sub-clusters (a second DP) and
 # the SVD basis fine-tuned on the fleet's outcomes.
 clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}

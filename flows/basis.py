@@ -8,14 +8,16 @@ from clusterte.config import ExperimentConfig
 from flows.tracking import mlflow_run
 from tasks.artifacts import BasisArtifact, ConditionOutcomes
 from tasks.basis import fit_basis_task
-from tasks.caching import stage_key
+from tasks.caching import task_key
 
 
 @flow(name="fit-basis", log_prints=True)
 def build_basis(
     cfg: ExperimentConfig, conditions: ConditionOutcomes, parent_run_id: str | None = None
 ) -> BasisArtifact:
-    out = cfg.stage_dir("basis", stage_key("tasks.basis", conditions, cfg.basis))
+    """Stage 3: the SVD basis of the outcome shifts of the simulated training conditions (its
+    rank by explained variance or ``basis.rank``), scored on the held-out conditions."""
+    out = cfg.stage_dir("basis", task_key(fit_basis_task, conditions, cfg.basis))
     with mlflow_run(cfg, "basis", parent_run_id, sections=("basis",)) as run:
         basis = fit_basis_task(conditions, cfg.basis, out)
         s = basis.summary

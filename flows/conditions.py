@@ -13,7 +13,7 @@ from clusterte.sim.reset_free import noise_policies
 from clusterte.sim.world import SimSettings
 from flows.tracking import mlflow_run
 from tasks.artifacts import ConditionOutcomes, Repertoire
-from tasks.caching import stage_key
+from tasks.caching import task_key
 from tasks.conditions import collect_condition_outcomes, evaluate_condition, reset_free_outcomes
 
 INTACT = ConditionSpec().model_dump_json()
@@ -28,7 +28,7 @@ def condition_table_path(
     """Where the repertoire's outcomes under one condition live (shared with the oracles);
     ``settings``: a deployed robot's physics (default: the design simulator's)."""
     sim = settings or cfg.sim.settings()
-    key = stage_key("tasks.conditions", sim, repertoire, spec_json)
+    key = task_key(evaluate_condition, sim, repertoire, spec_json)
     return cfg.stage_dir("conditions", repertoire.repertoire_id) / f"{key}.parquet"
 
 
@@ -72,7 +72,7 @@ def submit_reset_free(
     )
     seeds = chain_seeds(cfg.seed, n_chains)
     sim = settings or cfg.sim.settings()
-    key = stage_key("tasks.conditions", sim, repertoire, spec_json, ids, seeds)
+    key = task_key(reset_free_outcomes, sim, repertoire, spec_json, ids, seeds)
     return reset_free_outcomes.submit(
         spec_json,
         repertoire,
@@ -92,6 +92,9 @@ def evaluate_conditions(
     dask_address: str | None = None,
     parent_run_id: str | None = None,
 ) -> ConditionOutcomes:
+    """Stage 2: roll the whole repertoire out in ``conditions.n_conditions`` sampled simulated
+    conditions (and ``n_heldout`` held-out ones) from a reset, and measure the reset-free
+    spread of some policies per condition (every prior's noise)."""
     c = cfg.conditions
     conds = sample_conditions(
         cfg.evaluation_distribution(),
@@ -112,8 +115,8 @@ def evaluate_conditions(
             }
         parts = [f.result() for f in futures]
         noise_parts = {cid: f.result() for cid, f in noise_futures.items()}
-        key = stage_key(
-            "tasks.conditions",
+        key = task_key(
+            collect_condition_outcomes,
             cfg.sim.settings(),
             repertoire,
             conds,

@@ -20,13 +20,14 @@ from clusterte.methods import FLEET_METHODS, VARIANTS
 from clusterte.sim.conditions import load_condition_list
 from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
-from flows.provenance import compare_with_committed, provenance
+from flows.provenance import compare_with_committed, provenance, provenance_markdown
 from flows.tracking import mlflow_run
 from tasks.adapt import run_robot_batch
 from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact
-from tasks.caching import stage_key
-from tasks.common import write_json, write_parquet
+from tasks.caching import task_key
+from tasks.common import write_json, write_parquet, write_text
 from tasks.evaluate import fraction_model, oracle_prior, oracle_rf_prior, write_report
+from tasks.recluster import fit_record
 
 METRICS = (
     "actions_per_target",
@@ -68,9 +69,7 @@ def oracle_priors(
         for r in robots:
             table, noise_table = tables[r].result(), noise[r].result() if noise else None
             path = cfg.stage_dir("oracle", rep.repertoire_id) / (
-                stage_key(
-                    "tasks.evaluate", table.stem, noise_table and noise_table.stem, default_noise
-                )
+                task_key(oracle_prior, table.stem, noise_table and noise_table.stem, default_noise)
                 + ".npz"
             )
             out["oracle"][r] = str(oracle_prior(table, noise_table, default_noise, path))
@@ -86,7 +85,7 @@ def oracle_priors(
         for r in robots:
             table = chains[r].result()
             path = cfg.stage_dir("oracle", rep.repertoire_id) / (
-                stage_key("tasks.evaluate", table.stem, "rf") + ".npz"
+                task_key(oracle_rf_prior, table.stem, "rf") + ".npz"
             )
             out["oracle_rf"][r] = str(oracle_rf_prior(table, path))
     return out
@@ -98,10 +97,25 @@ def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: Clust
     for f in cfg.evaluation.collab_fractions:
         if f < 1.0:
             inputs = (fleet, cfg.clustering, cfg.seed, f)
-            out = cfg.stage_dir("models", "fractions", stage_key("tasks.evaluate", *inputs))
+            out = cfg.stage_dir("models", "fractions", task_key(fraction_model, *inputs))
             path = fraction_model(*inputs, out)
             models[f] = str(path) if path else None
     return models
+
+
+def models_used(models: dict[float, str | None]) -> dict[str, dict]:
+    """Per cluster model of the evaluation (``fleet fraction <f>``): its directory and what it
+    was fitted on (its fit record)."""
+    out = {}
+    for fraction, model_dir in sorted(models.items()):
+        if model_dir:
+            record = fit_record(Path(model_dir))
+            out[f"fleet fraction {fraction:g}"] = {
+                "model_dir": model_dir,
+                "n_experiences": record.get("n_experiences"),
+                "experiences_hash": record.get("experiences_hash"),
+            }
+    return out
 
 
 def _prefixed(summary: dict) -> dict:
@@ -123,6 +137,9 @@ def evaluate(
     dask_address: str | None = None,
     parent_run_id: str | None = None,
 ) -> EvaluationArtifact:
+    """Stage 6: every method of ``evaluation.methods`` adapts on the same test cases (seen
+    situations and novel conditions, the same targets and planner seeds); paired tests, the
+    positive controls, plots and ``summary.json`` / ``results.md`` in the output directory."""
     ev = cfg.evaluation
     novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
     cases = sample_test_cases(cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.seed)
@@ -130,8 +147,8 @@ def evaluate(
     settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
     reality = cfg.reality.model()
     reality = None if reality.is_identity else reality
-    key = stage_key(
-        "tasks.evaluate",
+    key = task_key(
+        write_report,
         fleet.context,
         clusters,
         cases,
@@ -168,7 +185,7 @@ def evaluate(
                 reality,
                 cfg.seed,
             )
-            runs = cfg.stage_dir("runs", stage_key("tasks.adapt", jobs) + ".parquet")
+            runs = cfg.stage_dir("runs", task_key(run_robot_batch, jobs) + ".parquet")
             batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         write_parquet(actions, base / "actions.parquet")
@@ -178,8 +195,12 @@ def evaluate(
         summary = write_report(
             base / "actions.parquet", cfg.arena, baselines, ev.bootstrap, cfg.seed, base, variants
         )
-        summary = {**summary, "provenance": provenance(cfg)}
+        summary = {**summary, "provenance": provenance(cfg, models_used(models))}
         write_json(summary, base / "summary.json")
+        results_md = (
+            (base / "results.md").read_text() + "\n" + provenance_markdown(summary["provenance"])
+        )
+        write_text(results_md, base / "results.md")
         for name in (
             "summary.json",
             "results.md",
@@ -205,7 +226,15 @@ def evaluate(
                         for m, t in per_metric.items()
                     }
                 )
-        run.tags(summary["provenance"])
+        prov = summary["provenance"]
+        run.tags({k: v for k, v in prov.items() if k != "models"})
+        for name, m in prov.get("models", {}).items():
+            run.tags(
+                {
+                    f"model.{name}.n_experiences": m["n_experiences"],
+                    f"model.{name}.experiences_hash": m["experiences_hash"],
+                }
+            )
     print((base / "results.md").read_text())
     print(compare_with_committed(summary, cfg.name))
     return EvaluationArtifact(base, summary)

@@ -7,7 +7,7 @@ from prefect import flow
 from clusterte.config import ExperimentConfig
 from flows.tracking import mlflow_run
 from tasks.artifacts import Repertoire
-from tasks.caching import stage_key
+from tasks.caching import task_key
 from tasks.evolve import plot_qd_curves, run_map_elites, run_random_search
 
 
@@ -15,8 +15,10 @@ from tasks.evolve import plot_qd_curves, run_map_elites, run_random_search
 def evolve_repertoire(
     cfg: ExperimentConfig, dask_address: str | None = None, parent_run_id: str | None = None
 ) -> Repertoire:
+    """Stage 1: evolve the repertoire of walking policies with MAP-Elites in the design
+    simulator (and a random search on the same budget, the QD reference)."""
     sim = cfg.sim.settings()
-    key = stage_key("tasks.evolve", cfg.seed, sim, cfg.repertoire)
+    key = task_key(run_map_elites, cfg.seed, sim, cfg.repertoire)
     out = cfg.stage_dir("repertoire", key)
     with mlflow_run(cfg, "evolve", parent_run_id, sections=("seed", "sim", "repertoire")) as run:
         rep = run_map_elites(

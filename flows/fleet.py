@@ -13,6 +13,7 @@ from clusterte.adapt.episode import episode_summary
 from clusterte.archive import ExperienceArchive, OutcomeBounds, upload_fleet_steps
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, draw_situations, fleet_jobs
+from clusterte.methods import FLEET_METHODS
 from flows.tracking import mlflow_run
 from tasks.adapt import build_context, run_robot_batch
 from tasks.artifacts import (
@@ -23,7 +24,7 @@ from tasks.artifacts import (
     FleetArtifact,
     Repertoire,
 )
-from tasks.caching import stage_key
+from tasks.caching import task_key
 from tasks.common import save_figure, write_parquet
 
 
@@ -43,7 +44,7 @@ def adaptation_context(
         cfg.clustering.features,
         cfg.evaluation.intact_prior_weight,
     )
-    out = cfg.stage_dir("context", stage_key("tasks.adapt", *inputs)) / "context.npz"
+    out = cfg.stage_dir("context", task_key(build_context, *inputs)) / "context.npz"
     return build_context(*inputs, out)
 
 
@@ -77,30 +78,35 @@ def deploy_fleet(
     dask_address: str | None = None,
     parent_run_id: str | None = None,
     wave: int = 0,
+    previous: FleetArtifact | None = None,
 ) -> FleetArtifact:
     """Deploy wave ``wave`` of the fleet (``fleet.n_robots`` over ``fleet.waves`` waves).
 
-    Wave 0 adapts with ``fleet.agent``; a later wave with ``proposed`` on ``model``, the model
-    re-clustered after the previous wave. Every wave adds to the one archive of the fleet
-    experiment; each robot is a deployed robot of the ``reality:`` section (if any).
+    Wave 0 adapts with ``fleet.agent``; a later wave with ``fleet.wave_agent`` on ``model``,
+    the model re-clustered after ``previous`` (the wave before). Every wave adds to the one
+    archive of the fleet experiment; the artifact names the experiences of this wave and the
+    waves before (what the next re-clustering reads). Each robot is a deployed robot of the
+    ``reality:`` section (if any).
     """
     context = adaptation_context(cfg, repertoire, conditions, basis)
     world = cfg.world_distribution()
     fc = cfg.fleet
     if not 0 <= wave < fc.waves:
         raise ValueError(f"wave {wave} outside the fleet's {fc.waves} waves")
-    agent = fc.agent if wave == 0 else "proposed"
+    if (wave > 0) != (previous is not None):
+        raise ValueError(f"wave {wave} needs the wave before it exactly when wave > 0")
+    agent = fc.agent if wave == 0 else fc.wave_agent
     agent = agent if agent != "auto" else ("proposed" if model else "rte")
-    if agent == "proposed" and model is None:
+    if agent in FLEET_METHODS and model is None:
         raise ValueError(
-            f"wave {wave} adapts with 'proposed' but no cluster model was given: re-cluster "
+            f"wave {wave} adapts with {agent!r} but no cluster model was given: re-cluster "
             "first, or use fleet.agent 'rte' / 'auto'"
         )
     experiment = cfg.section_hash("seed", "sim", "reality", "arena", "mcts", "fleet")
     # One archive per fleet experiment; later waves (with a newer model) add to it under new
     # experience ids.
-    archive_root = cfg.stage_dir("archive", stage_key("tasks.adapt", context, experiment))
-    fleet_key = stage_key("tasks.adapt", context, experiment, model, wave)
+    archive_root = cfg.stage_dir("archive", task_key(run_robot_batch, context, experiment))
+    fleet_key = task_key(run_robot_batch, context, experiment, model, wave)
     base = cfg.stage_dir("fleet", fleet_key)
     per_wave = math.ceil(fc.n_robots / fc.waves)
     start, stop = wave * per_wave, min((wave + 1) * per_wave, fc.n_robots)
@@ -117,7 +123,7 @@ def deploy_fleet(
     task = TaskSettings.from_config(cfg.arena)
     duration = settings.policy_duration + settings.settle_duration
     with mlflow_run(cfg, "fleet", parent_run_id, sections=("fleet", "arena", "mcts")) as run:
-        batches = []
+        batches, wave_ids = [], []
         for b0 in range(0, len(truth), cfg.fleet.batch_size):
             jobs = fleet_jobs(
                 truth.iloc[b0 : b0 + cfg.fleet.batch_size],
@@ -131,6 +137,7 @@ def deploy_fleet(
                 str(model.model_dir) if model else None,
                 reality,
             )
+            wave_ids += [j.experience_id for j in jobs]
             batches.append(
                 run_robot_batch.submit(
                     jobs, base / f"batch-{b0:05d}.parquet", cfg.workers, dask_address
@@ -145,8 +152,15 @@ def deploy_fleet(
             )
             all_steps.append(steps)
         steps = pd.concat(all_steps, ignore_index=True)
+        experience_ids = (*(previous.experience_ids or ()), *wave_ids) if previous else wave_ids
         result = FleetArtifact(
-            archive_root, fleet_key, repertoire, context, base / "steps.parquet", 0
+            archive_root,
+            fleet_key,
+            repertoire,
+            context,
+            base / "steps.parquet",
+            len(experience_ids),
+            tuple(experience_ids),
         )
         write_parquet(truth_so_far, result.ground_truth)
         write_parquet(steps, result.steps)
@@ -170,6 +184,7 @@ def deploy_fleet(
         run.metrics(
             {
                 "robots": len(truth),
+                "experiences_so_far": result.n_experiences,
                 "archive_experiences": archive.n_experiences,
                 "mean_actions_per_target": mean_apt,
             }
@@ -180,6 +195,4 @@ def deploy_fleet(
         run.artifact(base / "robots.parquet")
         run.artifact(result.steps)
     print(per_robot.groupby("situation")[["actions_per_target", "success_rate"]].mean().to_string())
-    return FleetArtifact(
-        archive_root, fleet_key, repertoire, context, result.steps, archive.n_experiences
-    )
+    return result

@@ -1,6 +1,21 @@
 """The whole experiment, top to bottom: every stage is cached, so a rerun only does what changed.
 
 config -> repertoire -> condition outcomes -> basis -> fleet experiences -> clusters -> evaluation
+
+One name per stage (``--until``), and where it shows:
+
+========== ===================== ============ ================= ==========================
+stage      flow                  MLflow run   task module       output folder
+========== ===================== ============ ================= ==========================
+evolve     evolve-repertoire     evolve       tasks.evolve      repertoire/
+conditions evaluate-conditions   conditions   tasks.conditions  conditions/, reset_free/
+basis      fit-basis             basis        tasks.basis       basis/
+fleet      deploy-fleet          fleet        tasks.adapt       context/, archive/, fleet/
+recluster  recluster             recluster    tasks.recluster   models/
+evaluate   evaluate              evaluate     tasks.evaluate    evaluation/, runs/, oracle/
+========== ===================== ============ ================= ==========================
+
+(Stage 2 rolls the repertoire out in simulated conditions; stage 6 compares the methods.)
 """
 
 from __future__ import annotations
@@ -50,6 +65,8 @@ def pipeline(
     test_conditions: str | None = None,
     out_dir: str | None = None,
 ) -> PipelineResult:
+    """Run the experiment of ``config_path`` up to stage ``until`` (each stage cached on its
+    inputs and code); with ``fleet.waves`` > 1, stages 4 and 5 alternate once per wave."""
     if until not in STAGES:
         raise ValueError(f"unknown stage {until!r}; stages are {', '.join(STAGES)}")
     cfg = load_config(config_path)
@@ -74,13 +91,13 @@ def pipeline(
         save_pointer(pointer_path(cfg), fleet, clusters)
         waves = [fleet]
         for wave in range(1, cfg.fleet.waves):
-            # Wave k adapts with the model re-clustered after wave k - 1, then the archive
-            # (now holding every wave) is re-clustered again.
+            # Wave k adapts with the model re-clustered after wave k - 1; then the experiences
+            # of waves 0..k (not whatever the archive holds by now) are re-clustered.
             fleet = deploy_fleet(
-                cfg, rep, cond, basis, clusters, dask_address, run.run_id, wave=wave
+                cfg, rep, cond, basis, clusters, dask_address, run.run_id, wave, fleet
             )
             waves.append(fleet)
-            clusters = recluster(config_path, fleet, run.run_id)
+            clusters = recluster(config_path, fleet, run.run_id, init=clusters)
             save_pointer(pointer_path(cfg), fleet, clusters)
         for wave, f in enumerate(waves):  # the collaborative-learning curve over time
             run.metrics({"fleet.wave_actions_per_target": wave_actions_per_target(f)}, step=wave)

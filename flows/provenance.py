@@ -30,12 +30,40 @@ def git_commit(repo: Path = REPO) -> str:
     return head + ("+dirty" if dirty else "")
 
 
-def provenance(cfg: ExperimentConfig) -> dict:
-    return {
+def provenance(cfg: ExperimentConfig, models: dict | None = None) -> dict:
+    """Commit and config of a result; ``models``: per cluster model used (by name), what it was
+    fitted on (``model_dir``, ``n_experiences``, ``experiences_hash``)."""
+    out = {
         "commit": git_commit(),
         "config": cfg.name,
         "config_hash": cfg.section_hash(*ExperimentConfig.model_fields.keys() - {"source"}),
     }
+    if models:
+        out["models"] = models
+    return out
+
+
+def provenance_markdown(prov: dict) -> str:
+    """The provenance as a Markdown section (the end of ``results.md``)."""
+    lines = [
+        "## Provenance",
+        "",
+        f"Commit `{prov.get('commit')}`, config `{prov.get('config')}` "
+        f"(hash `{prov.get('config_hash')}`).",
+    ]
+    models = prov.get("models") or {}
+    if models:
+        lines += [
+            "",
+            "| model | fitted on (experiences) | experiences' content hash | directory |",
+            "|---|---:|---|---|",
+        ]
+        for name, m in models.items():
+            lines.append(
+                f"| {name} | {m.get('n_experiences', '?')} | `{m.get('experiences_hash') or '?'}` "
+                f"| `{m.get('model_dir')}` |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def _flat(obj, prefix: str = "") -> dict:

@@ -1,7 +1,9 @@
-"""Stage 5: re-cluster every archived experience (Dirichlet process), version and register it.
+"""Stage 5: re-cluster the archived experiences (Dirichlet process), version and register it.
 
-Runs inside the pipeline and as a scheduled deployment (prefect.yaml): with no new experiences
-since the newest model of the same archive and clustering settings it logs a skip and exits.
+Runs inside the pipeline, after each fleet wave, on exactly the experiences of the waves so far
+(a rerun finds the version fitted on them); and as a scheduled deployment (prefect.yaml) on the
+whole archive: with no new experiences since the newest model of the same archive and
+clustering settings it logs a skip and exits.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from clusterte.priors import ClusterModel
 from clusterte.reclustering import cluster_scores, subcluster_purity
 from flows.tracking import mlflow_run
 from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
-from tasks.caching import stage_key
+from tasks.caching import task_key
 from tasks.recluster import recluster_task, score_clusters
 
 CURRENT = "current"
@@ -33,8 +35,8 @@ def pointer_path(cfg: ExperimentConfig) -> Path:
 
 def model_store_root(cfg: ExperimentConfig, fleet: FleetArtifact) -> Path:
     """One model store per archive and clustering setting (and the code that clusters)."""
-    return fleet.models_root / stage_key(
-        "tasks.recluster", fleet.archive_root.name, fleet.context, cfg.clustering, cfg.seed
+    return fleet.models_root / task_key(
+        recluster_task, fleet.archive_root.name, fleet.context, cfg.clustering, cfg.seed
     )
 
 
@@ -102,8 +104,15 @@ def log_extensions(run, model: ClusterModel, ground_truth: Path) -> None:
 
 @flow(name="recluster", log_prints=True)
 def recluster(
-    config_path: str, fleet: FleetArtifact | None = None, parent_run_id: str | None = None
+    config_path: str,
+    fleet: FleetArtifact | None = None,
+    parent_run_id: str | None = None,
+    init: ClusterArtifact | None = None,
 ) -> ClusterArtifact:
+    """Re-cluster ``fleet``'s experiences (none given: the config's whole current archive, as
+    the scheduled deployment does) into a new model version, score it against the hidden
+    situations and register it in MLflow (alias ``current``). ``init``: the model re-clustered
+    after the wave before (the warm start); the deployment warm-starts from the newest."""
     cfg = load_config(config_path)
     if fleet is None:
         pointer = pointer_path(cfg)
@@ -114,7 +123,7 @@ def recluster(
         fleet = load_pointer(pointer)
     with mlflow_run(cfg, "recluster", parent_run_id, sections=("clustering",)) as run:
         model, trace, seconds = recluster_task(
-            fleet, cfg.clustering, cfg.seed, model_store_root(cfg, fleet)
+            fleet, cfg.clustering, cfg.seed, model_store_root(cfg, fleet), init
         )
         run.metrics(
             {
@@ -124,7 +133,10 @@ def recluster(
             }
         )
         if model.skipped:
-            print(f"no new experiences: model {model.model_dir} is current")
+            print(
+                f"model {model.model_dir} was fitted on these {model.n_experiences} "
+                "experiences: reused"
+            )
             return model
         for rec in trace:
             run.metrics(
@@ -165,4 +177,5 @@ def recluster(
         model.n_experiences,
         model.n_clusters,
         {**scores, "registered_version": version},
+        model.experiences_hash,
     )

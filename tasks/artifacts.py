@@ -8,7 +8,7 @@ it, so no path is spelled out twice and no id is parsed back out of a string. Ev
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -107,7 +107,12 @@ class ContextArtifact:
 
 @dataclass(frozen=True)
 class FleetArtifact:
-    """The fleet's experience archive, its hidden situations (scoring only) and its episodes."""
+    """The fleet's experience archive, its hidden situations (scoring only) and its episodes.
+
+    ``experience_ids``: the experiences of this fleet wave and the waves before it, the archive
+    as it was after this wave; what the re-clustering after it reads. None: the whole archive,
+    whatever it holds now (the scheduled re-clustering).
+    """
 
     archive_root: Path
     key: str
@@ -115,6 +120,7 @@ class FleetArtifact:
     context: ContextArtifact
     steps: Path
     n_experiences: int
+    experience_ids: tuple[str, ...] | None = field(default=None, repr=False)
 
     @property
     def ground_truth(self) -> Path:
@@ -148,6 +154,9 @@ class FleetArtifact:
             context=ContextArtifact(Path(data["context"]["path"]), data["context"]["key"]),
             steps=Path(data["steps"]),
             n_experiences=int(data["n_experiences"]),
+            experience_ids=None
+            if data.get("experience_ids") is None
+            else tuple(data["experience_ids"]),
         )
 
 
@@ -161,6 +170,7 @@ class ClusterArtifact:
     n_experiences: int
     n_clusters: int
     scores: dict = field(default_factory=dict, compare=False, hash=False)
+    experiences_hash: str = ""  # content hash of the experiences it was fitted on
 
     def cache_token(self) -> str:
         # The directory is unique per (store, version) and versions are immutable.
@@ -187,4 +197,7 @@ def save_pointer(path: Path, fleet: FleetArtifact, model: ClusterArtifact | None
 
 
 def load_pointer(path: Path) -> FleetArtifact:
-    return FleetArtifact.from_json(json.loads(Path(path).read_text())["fleet"])
+    """The config's current archive, as a fleet that names no experiences: the scheduled
+    re-clustering reads everything the archive holds (field uploads too)."""
+    fleet = FleetArtifact.from_json(json.loads(Path(path).read_text())["fleet"])
+    return replace(fleet, experience_ids=None)

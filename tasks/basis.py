@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 from prefect import task
 
-from clusterte.basis import DIMS, Basis, fit_basis, reconstruction_error
+from clusterte.basis import DIMS, Basis, fit_basis, projection_error
 from clusterte.condition_outcomes import outcome_tensor
 from clusterte.plotting import plt
 from tasks.artifacts import BasisArtifact, ConditionOutcomes
@@ -53,14 +53,14 @@ def fit_basis_task(
     if held:
         H, _ = outcome_tensor(table, held, len(rep))
         hvalid = np.isfinite(H).all(axis=2)
-        curve = reconstruction_error(full, H, hvalid)
+        curve = projection_error(full, H, hvalid)
         write_parquet(
             pd.DataFrame(curve, columns=list(DIMS)).rename_axis("rank").reset_index(),
             out / "heldout_error.parquet",
         )
         # The curve uses the full-rank basis; the error at the chosen rank is the saved basis's own
         # (its vectors differ where missing rollouts were imputed at rank r).
-        at_rank = reconstruction_error(basis, H, hvalid)[basis.rank]
+        at_rank = projection_error(basis, H, hvalid)[basis.rank]
         summary["heldout_error_at_rank"] = {d: float(at_rank[i]) for i, d in enumerate(DIMS)}
         summary["heldout_error_curve"] = curve.tolist()
         summary["heldout_rmse_intact"] = {
@@ -70,11 +70,6 @@ def fit_basis_task(
     save_figure(_scree(full, basis.rank, summary.get("heldout_error_curve")), out / "scree.png")
     write_json(summary, out / "summary.json")
     return BasisArtifact(out, out.name, basis.rank, summary)
-
-
-def load_basis(artifact: BasisArtifact) -> Basis:
-    with np.load(artifact.path) as z:
-        return Basis.from_arrays(z)
 
 
 def _scree(full: Basis, rank: int, heldout_curve):

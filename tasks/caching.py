@@ -174,6 +174,14 @@ def stage_key(module: str, *parts: Any) -> str:
     return content_key(code_hash(module), *parts)
 
 
+def task_key(task: Any, *parts: Any) -> str:
+    """The content key of what ``task`` (a Prefect task) computes from ``parts``: the inputs and
+    the code the task runs (its module's closure), as :class:`StageCache` keys the task itself.
+    Flows name their output directories with it, so the key belongs to the task, not to a
+    module name spelled out in the flow."""
+    return stage_key(task.fn.__module__, *parts)
+
+
 @dataclasses.dataclass
 class StageCache(CachePolicy):
     """Prefect cache policy: the task's inputs (minus ``exclude``) and its module's code.

@@ -30,10 +30,6 @@ def write_npz(path: Path | str, **arrays: np.ndarray) -> Path:
     return _atomic(path, lambda fh: np.savez(fh, **arrays))
 
 
-def write_npy(array: np.ndarray, path: Path | str) -> Path:
-    return _atomic(path, lambda fh: np.save(fh, array))
-
-
 def save_figure(fig, path: Path | str) -> Path:
     import matplotlib.pyplot as plt
 
@@ -42,5 +38,5 @@ def save_figure(fig, path: Path | str) -> Path:
     return out
 
 
-def read_json(path: Path | str) -> dict:
-    return json.loads(Path(path).read_text())
+def write_text(text: str, path: Path | str) -> Path:
+    return _atomic(path, lambda fh: fh.write(text.encode()))

@@ -12,13 +12,13 @@ from prefect import task
 
 from clusterte import report
 from clusterte.adapt.context import AdaptationContext, OraclePrior
-from clusterte.archive import ExperienceArchive
 from clusterte.condition_outcomes import DIMS
 from clusterte.reclustering import cluster_experiences
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
 from tasks.common import save_figure, write_json, write_parquet
 from tasks.conditions import read_reset_free
+from tasks.recluster import FIT_RECORD, experiences_digest, read_experiences
 
 if TYPE_CHECKING:
     from clusterte.config import ArenaConfig, ClusteringConfig
@@ -54,11 +54,9 @@ def fraction_model(
     fraction: float,
     out_dir: Path,
 ) -> Path | None:
-    """A cluster model fitted on the first ``fraction`` of the archive's experiences (robot order)."""
-    archive = ExperienceArchive(
-        fleet.archive_root, fleet.repertoire.repertoire_id, fleet.repertoire.n_policies
-    )
-    experiences = archive.experiences()
+    """A cluster model fitted on the first ``fraction`` of the fleet's experiences (robot order),
+    with its fit record (``fit.json``: experience count and content hash)."""
+    experiences, records = read_experiences(fleet)
     n = math.ceil(fraction * len(experiences))
     if n == 0:
         return None
@@ -67,6 +65,9 @@ def fraction_model(
         experiences[:n], ctx, clustering, seed, repertoire_id=fleet.repertoire.repertoire_id
     )
     model.save(out_dir)
+    used = records[records["experience_id"].isin({e[0] for e in experiences[:n]})]
+    record = {"experiences_hash": experiences_digest(used), "n_experiences": n}
+    write_json(record, Path(out_dir) / FIT_RECORD)
     return Path(out_dir)
 
 

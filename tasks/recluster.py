@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,6 +21,8 @@ from clusterte.reclustering import (
     cluster_experiences,
     cluster_scores,
     extend_model,
+    robot_order,
+    robot_seed_keys,
     subcluster_table,
 )
 from tasks.artifacts import ClusterArtifact, FleetArtifact
@@ -28,39 +32,103 @@ if TYPE_CHECKING:
     from clusterte.config import ClusteringConfig
 
 
+FIT_RECORD = "fit.json"
+"""In a model directory: what the model was fitted on (experience count and content hash)."""
+
+
 def open_archive(fleet: FleetArtifact) -> ExperienceArchive:
     return ExperienceArchive(
         fleet.archive_root, fleet.repertoire.repertoire_id, fleet.repertoire.n_policies
     )
 
 
+def read_experiences(
+    fleet: FleetArtifact,
+) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], pd.DataFrame]:
+    """The experiences ``fleet`` names (all archived ones if it names none), in robot order.
+
+    Returns
+    -------
+    experiences : ``[(experience_id, policy_ids (n,), outcomes (n, 3))]`` sorted by (robot id,
+        ordinal), see :func:`clusterte.reclustering.robot_order`.
+    records : their archive records (experience_id, robot_id, upload_batch, hash, n_steps,
+        ordinal), see :meth:`clusterte.archive.ExperienceArchive.records`.
+    """
+    archive = open_archive(fleet)
+    records = archive.records()
+    ids = fleet.experience_ids
+    if ids is not None:
+        records = records[records["experience_id"].isin(set(ids))].reset_index(drop=True)
+    experiences = archive.experiences(ids)
+    return robot_order(experiences, records), records
+
+
+def experiences_digest(records: pd.DataFrame) -> str:
+    """Content hash of a set of archived experiences (their ids and content hashes)."""
+    pairs = sorted(zip(records["experience_id"], records["hash"], strict=True))
+    return hashlib.sha256(json.dumps(pairs).encode()).hexdigest()[:16]
+
+
+def fit_record(model_dir: Path) -> dict:
+    """What the model in ``model_dir`` was fitted on (``{}`` for a model from before records)."""
+    path = Path(model_dir) / FIT_RECORD
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _key_of(model_dir: Path | None) -> str | None:
+    if model_dir is None:
+        return None
+    return fit_record(model_dir).get("fit_key") or Path(model_dir).name
+
+
 @task(name="gibbs-recluster")
 def recluster_task(
-    fleet: FleetArtifact, clustering: ClusteringConfig, seed: int, store_root: Path
+    fleet: FleetArtifact,
+    clustering: ClusteringConfig,
+    seed: int,
+    store_root: Path,
+    init: ClusterArtifact | None = None,
 ) -> tuple[ClusterArtifact, list[dict], float]:
-    """Cluster every archived experience into a new version of the store at ``store_root``.
+    """Cluster ``fleet``'s experiences into a version of the store at ``store_root``.
 
-    Warm-starts from the store's newest model; skips (returns that model) if no experience
-    arrived since. A store holds the models of one archive and one clustering setting, so a
-    changed setting starts a new store instead of reusing a stale model.
+    A fleet wave of the pipeline names its experiences (those of the waves up to it): the model
+    is a function of them and of ``init`` (the model re-clustered after the wave before, the
+    warm start), and a version fitted on exactly these is reused. A fleet that names none (the
+    scheduled deployment) takes the whole archive, warm-starts from the store's newest model and
+    skips (returns that model) if no experience arrived since. A store holds the models of one
+    archive and one clustering setting, so a changed setting starts a new store.
     """
     logger = get_run_logger()
     store = ModelStore(store_root)
-    experiences = open_archive(fleet).experiences()
-    previous_dir = store.latest()
-    previous = ClusterModel.load(previous_dir) if previous_dir else None
-    ids = [e[0] for e in experiences]
-    if previous is not None and set(previous.experience_ids) == set(ids):
-        logger.info("no new experiences since %s: skipping", previous_dir.name)
-        artifact = ClusterArtifact(
-            previous_dir, store.version_of(previous_dir), True, len(ids), previous.n_clusters
-        )
-        return artifact, [], 0.0
+    experiences, records = read_experiences(fleet)
     if not experiences:
         raise ValueError(
             f"the archive {fleet.archive_root} holds no experiences: deploy the fleet first"
         )
+    ids = [e[0] for e in experiences]
+    digest = experiences_digest(records)
+    whole_archive = fleet.experience_ids is None
+    previous_dir = store.latest() if whole_archive else (init.model_dir if init else None)
+    previous = ClusterModel.load(previous_dir) if previous_dir else None
+    fit_key = hashlib.sha256(json.dumps([digest, _key_of(previous_dir)]).encode()).hexdigest()[:16]
+    found = store.find(fit_key)
+    unchanged = previous is not None and set(previous.experience_ids) == set(ids)
+    if found is None and whole_archive and unchanged:
+        found = store.version_of(previous_dir), previous_dir
+    if found is not None:
+        version, model_dir = found
+        logger.info("model %s was fitted on these %d experiences: reused", model_dir, len(ids))
+        artifact = ClusterArtifact(
+            model_dir,
+            version,
+            True,
+            len(ids),
+            ClusterModel.load(model_dir).n_clusters,
+            experiences_hash=fit_record(model_dir).get("experiences_hash", ""),
+        )
+        return artifact, [], 0.0
     ctx = AdaptationContext.load(fleet.context.path)
+    seed_keys = robot_seed_keys(records)
     t0 = time.perf_counter()
 
     def progress(rec: dict) -> None:
@@ -72,17 +140,15 @@ def recluster_task(
             rec.get("seconds", float("nan")),
         )
 
+    inputs = (experiences, ctx, clustering, seed)
     model, trace = cluster_experiences(
-        experiences,
-        ctx,
-        clustering,
-        seed,
+        *inputs,
         init=previous,
         progress=progress,
         repertoire_id=fleet.repertoire.repertoire_id,
         feature_spec={"kind": ctx.features_kind},
     )
-    extend_model(model, experiences, ctx, clustering, seed, init=previous, progress=progress)
+    extend_model(model, *inputs, init=previous, progress=progress, seed_keys=seed_keys)
     if model.finetuned is not None:
         fit = model.finetuned.basis_fit or {}
         logger.info(
@@ -94,22 +160,29 @@ def recluster_task(
         )
     if model.subclusters:
         logger.info("%d sub-clusters in %d clusters", len(model.subclusters), model.n_clusters)
+    record = {
+        "fit_key": fit_key,
+        "experiences_hash": digest,
+        "n_experiences": len(ids),
+        "init": None if previous_dir is None else Path(previous_dir).name,
+        "scope": "archive" if whole_archive else "fleet waves",
+    }
 
     def write(directory: Path) -> None:
         model.save(directory)
         write_parquet(pd.DataFrame(trace), directory / "trace.parquet")
         trace_plot(trace, directory / "trace.png")
+        write_json(record, directory / FIT_RECORD)
 
-    version, out = store.save(write)
+    version, out = store.save(write, key=fit_key)
     seconds = time.perf_counter() - t0
     scalar_trace = [
         {k: v for k, v in t.items() if isinstance(v, int | float | str | None)} for t in trace
     ]
-    return (
-        ClusterArtifact(out, version, False, len(ids), model.n_clusters),
-        scalar_trace,
-        seconds,
+    artifact = ClusterArtifact(
+        out, version, False, len(ids), model.n_clusters, experiences_hash=digest
     )
+    return artifact, scalar_trace, seconds
 
 
 @task(name="score-clusters")

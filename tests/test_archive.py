@@ -746,3 +746,24 @@ def test_upload_fleet_steps_keeps_flips_and_drops_only_nonfinite_steps(tmp_path)
     nan = steps.assign(dx=np.nan)
     nothing = upload_fleet_steps(ours, nan, "fleet-batch0002", 2.0)
     assert (nothing.n_rows, nothing.file, nothing.added) == (0, None, ())
+
+
+def test_records_follow_ingest_order_and_experiences_can_be_selected(archived, upload):
+    arch, _ = archived
+    arch.append(upload, "b2")
+    rec = arch.records()
+    assert list(rec["upload_batch"]) == ["b1"] * 4 + ["b2"] * 3
+    assert list(rec["experience_id"][:4]) == [f"old-{i:03d}" for i in range(4)]
+    # robot-0 ran old-000, old-003, then new-000: its ordinals in ingest order.
+    robot0 = rec[rec["robot_id"] == "robot-0"]
+    assert list(robot0["experience_id"]) == ["old-000", "old-003", "new-000"]
+    assert list(robot0["ordinal"]) == [0, 1, 2]
+    assert rec["hash"].str.len().min() > 0 and (rec["n_steps"] > 0).all()
+    chosen = arch.experiences(["new-001", "old-002"])
+    assert [e[0] for e in chosen] == ["new-001", "old-002"]
+    full = dict((e[0], e) for e in arch.experiences())
+    np.testing.assert_array_equal(chosen[0][2], full["new-001"][2])
+    with pytest.raises(KeyError, match="not in the archive"):
+        arch.experiences(["old-000", "nowhere"])
+    empty = ExperienceArchive(arch.root.parent / "empty", REP, K).records()
+    assert len(empty) == 0 and "ordinal" in empty.columns

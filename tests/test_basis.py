@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clusterte.basis import choose_rank, fit_basis, reconstruction_error
+from clusterte.basis import choose_rank, fit_basis, projection_error
 
 
 def low_rank(M=20, K=150, r=3, noise=0.01, seed=0):
@@ -53,7 +53,7 @@ def test_heldout_error_falls_with_rank():
     outcomes, intact, _ = low_rank(M=25)
     train, held = outcomes[:20], outcomes[20:]
     basis = fit_basis(train, np.ones(train.shape[:2], bool), intact, rank=6)
-    err = reconstruction_error(basis, held, np.ones(held.shape[:2], bool))
+    err = projection_error(basis, held, np.ones(held.shape[:2], bool))
     assert err[0] == pytest.approx(1.0)
     assert np.all(err[3] < 0.01) and np.all(np.diff(err[:4], axis=0) < 0)
 

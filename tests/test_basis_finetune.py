@@ -266,3 +266,20 @@ def test_to_json_is_strict_json(shifted):
     kept = finetune_basis(intact, V0, experiences, penalties=(1e6,))
     summary = json.loads(json.dumps(kept.to_json(), allow_nan=False))
     assert summary["svd_kept"] is True and summary["penalty"] is None
+
+
+def test_seed_keys_make_the_result_independent_of_experience_ids():
+    """Regression (#21): splits were seeded by experience id, which carries a code hash."""
+    intact, V0, _, exps = synthetic(n_experiences=24, seed=5)
+    keys = {eid: 1000 + k for k, (eid, _, _) in enumerate(exps)}
+    renamed = [(f"{eid}-epOTHER", p, y) for eid, p, y in exps]
+    renamed_keys = {f"{eid}-epOTHER": k for eid, k in keys.items()}
+    a = finetune_basis(intact, V0, exps, iterations=3, seed_keys=keys)
+    b = finetune_basis(intact, V0, renamed, iterations=3, seed_keys=renamed_keys)
+    np.testing.assert_array_equal(a.vectors, b.vectors)
+    assert a.to_json() == b.to_json()
+    # Without keys the ids seed the splits: the same data under other ids is split otherwise.
+    c = finetune_basis(intact, V0, renamed, iterations=3)
+    assert c.to_json() != a.to_json()
+    with pytest.raises(ValueError, match="no key for experience"):
+        finetune_basis(intact, V0, exps, iterations=3, seed_keys={})

@@ -86,3 +86,19 @@ def test_variant_methods_need_their_clustering_options():
         clustering={"subclusters": {"enabled": True}, "finetune": {"enabled": True}},
     )
     assert cfg.clustering.finetune.penalties
+
+
+def test_waves_adapt_with_any_fleet_method_that_has_its_options():
+    from pydantic import ValidationError
+
+    from clusterte.config import ExperimentConfig
+
+    fleet = {"n_robots": 8, "waves": 2, "wave_agent": "proposed_sub"}
+    with pytest.raises(ValueError, match="fleet.wave_agent is proposed_sub: set clustering.sub"):
+        ExperimentConfig(name="x", fleet=fleet)
+    cfg = ExperimentConfig(name="x", fleet=fleet, clustering={"subclusters": {"enabled": True}})
+    assert cfg.fleet.wave_agent == "proposed_sub"
+    with pytest.raises(ValidationError, match="wave_agent"):
+        ExperimentConfig(name="x", fleet={**fleet, "wave_agent": "rte"})
+    # One wave never uses it: no options needed.
+    assert ExperimentConfig(name="x", fleet={**fleet, "waves": 1}).fleet.waves == 1

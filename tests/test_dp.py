@@ -193,3 +193,31 @@ def test_wrongly_merged_or_split_start_is_repaired(problem):
     model2, trace2 = run(problem, init=split, cfg={"sweeps": 3, "burn_in": 0})
     assert adjusted_rand_score(truth, model2.assignment()) == 1.0
     assert all("splits" in r and "merges" in r for r in trace + trace2)
+
+
+def test_seed_keys_follow_robots_and_ordinals_not_experience_ids():
+    import pandas as pd
+
+    from clusterte.reclustering import robot_order, robot_seed_keys
+    from clusterte.seeding import experience_key
+
+    records = pd.DataFrame(
+        {
+            "experience_id": ["robot-00002-epAAAA", "robot-00001-epBBBB", "robot-00001-epCCCC"],
+            "robot_id": ["robot-00002", "robot-00001", "robot-00001"],
+            "ordinal": [0, 0, 1],
+        }
+    )
+    keys = robot_seed_keys(records)
+    assert keys["robot-00001-epCCCC"] == experience_key("robot-00001", 1)
+    assert len(set(keys.values())) == 3
+    renamed = records.assign(experience_id=["x", "y", "z"])
+    assert sorted(robot_seed_keys(renamed).values()) == sorted(keys.values())
+    exps = [(e, None, None) for e in records["experience_id"]]
+    assert [e[0] for e in robot_order(exps, records)] == [
+        "robot-00001-epBBBB",
+        "robot-00001-epCCCC",
+        "robot-00002-epAAAA",
+    ]
+    with pytest.raises(ValueError, match="ordinal"):
+        experience_key("robot-00001", -1)

@@ -67,6 +67,19 @@ def test_save_versions_latest(tmp_path):
     assert only_versions_and_latest(store.root)
 
 
+def test_a_save_under_a_known_key_returns_that_version(tmp_path):
+    """Two fits of the same inputs (a rerun, or two processes at once) agree on one version."""
+    store = ModelStore(tmp_path / "models")
+    v1, p1 = store.save(writer("a"), key="inputs-1")
+    assert store.find("inputs-1") == (1, p1) and store.find("other") is None
+    store.save(writer("b"))  # no key: always a new version
+    assert store.save(writer("c"), key="inputs-1") == (1, p1)
+    assert tag_of(p1) == "a" and store.versions() == [1, 2] and store.latest_version() == 2
+    v3, _ = store.save(writer("d"), key="inputs-2")
+    assert v3 == 3 and store.find("inputs-2")[0] == 3
+    assert only_versions_and_latest(store.root)
+
+
 def test_writer_without_marker_saves_nothing(tmp_path):
     store = ModelStore(tmp_path / "models")
     store.save(writer("a"))

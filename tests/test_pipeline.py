@@ -284,11 +284,21 @@ def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, s
     cfg = load_config(variant(smoke_config, "smoke_waves", fleet={"waves": 2}))
     n = cfg.fleet.n_robots
     second = deploy_fleet(
-        cfg, results.repertoire, results.conditions, results.basis, results.clusters, wave=1
+        cfg,
+        results.repertoire,
+        results.conditions,
+        results.basis,
+        results.clusters,
+        wave=1,
+        previous=results.fleet,
     )
     steps = pd.read_parquet(second.steps)
     assert set(steps["method"]) == {"proposed"}
     assert sorted(steps["robot_id"].unique()) == [f"robot-{k:05d}" for k in range(n // 2, n)]
+    # The wave names the experiences before it and its own: what the re-clustering reads.
+    before = results.fleet.experience_ids
+    assert second.experience_ids[: len(before)] == before
+    assert sorted(second.experience_ids[len(before) :]) == sorted(steps["experience_id"].unique())
     truth = pd.read_parquet(second.ground_truth)  # every robot deployed so far
     assert list(truth["robot_id"]) == [f"robot-{k:05d}" for k in range(n)]
     assert np.isfinite(wave_actions_per_target(second))
@@ -296,6 +306,72 @@ def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, s
     assert png.stat().st_size > 1000
     assert set(pd.read_parquet(png.with_suffix(".parquet"))["wave"]) == {0, 1}
     with pytest.raises(ValueError, match="no cluster model"):
+        deploy_fleet(
+            cfg,
+            results.repertoire,
+            results.conditions,
+            results.basis,
+            None,
+            wave=1,
+            previous=results.fleet,
+        )
+    with pytest.raises(ValueError, match="the wave before"):
         deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, None, wave=1)
     with pytest.raises(ValueError, match="outside the fleet's 2 waves"):
         deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, wave=2)
+
+
+def test_multi_wave_reruns_reproduce_and_only_the_schedule_sees_a_field_upload(
+    first_run, smoke_config
+):
+    """Regression (#21): a rerun of a 2-wave config re-deployed wave 2 with the model fitted after
+    the *last* wave and grew the archive (6 experiences, then 9). Each wave's re-clustering now
+    reads the experiences of the waves so far: a rerun hits every cache, the archive keeps its
+    experiences and the summary is identical; a later field upload is seen only by the scheduled
+    re-clustering, which reads the whole archive."""
+    from clusterte.archive import ExperienceArchive
+    from flows.cli import main
+    from flows.pipeline import pipeline
+    from flows.recluster import recluster
+
+    data = yaml.safe_load(Path(smoke_config).read_text())
+    data["name"] = "smoke_two_waves"
+    data["fleet"] = {**data["fleet"], "n_robots": 4, "batch_size": 2, "waves": 2}
+    data["evaluation"] = {**data["evaluation"], "novel": None, "n_seen": 1}
+    data["evaluation"]["methods"] = ["rte", "proposed", "proposed_sub"]
+    config = Path(smoke_config).with_name("smoke_two_waves.yaml")
+    config.write_text(yaml.safe_dump(data))
+
+    def archive_of(res) -> ExperienceArchive:
+        rep = res.fleet.repertoire
+        return ExperienceArchive(res.fleet.archive_root, rep.repertoire_id, rep.n_policies)
+
+    first = pipeline(str(config))
+    ids = archive_of(first).experience_ids()
+    assert len(ids) == 4 and sorted(first.fleet.experience_ids) == ids
+    second = pipeline(str(config))
+    assert archive_of(second).experience_ids() == ids
+    assert second.clusters.skipped and second.clusters.model_dir == first.clusters.model_dir
+    assert second.evaluation.summary["methods"] == first.evaluation.summary["methods"]
+    assert second.evaluation.summary["tests"] == first.evaluation.summary["tests"]
+    prov = second.evaluation.summary["provenance"]["models"]["fleet fraction 1"]
+    assert prov["n_experiences"] == 4 and prov["experiences_hash"]
+    assert "## Provenance" in (second.evaluation.out_dir / "results.md").read_text()
+
+    # A field robot uploads one more episode through the CLI (another robot, its own batch).
+    rows = archive_of(first).read()
+    extra = rows[rows["experience_id"] == ids[0]].assign(
+        robot_id="field-01", experience_id="field-01-ep0", upload_batch="field-upload-1"
+    )
+    upload = config.with_name("field-upload.parquet")
+    extra.to_parquet(upload, index=False)
+    assert main(["archive", "ingest", str(upload), "--config", str(config)]) == 0
+    assert len(archive_of(first).experience_ids()) == 5
+
+    third = pipeline(str(config))  # the waves' re-clusterings do not see it
+    assert third.clusters.skipped and third.clusters.model_dir == first.clusters.model_dir
+    assert third.evaluation.summary["methods"] == first.evaluation.summary["methods"]
+    scheduled = recluster(str(config))  # the scheduled deployment reads the whole archive
+    assert not scheduled.skipped and scheduled.n_experiences == 5
+    assert scheduled.version > first.clusters.version
+    assert recluster(str(config)).skipped

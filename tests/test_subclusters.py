@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -274,3 +276,29 @@ def test_subcluster_table_purity_and_plot(two_level):
     wrong = truth.assign(situation=rng.choice(["s0", "s1", "s2"], len(truth)))
     assert subcluster_purity(model, wrong) < 0.9
     assert subcluster_plot(table).axes
+
+
+def test_seed_keys_make_subclusters_independent_of_experience_ids(two_level):
+    """Regression (#21): the pooled-member order was seeded by experience id (a code hash)."""
+    prob, model = two_level
+    config = SubclusterConfig(alpha=1.0, sweeps=2, max_pooled=3, seed=0)
+    keys = {e.id: 7 * k for k, e in enumerate(prob.experiences)}
+    rename = {e.id: f"{e.id}-epOTHER" for e in prob.experiences}
+    renamed_exps = [Experience(rename[e.id], e.policy_ids, e.outcomes) for e in prob.experiences]
+    renamed_model = copy.deepcopy(model)
+    renamed_model.experience_ids = [rename[i] for i in model.experience_ids]
+    for cluster in renamed_model.clusters:
+        cluster.members = tuple(rename[m] for m in cluster.members)
+    args = (prob.features, prob.intact, prob.vectors, config)
+    a = fit_subclusters(model, prob.experiences, *args, seed_keys=keys)
+    b = fit_subclusters(
+        renamed_model,
+        renamed_exps,
+        *args,
+        seed_keys={rename[i]: k for i, k in keys.items()},
+    )
+    assert [tuple(rename[m] for m in s.members) for s in a] == [s.members for s in b]
+    assert [tuple(rename[m] for m in s.pooled_members) for s in a] == [s.pooled_members for s in b]
+    for sa, sb in zip(a, b, strict=True):
+        np.testing.assert_array_equal(sa.pooled.mean, sb.pooled.mean)
+        assert sa.weight == sb.weight

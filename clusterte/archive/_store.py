@@ -648,12 +648,25 @@ class ExperienceArchive:
         """All archived rows (or only ``columns``), sorted by (experience_id, step)."""
         return self._table(columns).to_pandas()
 
-    def experiences(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    def experiences(
+        self, ids: Iterable[str] | None = None
+    ) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """``[(experience_id, policy_ids (n,) int64, outcomes (n, 3) float64)]`` in step order.
 
         Sorted by experience_id. The arrays are views into one contiguous block per call.
+        ``ids``: only these experiences (every one must be archived), e.g. those of the fleet
+        waves a re-clustering may see; None: all.
         """
         t = self._table(["experience_id", "policy_id", *OUTCOME_COLUMNS]).combine_chunks()
+        if ids is not None:
+            wanted = sorted(set(ids))
+            missing = sorted(set(wanted) - set(self._manifest()["experiences"]))
+            if missing:
+                raise KeyError(
+                    f"{len(missing)} experience(s) not in the archive {self.root}, e.g. "
+                    f"{missing[:3]}: was it deleted or is this another archive?"
+                )
+            t = t.filter(pc.is_in(t.column("experience_id"), pa.array(wanted, pa.string())))
         n = t.num_rows
         if n == 0:
             return []
@@ -665,6 +678,35 @@ class ExperienceArchive:
         pids = t.column("policy_id").to_numpy().astype(np.int64)
         outcomes = np.column_stack([t.column(c).to_numpy() for c in OUTCOME_COLUMNS])
         return list(zip(ids, np.split(pids, bounds), np.split(outcomes, bounds), strict=True))
+
+    def records(self) -> pd.DataFrame:
+        """One row per archived experience, in ingest order (from the manifest, no data read).
+
+        Returns
+        -------
+        DataFrame with columns experience_id, robot_id, upload_batch, hash (its content hash),
+        n_steps, ordinal (the experience's index among its robot's experiences, ingest order:
+        parts in commit order, experience ids in order within a part).
+        """
+        m = self._manifest()
+        order = {p["file"]: i for i, p in enumerate(m["parts"])}
+        rows = [
+            {
+                "experience_id": eid,
+                "robot_id": e["robot_id"],
+                "upload_batch": e["upload_batch"],
+                "hash": e["hash"],
+                "n_steps": int(e["n_steps"]),
+                "_part": order.get(e["file"], len(order)),
+            }
+            for eid, e in m["experiences"].items()
+        ]
+        columns = ["experience_id", "robot_id", "upload_batch", "hash", "n_steps"]
+        if not rows:
+            return pd.DataFrame({**{c: [] for c in columns}, "ordinal": []})
+        df = pd.DataFrame(rows).sort_values(["_part", "experience_id"], kind="stable")
+        df["ordinal"] = df.groupby("robot_id").cumcount()
+        return df.drop(columns="_part").reset_index(drop=True)
 
     @property
     def n_experiences(self) -> int:

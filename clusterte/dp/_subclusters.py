@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +32,7 @@ from scipy.linalg import cho_solve, cholesky, solve_triangular
 
 from clusterte.gp import Kernel, kernel_matrix
 from clusterte.priors import D_OUT, ClusterModel, Experience, PooledData, Subcluster, as_experiences
+from clusterte.seeding import subcluster_rng
 
 __all__ = ["PooledPosterior", "SubclusterConfig", "batch_posterior", "fit_subclusters"]
 
@@ -211,14 +212,16 @@ class _ClusterSampler:
         prior_mean: np.ndarray,
         config: SubclusterConfig,
         rng: np.random.Generator,
+        seed_keys: Mapping[str, int] | None = None,
     ) -> None:
         self.exps, self.kernels, self.features = experiences, kernels, features
         self.prior_mean, self.cfg, self.rng = prior_mean, config, rng
         self.noise = np.array([k.noise_var for k in kernels])
         E = len(experiences)
         # the fixed order in which members become a sub-cluster's pooled members
+        keys = [e.id if seed_keys is None else seed_keys[e.id] for e in experiences]
         self.rank = np.argsort(
-            np.argsort([zlib.crc32(f"{config.seed}:{e.id}".encode()) for e in experiences])
+            np.argsort([zlib.crc32(f"{config.seed}:{k}".encode()) for k in keys])
         )
         # prior predictive covariance (noise included), mean and targets of each experience
         self.cov, self.mean0, self.y = [], [], []
@@ -333,6 +336,7 @@ def fit_subclusters(
     config: SubclusterConfig,
     *,
     trace: list[dict] | None = None,
+    seed_keys: Mapping[str, int] | None = None,
 ) -> list[Subcluster]:
     """Sub-clusters of every cluster of ``model`` by the second DP.
 
@@ -348,6 +352,10 @@ def fit_subclusters(
     vectors : array of shape (3, r, K)
         The basis ``model``'s coefficients refer to.
     config : SubclusterConfig
+    seed_keys : mapping of str to int, optional
+        Each experience's seed key (``clusterte.seeding.experience_key``): the order in which
+        members become pooled members is drawn from it instead of from the experience id, so
+        renaming experiences changes nothing. Must cover every clustered experience.
     trace : list, optional
         Receives one record per cluster and sweep (``cluster``, ``sweep``, ``seconds``,
         ``n_subclusters``; sweep 0 is the sequential placement).
@@ -359,14 +367,20 @@ def fit_subclusters(
     """
     by_id = {e.id: e for e in as_experiences(experiences)}
     means = model.prior_means(intact, vectors)
-    rng = np.random.default_rng([config.seed, 5])
+    rng = subcluster_rng(config.seed)
     out: list[Subcluster] = []
     for c, cluster in enumerate(model.clusters):
         exps = [by_id[m] for m in cluster.members if m in by_id]
         if not exps:
             continue
         sampler = _ClusterSampler(
-            exps, tuple(cluster.kernels), np.asarray(features, float), means[c], config, rng
+            exps,
+            tuple(cluster.kernels),
+            np.asarray(features, float),
+            means[c],
+            config,
+            rng,
+            seed_keys,
         )
         records: list[dict] = []
         labels = sampler.run(records)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from clusterte.basis import check_basis
 from clusterte.gp import Kernel
 from clusterte.priors._experience import D_OUT, as_experiences
 
@@ -19,17 +20,6 @@ __all__ = ["BlockStats", "ExperienceBlocks", "design_matrix", "loglik_from_stats
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _SQRT5 = float(np.sqrt(5.0))
-
-
-def _check_basis(intact: np.ndarray, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    intact = np.asarray(intact, dtype=float)
-    vectors = np.asarray(vectors, dtype=float)
-    if intact.ndim != 2 or intact.shape[1] != D_OUT:
-        raise ValueError(f"intact must have shape (K, {D_OUT}); got {intact.shape}")
-    K = intact.shape[0]
-    if vectors.ndim != 3 or vectors.shape[0] != D_OUT or vectors.shape[2] != K:
-        raise ValueError(f"vectors must have shape ({D_OUT}, r, {K}); got {vectors.shape}")
-    return intact, vectors
 
 
 def design_matrix(vectors: np.ndarray, policy_ids: np.ndarray) -> np.ndarray:
@@ -223,7 +213,7 @@ class ExperienceBlocks:
         vectors: np.ndarray,
     ) -> None:
         self.experiences = as_experiences(experiences)
-        intact, vectors = _check_basis(intact, vectors)
+        intact, vectors = check_basis(intact, vectors)
         features = np.asarray(features, dtype=float)
         if features.ndim != 2 or features.shape[0] != intact.shape[0]:
             raise ValueError(

@@ -17,7 +17,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from clusterte.priors._blocks import BlockStats, _check_basis, loglik_from_stats
+from clusterte.basis import check_basis
+from clusterte.priors._blocks import BlockStats, loglik_from_stats
 from clusterte.priors._experience import D_OUT
 
 __all__ = [
@@ -52,7 +53,7 @@ def condition_coefficients(
     -------
     ndarray of shape (M + 1, 3, r + 1)
     """
-    intact, vectors = _check_basis(intact, vectors)
+    intact, vectors = check_basis(intact, vectors)
     sim = np.asarray(sim_outcomes, dtype=float)
     if sim.ndim != 3 or sim.shape[1:] != intact.shape:
         raise ValueError(f"sim_outcomes must have shape (M, {intact.shape}); got {sim.shape}")
@@ -102,7 +103,7 @@ def coefficient_prior_variance(
     -------
     ndarray of shape (3, r + 1)
     """
-    intact, vectors = _check_basis(intact, vectors)
+    intact, vectors = check_basis(intact, vectors)
     r = vectors.shape[1]
     if var is not None:
         out = np.broadcast_to(np.asarray(var, dtype=float), (D_OUT, r + 1)).copy()

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from clusterte._io import atomic_write_bytes
+from clusterte.basis import check_basis
 from clusterte.gp import Kernel
-from clusterte.priors._blocks import _check_basis
 from clusterte.priors._experience import D_OUT
 from clusterte.priors._pooled import PooledData, Subcluster
 
@@ -51,7 +51,7 @@ def prior_mean(alpha: np.ndarray, intact: np.ndarray, vectors: np.ndarray) -> np
     -------
     ndarray of shape (K, 3)
     """
-    intact, vectors = _check_basis(intact, vectors)
+    intact, vectors = check_basis(intact, vectors)
     alpha = np.asarray(alpha, dtype=float)
     r = vectors.shape[1]
     if alpha.shape != (D_OUT, r + 1):
@@ -263,7 +263,7 @@ class ClusterModel:
         -------
         ndarray of shape (C, K, 3)
         """
-        intact, vectors = _check_basis(intact, vectors)
+        intact, vectors = check_basis(intact, vectors)
         if vectors.shape[1] != self.rank:
             raise ValueError(f"vectors have rank {vectors.shape[1]}, model rank {self.rank}")
         a = self.alphas

@@ -19,6 +19,7 @@ from ribs.schedulers import Scheduler
 
 from clusterte._angles import wrap_angle
 from clusterte._io import atomic_write
+from clusterte.seeding import map_elites_rng
 from clusterte.sim.controller import N_PARAMS
 
 QD_OFFSET = np.pi  # fitness lies in [-pi, 0]; the QD score sums fitness + pi over elites
@@ -72,7 +73,7 @@ class MapElites:
 
     def __post_init__(self) -> None:
         self.archive = make_archive(self.niches, self.bounds, self.seed, self.cvt_samples, self.dim)
-        self._rng = np.random.default_rng([self.seed, 1])
+        self._rng = map_elites_rng(self.seed)
         self.scheduler: Scheduler | None = None
         self._pending: np.ndarray | None = None
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from clusterte.qd.map_elites import MapElites, QDStats, random_search_archive
+from clusterte.seeding import random_search_rng
 
 Evaluate = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # params -> outcomes, flags
 
@@ -54,7 +55,7 @@ def evolve(
 
 def random_search(rep, seed: int, budget: int, evaluate: Evaluate) -> dict:
     """Uniform random policies at MAP-Elites' budget, in the same archive: its baseline."""
-    params = np.random.default_rng([seed, 2]).random((budget, 36))
+    params = random_search_rng(seed).random((budget, 36))
     outcomes, flags = evaluate(params)
     archive = random_search_archive(
         outcomes, flags, params, rep.niches, rep.descriptor_bounds, seed, rep.cvt_samples
