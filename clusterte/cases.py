@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 import pandas as pd
 
 from clusterte.fleet import RobotJob, TaskSettings
-from clusterte.methods import FLEET_METHODS, ORACLES
+from clusterte.methods import FLEET_BASELINES, FLEET_METHODS, LEFT_OUT, ORACLES
 from clusterte.seeding import TEST_SITUATIONS, test_case_seed
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.reality import RealityModel
@@ -86,6 +86,8 @@ def case_jobs(
     planner_seeds: int = 1,
     reality: RealityModel | None = None,
     reality_seed: int = 0,
+    baseline_paths: Mapping[str, str] | None = None,
+    left_out_models: Mapping[str, str] | None = None,
 ) -> list[RobotJob]:
     """Every job of one test case (a row of :func:`sample_test_cases`).
 
@@ -101,6 +103,12 @@ def case_jobs(
         targets); the intact reference runs once.
     reality, reality_seed : the test robot's reality (None: the design simulator), drawn from
         the case's seed: every job of the case, the reference too, is the same robot.
+    baseline_paths : attribution baseline (:data:`clusterte.methods.FLEET_BASELINES`) -> its
+        fleet model directory or ``FleetKernels`` JSON.
+    left_out_models : situation -> the cluster model fitted without that situation's fleet
+        experiences: a seen case of that situation also runs every fleet method with it, as
+        test set ``left_out`` (the other methods' left-out rows are their seen rows: they do
+        not use the fleet, see :func:`left_out_rows`).
 
     Returns
     -------
@@ -110,9 +118,23 @@ def case_jobs(
     missing = [m for m in methods if m in ORACLES and m not in oracle_paths]
     if missing:
         raise ValueError(f"no oracle prior given for {', '.join(missing)}")
+    baseline_paths = dict(baseline_paths or {})
+    missing = [m for m in methods if m in FLEET_BASELINES and m not in baseline_paths]
+    if missing:
+        raise ValueError(f"no fleet-learned prior given for {', '.join(missing)}")
+
+    def model_of(method: str, fraction: float) -> str | None:
+        if method in FLEET_METHODS:
+            return models.get(fraction)
+        return baseline_paths.get(method)
 
     def job(
-        method: str, test_set: str, spec_json: str, fraction: float = 1.0, replicate: int = 0
+        method: str,
+        test_set: str,
+        spec_json: str,
+        fraction: float = 1.0,
+        replicate: int = 0,
+        model_dir: str | None = None,
     ) -> RobotJob:
         tags = (
             ("test_set", test_set),
@@ -121,7 +143,7 @@ def case_jobs(
             ("fleet_fraction", f"{fraction:.2f}"),
             ("replicate", str(replicate)),
         )
-        suffix = f"-r{replicate}" if replicate else ""
+        suffix = (f"-r{replicate}" if replicate else "") + ("-lo" if test_set == LEFT_OUT else "")
         return RobotJob(
             f"test-{case.case}",
             f"{case.case}-{method}-{fraction:.2f}{suffix}",
@@ -132,7 +154,7 @@ def case_jobs(
             settings,
             task,
             mcts,
-            models.get(fraction) if method in FLEET_METHODS else None,
+            model_dir or model_of(method, fraction),
             oracle_paths.get(method) if method in ORACLES else None,
             tags,
             replicate,
@@ -149,5 +171,42 @@ def case_jobs(
                 for f in collab_fractions
                 if f < 1.0
             ]
+        left_out = (left_out_models or {}).get(case.condition)
+        if case.test_set == "seen" and left_out:
+            jobs += [
+                job(m, LEFT_OUT, case.spec, replicate=r, model_dir=left_out)
+                for m in methods
+                if m in FLEET_METHODS
+            ]
     jobs.append(job("no_adapt", "reference", ConditionSpec().model_dump_json()))
     return jobs
+
+
+def left_out_rows(actions: pd.DataFrame) -> pd.DataFrame:
+    """The ``left_out`` test set complete: its fleet methods' own rows, plus, for the same cases,
+    the seen rows of every method that does not use the fleet, relabelled (their episode on a
+    left-out case is their seen episode, bit for bit). The fleet baselines
+    (:data:`clusterte.methods.FLEET_BASELINES`) are left out of it: their priors were learned on
+    the whole archive, the left-out situation included.
+
+    Parameters
+    ----------
+    actions : the evaluation's action table (test_set, case, method, ...).
+
+    Returns
+    -------
+    ``actions`` with the relabelled rows appended (unchanged without left-out rows).
+    """
+    lo = actions["test_set"] == LEFT_OUT
+    if not lo.any():
+        return actions
+    cases = set(actions.loc[lo, "case"])
+    fleet = set(actions.loc[lo, "method"])
+    seen = actions[
+        (actions["test_set"] == "seen")
+        & actions["case"].isin(cases)
+        & ~actions["method"].isin(fleet)
+        & ~actions["method"].isin(FLEET_BASELINES)
+        & (actions["fleet_fraction"] == actions.loc[lo, "fleet_fraction"].iloc[0])
+    ]
+    return pd.concat([actions, seen.assign(test_set=LEFT_OUT)], ignore_index=True)

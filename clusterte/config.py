@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from clusterte.methods import METHODS, VARIANTS, FleetMethod, Method
+from clusterte.methods import ATTRIBUTION, METHODS, VARIANTS, FleetMethod, Method
 from clusterte.sim.conditions import (
     ConditionDistribution,
     ConditionSpec,
@@ -153,6 +153,8 @@ class RTEConfig(_Section):
     """RTE's GP: input = the 2-D intact descriptor, fixed isotropic SE kernel."""
 
     kernel: KernelConfig = KernelConfig(kind="se", lengthscale=0.1)
+    # rte_fleet's length-scale bounds on the descriptor (metres), for its MLE on fleet data.
+    lengthscale_bounds: tuple[float, float] = (0.05, 2.0)
 
 
 class FleetConfig(_Section):
@@ -236,7 +238,9 @@ class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
     novel_seeds: int = Field(2, ge=1, description="test cases (seeds) per novel condition")
-    methods: tuple[Method, ...] = tuple(m for m in METHODS if m not in VARIANTS)
+    methods: tuple[Method, ...] = tuple(
+        m for m in METHODS if m not in VARIANTS and m not in ATTRIBUTION
+    )
     collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
     intact_prior_weight: float = Field(0.05, ge=0, lt=1)
     bootstrap: int = Field(2000, ge=100)
@@ -245,6 +249,28 @@ class EvaluationConfig(_Section):
     planner_seeds: int = Field(1, ge=1, le=20)
     # Reset-free chains over the whole repertoire per test condition (the oracle_rf prior).
     oracle_rf_chains: int = Field(2, ge=2, le=20)
+    # The declared primary comparisons "a:b" (a - b in actions per target), reported with
+    # Holm-adjusted p-values over their family (issue #22).
+    primary: tuple[str, ...] = ()
+    # The left-out test set: per seen situation a cluster model fitted without its experiences,
+    # with which the fleet methods adapt on that situation's seen cases (issue #22).
+    left_out: bool = False
+
+    @model_validator(mode="after")
+    def _primary(self) -> EvaluationConfig:
+        for pair in self.primary:
+            a, sep, b = pair.partition(":")
+            if not sep or a == b:
+                raise ValueError(f"evaluation.primary {pair!r}: write two methods as 'a:b'")
+            for m in (a, b):
+                if m not in self.methods:
+                    raise ValueError(
+                        f"evaluation.primary {pair!r}: {m!r} is not in evaluation.methods"
+                    )
+        return self
+
+    def primary_pairs(self) -> tuple[tuple[str, str], ...]:
+        return tuple(tuple(p.split(":", 1)) for p in self.primary)  # type: ignore[misc]
 
 
 class ExperimentConfig(_Section):

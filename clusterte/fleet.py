@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-from clusterte.adapt.context import AdaptationContext, OraclePrior
+from clusterte.adapt.context import AdaptationContext, FleetKernels, OraclePrior
 from clusterte.adapt.episode import (
     ArenaTask,
     arena_walls,
@@ -22,6 +22,7 @@ from clusterte.adapt.episode import (
     sample_targets,
 )
 from clusterte.adapt.mcts import Arena, MCTSConfig
+from clusterte.methods import KERNEL_BASELINES
 from clusterte.priors import ClusterModel
 from clusterte.seeding import (
     FLEET_SITUATIONS,
@@ -71,6 +72,8 @@ class RobotJob:
     settings: SimSettings
     task: TaskSettings
     mcts: dict = field(default_factory=dict)
+    # The cluster model (fleet methods and model baselines) or FleetKernels JSON (rte_fleet,
+    # sim_mixture_fleet) the agent adapts with.
     model_dir: str | None = None
     oracle_path: str | None = None  # .npz of an OraclePrior (the test condition's outcomes)
     tags: tuple[tuple[str, str], ...] = ()
@@ -129,9 +132,13 @@ def robot_task(job: RobotJob) -> ArenaTask:
 def run_robot(job: RobotJob) -> pd.DataFrame:
     """One robot's episode; the rows carry the job's ids and tags."""
     ctx = _context(job.context_path)
-    model = _model(job.model_dir) if job.model_dir else None
+    model, kernels = None, None
+    if job.model_dir and job.method in KERNEL_BASELINES:
+        kernels = FleetKernels.load(job.model_dir)
+    elif job.model_dir:
+        model = _model(job.model_dir)
     oracle = OraclePrior.load(job.oracle_path) if job.oracle_path else None
-    agent = ctx.make_agent(job.method, model, oracle)
+    agent = ctx.make_agent(job.method, model, oracle, kernels)
     task = robot_task(job)
     settings, odometry_rng = robot_reality(job.reality, job.settings, job.reality_seed, job.seed)
     measure = None

@@ -10,6 +10,18 @@
 - ``proposed_ft``: ``proposed`` on the model clustered with the SVD basis fine-tuned on fleet
   outcomes (seed §5; ``clustering.finetune``).
 - ``proposed_ft_sub``: both.
+- ``rte_fleet``, ``sim_mixture_fleet``: ``rte`` and ``sim_mixture`` with their kernels'
+  length scales, signal variance and noise learned by marginal likelihood on every fleet
+  experience (prior means unchanged): is the gain the prior means or the hyperparameters?
+- ``fleet_pooled``: one prior fitted to all fleet experiences exactly as one cluster is, no
+  Dirichlet process: does clustering matter?
+- ``fleet_experiences``: a mixture over every fleet experience's own posterior (its cluster's
+  prior conditioned on that robot's observations), weighted by likelihood: do sub-clusters beat
+  using each experience on its own?
+- ``proposed_select``: ``proposed`` with hard selection of the most probable component
+  (APROL's and FAMLE's rule) instead of the mixture.
+- ``proposed_truth``: the cluster model fitted on the hidden situations' labels (evaluation
+  data, used by no other method): the ceiling of what clustering can give.
 - ``oracle``: the test condition's own outcomes (from a reset) as the prior (a positive control).
 - ``oracle_rf``: each policy's mean reset-free outcome in the test condition (a positive control).
 """
@@ -19,16 +31,44 @@ from __future__ import annotations
 from typing import Literal, get_args
 
 #: Methods that adapt with the fleet's cluster model.
-FleetMethod = Literal["proposed", "proposed_sub", "proposed_ft", "proposed_ft_sub"]
-Method = Literal["no_adapt", "rte", "aprol", "sim_mixture", FleetMethod, "oracle", "oracle_rf"]
+FleetMethod = Literal[
+    "proposed", "proposed_select", "proposed_sub", "proposed_ft", "proposed_ft_sub"
+]
+#: Attribution baselines with a prior of their own learned from the fleet (issue #22).
+FleetBaseline = Literal[
+    "rte_fleet", "sim_mixture_fleet", "fleet_pooled", "fleet_experiences", "proposed_truth"
+]
+Method = Literal[
+    "no_adapt",
+    "rte",
+    "rte_fleet",
+    "aprol",
+    "sim_mixture",
+    "sim_mixture_fleet",
+    "fleet_pooled",
+    "fleet_experiences",
+    FleetMethod,
+    "proposed_truth",
+    "oracle",
+    "oracle_rf",
+]
 #: Every method, in report order (the one list: ``Method`` is its type).
 METHODS: tuple[str, ...] = get_args(Method)
 FLEET_METHODS: tuple[str, ...] = get_args(FleetMethod)
+FLEET_BASELINES: tuple[str, ...] = get_args(FleetBaseline)
 #: ``proposed`` built on the seed's §5 extensions: method -> (fine-tuned basis, sub-clusters).
 VARIANTS = {
     "proposed_sub": (False, True),
     "proposed_ft": (True, False),
     "proposed_ft_sub": (True, True),
 }
+#: The rows that say what the gain comes from (issue #22), each tested against
+#: ``clusterte.report.ATTRIBUTION_REFERENCES``.
+ATTRIBUTION = (*FLEET_BASELINES, "proposed_select")
+#: Fleet baselines whose fleet-learned part is only kernels (``FleetKernels``), not a model.
+KERNEL_BASELINES = ("rte_fleet", "sim_mixture_fleet")
+#: The test set of seen cases whose fleet methods adapt with a cluster model fitted without
+#: their situation's experiences (issue #22).
+LEFT_OUT = "left_out"
 #: Methods whose prior is the test condition's own outcomes.
 ORACLES = ("oracle", "oracle_rf")

@@ -6,6 +6,7 @@ and its Gibbs trace out. Versioning is :class:`clusterte.model_store.ModelStore`
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -13,10 +14,23 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
-from clusterte.adapt.context import AdaptationContext
+from clusterte.adapt.context import AdaptationContext, FleetKernels
 from clusterte.basis_finetune import TooFewExperiences, finetune_basis
-from clusterte.dp import DPConfig, SubclusterConfig, fit_subclusters, gibbs_cluster
-from clusterte.priors import ClusterModel
+from clusterte.dp import (
+    DPConfig,
+    SubclusterConfig,
+    fit_partition,
+    fit_subclusters,
+    gibbs_cluster,
+)
+from clusterte.gp import default_bounds
+from clusterte.priors import (
+    ClusterModel,
+    PooledData,
+    Subcluster,
+    as_experiences,
+    fit_shared_kernels,
+)
 from clusterte.seeding import experience_key
 
 if TYPE_CHECKING:
@@ -198,6 +212,87 @@ def extend_model(
         if model.finetuned is not None:
             add_subclusters(model.finetuned, experiences, ctx, clustering, seed, seed_keys)
     return model
+
+
+def pooled_model(
+    experiences: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    ctx: AdaptationContext,
+    clustering: ClusteringConfig,
+    seed: int,
+    labels: np.ndarray | None = None,
+    repertoire_id: str | None = None,
+) -> ClusterModel:
+    """Cluster priors for a fixed partition of ``experiences`` (no Dirichlet process), fitted
+    exactly as the DP's clusters are (parametric mean on the basis, coefficient prior, kernel
+    and noise MLE, ``clustering.sweeps`` refits): with ``labels`` None one prior for the whole
+    fleet (``fleet_pooled``); with the hidden situations' labels ``proposed_truth``."""
+    labels = np.zeros(len(experiences), dtype=np.int64) if labels is None else labels
+    return fit_partition(
+        experiences,
+        labels,
+        ctx.features(),
+        ctx.intact,
+        ctx.vectors,
+        ctx.sim_outcomes_filled(),
+        dp_config(clustering, ctx, seed),
+        repertoire_id=repertoire_id,
+        feature_spec={"kind": ctx.features_kind},
+    )
+
+
+def experiences_model(
+    model: ClusterModel, experiences: Sequence[tuple[str, np.ndarray, np.ndarray]]
+) -> ClusterModel:
+    """``model`` with one singleton sub-cluster per experience (``fleet_experiences``): each
+    experience's own observations, under its cluster's prior (CRP weights with alpha = 1)."""
+    out = copy.deepcopy(model)
+    by_id = {e.id: e for e in as_experiences(experiences)}
+    subs = []
+    for c, cluster in enumerate(model.clusters):
+        members = [m for m in cluster.members if m in by_id]
+        subs += [
+            Subcluster(
+                c, (m,), (m,), PooledData.from_experiences([by_id[m]]), 1.0 / (len(members) + 1)
+            )
+            for m in members
+        ]
+    out.subclusters, out.subcluster_alpha, out.finetuned = subs, 1.0, None
+    return out
+
+
+def fleet_kernels(
+    experiences: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    ctx: AdaptationContext,
+    clustering: ClusteringConfig,
+    rte_lengthscale_bounds: tuple[float, float],
+    seed: int,
+) -> FleetKernels:
+    """The kernels of ``rte_fleet`` and ``sim_mixture_fleet``: their configured kernels'
+    hyperparameters refitted by marginal likelihood on every fleet experience, the prior means
+    unchanged (RTE's intact outcome on the 2-D descriptor; the intact and simulated
+    conditions' outcomes on the cluster features, each experience's residuals from the one that
+    explains it best). Signal and noise bounds are the clustering's."""
+    signal, noise = clustering.signal_var_bounds, clustering.noise_var_bounds
+    desc, feats = ctx.descriptor(), ctx.features()
+    rte = fit_shared_kernels(
+        experiences,
+        desc,
+        ctx.intact[None],
+        ctx.kernels("rte", desc.shape[1], ctx.intact_noise),
+        default_bounds(desc.shape[1], tuple(rte_lengthscale_bounds), signal, noise),
+        n_restarts=clustering.mle_restarts,
+        seed=seed,
+    )
+    sim = fit_shared_kernels(
+        experiences,
+        feats,
+        np.concatenate([ctx.intact[None], ctx.sim_outcomes_filled()]),
+        ctx.kernels("cluster", feats.shape[1], ctx.intact_noise),
+        default_bounds(feats.shape[1], tuple(clustering.lengthscale_bounds), signal, noise),
+        n_restarts=clustering.mle_restarts,
+        seed=seed,
+    )
+    return FleetKernels(rte.kernels, sim.kernels)
 
 
 def robot_of(experience_id: str) -> str:

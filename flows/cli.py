@@ -13,6 +13,9 @@ def _env_defaults() -> None:
     os.environ.setdefault("PREFECT_HOME", str(Path(".prefect").resolve()))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+    # Prefect's default 20 s is too short for the temporary server on a busy 2-core machine
+    # (seen: `make run` beside another pipeline timed out before its first stage).
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 
 def _check_config(path: str):

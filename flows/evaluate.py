@@ -13,10 +13,10 @@ from pathlib import Path
 import pandas as pd
 from prefect import flow
 
-from clusterte.cases import case_jobs, sample_test_cases
+from clusterte.cases import case_jobs, left_out_rows, sample_test_cases
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, robot_reality
-from clusterte.methods import FLEET_METHODS, VARIANTS
+from clusterte.methods import ATTRIBUTION, FLEET_BASELINES, FLEET_METHODS, VARIANTS
 from clusterte.sim.conditions import load_condition_list
 from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
@@ -26,7 +26,14 @@ from tasks.adapt import run_robot_batch
 from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact
 from tasks.caching import task_key
 from tasks.common import write_json, write_parquet, write_text
-from tasks.evaluate import fraction_model, oracle_prior, oracle_rf_prior, write_report
+from tasks.evaluate import (
+    fleet_baseline_priors,
+    fraction_model,
+    left_out_model,
+    oracle_prior,
+    oracle_rf_prior,
+    write_report,
+)
 from tasks.recluster import fit_record
 
 METRICS = (
@@ -103,14 +110,51 @@ def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: Clust
     return models
 
 
-def models_used(models: dict[float, str | None]) -> dict[str, dict]:
-    """Per cluster model of the evaluation (``fleet fraction <f>``): its directory and what it
-    was fitted on (its fit record)."""
+def fleet_baselines(
+    cfg: ExperimentConfig, fleet: FleetArtifact, clusters: ClusterArtifact, methods
+) -> dict[str, str]:
+    """The fleet-learned priors of the attribution baselines among ``methods`` (issue #22):
+    method -> model directory or kernels file (none needed: ``{}``)."""
+    needed = tuple(m for m in methods if m in FLEET_BASELINES)
+    if not needed:
+        return {}
+    inputs = (
+        fleet,
+        clusters.model_dir,
+        cfg.clustering,
+        tuple(cfg.rte.lengthscale_bounds),
+        cfg.seed,
+        needed,
+    )
+    out = cfg.stage_dir("models", "baselines", task_key(fleet_baseline_priors, *inputs))
+    return fleet_baseline_priors(*inputs, out)
+
+
+def left_out_models(
+    cfg: ExperimentConfig, fleet: FleetArtifact, cases: pd.DataFrame
+) -> dict[str, str]:
+    """Per situation of the seen cases, the cluster model fitted without its experiences."""
     out = {}
-    for fraction, model_dir in sorted(models.items()):
+    for situation in sorted(set(cases.loc[cases["test_set"] == "seen", "condition"])):
+        inputs = (fleet, cfg.clustering, cfg.seed, situation)
+        path = left_out_model(
+            *inputs, cfg.stage_dir("models", "left_out", task_key(left_out_model, *inputs))
+        )
+        if path is not None:
+            out[situation] = str(path)
+    return out
+
+
+def models_used(models: dict) -> dict[str, dict]:
+    """Per fleet model of the evaluation (``fleet fraction <f>``, or an attribution baseline's
+    name): its path and what it was fitted on (its fit record)."""
+    out = {}
+    for name, model_dir in sorted(models.items(), key=lambda kv: str(kv[0])):
         if model_dir:
-            record = fit_record(Path(model_dir))
-            out[f"fleet fraction {fraction:g}"] = {
+            path = Path(model_dir)
+            record = fit_record(path if path.is_dir() else path.parent)
+            label = f"fleet fraction {name:g}" if isinstance(name, float) else str(name)
+            out[label] = {
                 "model_dir": model_dir,
                 "n_experiences": record.get("n_experiences"),
                 "experiences_hash": record.get("experiences_hash"),
@@ -119,11 +163,13 @@ def models_used(models: dict[float, str | None]) -> dict[str, dict]:
 
 
 def _prefixed(summary: dict) -> dict:
-    """The positive-control tests under ``<test_set>.control`` and the variants' under
-    ``<test_set>.variant`` (MLflow metric names)."""
+    """The positive-control tests under ``<test_set>.control``, the variants' under
+    ``<test_set>.variant`` and the attribution rows' under ``<test_set>.attribution`` (MLflow
+    metric names)."""
     return {
         **{f"{ts}.control": tests for ts, tests in summary.get("controls", {}).items()},
         **{f"{ts}.variant": tests for ts, tests in summary.get("variants", {}).items()},
+        **{f"{ts}.attribution": tests for ts, tests in summary.get("attribution", {}).items()},
     }
 
 
@@ -169,6 +215,8 @@ def evaluate(
         )
         fleet_methods = [m for m in methods if m in FLEET_METHODS]
         models = fraction_models(cfg, fleet, clusters) if fleet_methods else {}
+        baseline_paths = fleet_baselines(cfg, fleet, clusters, methods)
+        left_out = left_out_models(cfg, fleet, cases) if ev.left_out and fleet_methods else {}
         batches = []
         for case in cases.itertuples():
             jobs = case_jobs(
@@ -184,18 +232,35 @@ def evaluate(
                 ev.planner_seeds,
                 reality,
                 cfg.seed,
+                baseline_paths,
+                left_out,
             )
             runs = cfg.stage_dir("runs", task_key(run_robot_batch, jobs) + ".parquet")
             batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
+        actions = left_out_rows(actions)
         write_parquet(actions, base / "actions.parquet")
         write_parquet(cases, base / "cases.parquet")
-        baselines = [m for m in methods if m not in FLEET_METHODS]
+        attribution = tuple(m for m in methods if m in ATTRIBUTION)
+        baselines = [m for m in methods if m not in FLEET_METHODS and m not in attribution]
         variants = tuple(m for m in fleet_methods if m in VARIANTS)
         summary = write_report(
-            base / "actions.parquet", cfg.arena, baselines, ev.bootstrap, cfg.seed, base, variants
+            base / "actions.parquet",
+            cfg.arena,
+            baselines,
+            ev.bootstrap,
+            cfg.seed,
+            base,
+            variants,
+            attribution,
+            ev.primary_pairs(),
         )
-        summary = {**summary, "provenance": provenance(cfg, models_used(models))}
+        used = {
+            **models_used(models),
+            **models_used(baseline_paths),
+            **models_used({f"left out: {s}": d for s, d in left_out.items()}),
+        }
+        summary = {**summary, "provenance": provenance(cfg, used)}
         write_json(summary, base / "summary.json")
         results_md = (
             (base / "results.md").read_text() + "\n" + provenance_markdown(summary["provenance"])
@@ -226,6 +291,14 @@ def evaluate(
                         for m, t in per_metric.items()
                     }
                 )
+        for test_set, family in summary.get("primary", {}).items():
+            run.metrics(
+                {
+                    f"{test_set}.primary.{name}.{key}": t.get(key)
+                    for name, t in family.items()
+                    for key in ("mean_difference", "p_value", "p_holm")
+                }
+            )
         prov = summary["provenance"]
         run.tags({k: v for k, v in prov.items() if k != "models"})
         for name, m in prov.get("models", {}).items():

@@ -13,7 +13,17 @@ from prefect import task
 from clusterte import report
 from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.condition_outcomes import DIMS
-from clusterte.reclustering import cluster_experiences
+from clusterte.methods import KERNEL_BASELINES
+from clusterte.priors import ClusterModel
+from clusterte.reclustering import (
+    cluster_experiences,
+    experiences_model,
+    extend_model,
+    fleet_kernels,
+    pooled_model,
+    robot_of,
+    robot_seed_keys,
+)
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
 from tasks.common import save_figure, write_json, write_parquet
@@ -71,6 +81,72 @@ def fraction_model(
     return Path(out_dir)
 
 
+@task(name="left-out-model", cache_policy=STAGE_CACHE, persist_result=True)
+def left_out_model(
+    fleet: FleetArtifact, clustering: ClusteringConfig, seed: int, situation: str, out_dir: Path
+) -> Path | None:
+    """The cluster model (with the §5 extensions the clustering enables) re-fitted on the
+    fleet's experiences without those of hidden situation ``situation`` (the ground truth
+    decides which: evaluation only); None if no other experience is left."""
+    experiences, records = read_experiences(fleet)
+    truth = pd.read_parquet(fleet.ground_truth).set_index("robot_id")["situation"]
+    keep = [e for e in experiences if truth.get(robot_of(e[0]), "unknown") != situation]
+    if not keep:
+        return None
+    records = records[records["experience_id"].isin({e[0] for e in keep})]
+    ctx = AdaptationContext.load(fleet.context.path)
+    rep_id = fleet.repertoire.repertoire_id
+    model, _ = cluster_experiences(keep, ctx, clustering, seed, repertoire_id=rep_id)
+    extend_model(model, keep, ctx, clustering, seed, seed_keys=robot_seed_keys(records))
+    model.save(out_dir)
+    record = {"experiences_hash": experiences_digest(records), "n_experiences": len(keep)}
+    write_json({**record, "left_out": situation}, Path(out_dir) / FIT_RECORD)
+    return Path(out_dir)
+
+
+@task(name="fleet-baselines", cache_policy=STAGE_CACHE, persist_result=True)
+def fleet_baseline_priors(
+    fleet: FleetArtifact,
+    model_dir: Path,
+    clustering: ClusteringConfig,
+    rte_lengthscale_bounds: tuple[float, float],
+    seed: int,
+    methods: tuple[str, ...],
+    out_dir: Path,
+) -> dict[str, str]:
+    """The fleet-learned priors of the attribution baselines in ``methods`` (issue #22), fitted
+    on the fleet's experiences: method -> a cluster model directory (``fleet_pooled``,
+    ``proposed_truth``, ``fleet_experiences``) or ``fleet_kernels.json`` (``rte_fleet``,
+    ``sim_mixture_fleet``). ``proposed_truth`` is fitted on the hidden situations' labels
+    (evaluation data: no other method sees them). Each directory holds its fit record."""
+    experiences, records = read_experiences(fleet)
+    ctx = AdaptationContext.load(fleet.context.path)
+    out, paths = Path(out_dir), {}
+    rep_id = fleet.repertoire.repertoire_id
+    record = {"experiences_hash": experiences_digest(records), "n_experiences": len(experiences)}
+    models = {}
+    if "fleet_pooled" in methods:
+        models["fleet_pooled"] = pooled_model(experiences, ctx, clustering, seed, None, rep_id)
+    if "proposed_truth" in methods:
+        situation = pd.read_parquet(fleet.ground_truth).set_index("robot_id")["situation"]
+        names = [situation.get(robot_of(e[0]), "unknown") for e in experiences]
+        labels = pd.factorize(pd.Series(names))[0]
+        models["proposed_truth"] = pooled_model(experiences, ctx, clustering, seed, labels, rep_id)
+    if "fleet_experiences" in methods:
+        models["fleet_experiences"] = experiences_model(ClusterModel.load(model_dir), experiences)
+    for method, model in models.items():
+        model.save(out / method)
+        write_json(record, out / method / FIT_RECORD)
+        paths[method] = str(out / method)
+    kernel_methods = [m for m in methods if m in KERNEL_BASELINES]
+    if kernel_methods:
+        kernels = fleet_kernels(experiences, ctx, clustering, rte_lengthscale_bounds, seed)
+        path = kernels.save(out / "fleet_kernels" / "fleet_kernels.json")
+        write_json(record, out / "fleet_kernels" / FIT_RECORD)
+        paths.update({m: str(path) for m in kernel_methods})
+    return paths
+
+
 @task(name="evaluation-report")
 def write_report(
     actions_path: Path,
@@ -80,6 +156,8 @@ def write_report(
     seed: int,
     out_dir: Path,
     variants: tuple[str, ...] = (),
+    attribution: tuple[str, ...] = (),
+    primary: tuple[tuple[str, str], ...] = (),
 ) -> dict:
     """Metrics, paired tests, plots and Markdown of every method (``summary.json``)."""
     out = Path(out_dir)
@@ -92,7 +170,14 @@ def write_report(
     calibration = report.calibration(actions)
     write_parquet(calibration, out / "calibration.parquet")
     summary = report.summarize(
-        cap, baselines, n_boot=n_boot, seed=seed, calibration=calibration, variants=variants
+        cap,
+        baselines,
+        n_boot=n_boot,
+        seed=seed,
+        calibration=calibration,
+        variants=variants,
+        attribution=attribution,
+        primary=primary,
     )
     (out / "results.md").write_text(report.markdown_table(summary))
     main = report.main_fraction(actions[actions["test_set"] != "reference"])

@@ -167,3 +167,92 @@ def test_a_robot_thrown_out_of_the_arena_is_put_back_inside(setup, fake_world):
     )
     assert steps["collision"].all()
     assert arena.inside(steps[["end_x", "end_y"]].to_numpy(), margin=arena.robot_radius).all()
+
+
+def test_fleet_experiences_weights_each_robot_by_how_well_it_explains_the_new_one(setup):
+    """fleet_experiences (issue #22): one component per fleet experience, its cluster's prior
+    conditioned on that robot's observations; the new robot's data pick the right robot."""
+    from clusterte.adapt.agents import experience_components
+    from clusterte.priors import Experience, PooledData, Subcluster
+
+    X, a, b, kernels = setup
+    shift = np.zeros((K, 3))
+    shift[:20] += 0.3  # robot 1 saw a local shift that the cluster mean does not have
+    robots = [
+        Experience("r0", np.arange(20), a[:20]),
+        Experience("r1", np.arange(20), (a + shift)[:20]),
+    ]
+    subs = [
+        Subcluster(0, (e.id,), (e.id,), PooledData.from_experiences([e]), 1 / 3) for e in robots
+    ]
+    comps = experience_components(a[None], [kernels], subs, b, kernels, 0.05)
+    assert [c.label for c in comps] == ["exp0", "exp1", "intact"]
+    np.testing.assert_allclose(np.exp([c.log_weight for c in comps]), [0.475, 0.475, 0.05])
+    agent = MixtureAgent("fleet_experiences", comps, X)
+    for i in (2, 7, 11):
+        agent.observe(i, (a + shift)[i])
+    w = agent.weights()
+    assert w[1] > 0.95
+    # The second robot's posterior predicts the unobserved policy it saw, the prior does not.
+    mean, _ = agent.predict()
+    assert abs(mean[15, 0] - (a + shift)[15, 0]) < 0.05 < abs(a[15, 0] - (a + shift)[15, 0])
+    with pytest.raises(ValueError, match="at least one"):
+        experience_components(a[None], [kernels], [], b, kernels, 0.05)
+
+
+def test_attribution_agents_from_the_context():
+    """proposed_select is proposed with hard selection; rte_fleet is rte with the fleet's
+    kernels; the model baselines refuse to run without their model."""
+    from clusterte.adapt.context import AdaptationContext, FleetKernels
+    from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
+
+    prob = synthetic_problem(n_policies=40, n_clusters=2, per_cluster=4, seed=1)
+    ctx = AdaptationContext(
+        params=np.zeros((40, 36)),
+        intact=prob.intact,
+        sim_outcomes=prob.sim_outcomes,
+        vectors=prob.vectors,
+        rte_kernel={"kind": "se", "lengthscale": 0.1, "signal_var": 0.01, "noise_var": 1e-3},
+        cluster_kernel={
+            "kind": "matern52",
+            "lengthscale": 1.0,
+            "signal_var": 0.01,
+            "noise_var": 1e-3,
+        },
+        features_kind="svd",
+    )
+    model, _ = gibbs_cluster(
+        prob.experiences,
+        ctx.features(),
+        prob.intact,
+        prob.vectors,
+        prob.sim_outcomes,
+        DPConfig(sweeps=2, burn_in=0),
+    )
+    select = ctx.make_agent("proposed_select", model)
+    mixture = ctx.make_agent("proposed", model)
+    assert select.select == "argmax" and mixture.select == "mixture"
+    assert [c.label for c in select.components] == [c.label for c in mixture.components]
+    learned = kernels_from("se", 0.3, 2, 0.02, 4e-3)
+    fk = FleetKernels(learned, kernels_from("matern52", 2.0, ctx.features().shape[1], 0.02, 4e-3))
+    rte_fleet = ctx.make_agent("rte_fleet", fleet_kernels=fk)
+    assert rte_fleet.components[0].kernels == learned
+    np.testing.assert_array_equal(rte_fleet.components[0].mean, ctx.intact)
+    sim = ctx.make_agent("sim_mixture_fleet", fleet_kernels=fk)
+    assert len(sim.components) == 1 + len(prob.sim_outcomes)
+    assert all(c.kernels == fk.sim for c in sim.components)
+    for method in ("rte_fleet", "sim_mixture_fleet"):
+        with pytest.raises(ValueError, match="kernels learned from the fleet"):
+            ctx.make_agent(method)
+    for method in ("fleet_pooled", "proposed_truth", "fleet_experiences"):
+        with pytest.raises(ValueError, match="needs its fleet model"):
+            ctx.make_agent(method)
+
+
+def test_fleet_kernels_round_trip(tmp_path):
+    from clusterte.adapt.context import FleetKernels
+
+    fk = FleetKernels(
+        kernels_from("se", 0.3, 2, 0.02, 4e-3), kernels_from("matern52", 2.0, 5, 0.01, 1e-3)
+    )
+    assert FleetKernels.load(fk.save(tmp_path / "k" / "fleet_kernels.json")) == fk

@@ -9,7 +9,7 @@ from clusterte.config import load_config
 from clusterte.sim.conditions import ConfigFileError
 
 
-@pytest.mark.parametrize("name", ["smoke", "quick", "paper"])
+@pytest.mark.parametrize("name", ["smoke", "quick", "study", "ablation", "paper"])
 def test_shipped_configs_load(repo, name):
     cfg = load_config(repo / "configs" / f"{name}.yaml")
     assert cfg.name == name
@@ -62,11 +62,23 @@ def test_one_list_of_methods():
     from typing import get_args
 
     from clusterte.config import EvaluationConfig
-    from clusterte.methods import METHODS, VARIANTS, Method
+    from clusterte.methods import ATTRIBUTION, METHODS, VARIANTS, Method
 
     assert get_args(Method) == METHODS
-    # the defaults: every method but the §5 variants (they need clustering options on)
-    assert EvaluationConfig().methods == tuple(m for m in METHODS if m not in VARIANTS)
+    # the defaults: every method but the §5 variants (they need clustering options on) and the
+    # attribution rows (they cost a fit each and say why, not whether, the method wins)
+    assert EvaluationConfig().methods == tuple(
+        m for m in METHODS if m not in VARIANTS and m not in ATTRIBUTION
+    )
+    assert EvaluationConfig().methods == (
+        "no_adapt",
+        "rte",
+        "aprol",
+        "sim_mixture",
+        "proposed",
+        "oracle",
+        "oracle_rf",
+    )
 
 
 def test_variant_methods_need_their_clustering_options():
@@ -102,3 +114,14 @@ def test_waves_adapt_with_any_fleet_method_that_has_its_options():
         ExperimentConfig(name="x", fleet={**fleet, "wave_agent": "rte"})
     # One wave never uses it: no options needed.
     assert ExperimentConfig(name="x", fleet={**fleet, "waves": 1}).fleet.waves == 1
+
+
+def test_primary_comparisons_name_two_configured_methods():
+    from clusterte.config import EvaluationConfig
+
+    ev = EvaluationConfig(methods=["rte", "proposed"], primary=["proposed:rte"])
+    assert ev.primary_pairs() == (("proposed", "rte"),)
+    with pytest.raises(ValueError, match="'fleet_pooled' is not in evaluation.methods"):
+        EvaluationConfig(methods=["rte", "proposed"], primary=["proposed:fleet_pooled"])
+    with pytest.raises(ValueError, match="write two methods as 'a:b'"):
+        EvaluationConfig(methods=["rte", "proposed"], primary=["proposed-rte"])

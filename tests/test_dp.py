@@ -221,3 +221,26 @@ def test_seed_keys_follow_robots_and_ordinals_not_experience_ids():
     ]
     with pytest.raises(ValueError, match="ordinal"):
         experience_key("robot-00001", -1)
+
+
+def test_fit_partition_fits_the_given_clusters_without_a_dp():
+    """fleet_pooled (one label) and proposed_truth (the hidden labels) of issue #22."""
+    from clusterte.dp import DPConfig, default_kernels_for, fit_partition, synthetic_problem
+
+    prob = synthetic_problem(n_policies=120, n_clusters=3, per_cluster=10, noise=0.01, seed=4)
+    args = (prob.features, prob.intact, prob.vectors, prob.sim_outcomes)
+    cfg = DPConfig(sweeps=2, burn_in=0, seed=0)
+    truth = fit_partition(prob.experiences, prob.labels + 7, *args, cfg)
+    assert truth.n_clusters == 3
+    assert adjusted_rand_score(prob.labels, truth.assignment()) == 1.0
+    assert sorted(c.weight for c in truth.clusters) == pytest.approx(
+        sorted(np.bincount(prob.labels) / len(prob.labels))
+    )
+    pooled = fit_partition(prob.experiences, np.zeros(len(prob.labels), int), *args, cfg)
+    assert pooled.n_clusters == 1 and pooled.clusters[0].weight == 1.0
+    assert len(pooled.clusters[0].members) == len(prob.experiences)
+    # Kernels are learned (not the defaults), and one prior explains three situations worse.
+    assert pooled.clusters[0].kernels != default_kernels_for(*args[:2], prob.sim_outcomes)
+    assert truth.trace[-1]["log_lik"] > pooled.trace[-1]["log_lik"]
+    with pytest.raises(ValueError, match="needs a label"):
+        fit_partition(prob.experiences, {prob.experiences[0].id: 0}, *args, cfg)

@@ -263,3 +263,37 @@ def test_replicates_share_condition_and_targets_but_not_the_planner():
     assert len(set(draws)) == 3 and draws[0] == np.random.default_rng([7, 11]).random()
     with pytest.raises(ValueError, match="no oracle prior given for oracle"):
         case_jobs(case, ["oracle"], "ctx.npz", SimSettings(), task, {}, {}, {})
+
+
+def test_attribution_baselines_get_their_own_fleet_priors():
+    case = SimpleNamespace(
+        case="seen-000",
+        test_set="seen",
+        condition="ice",
+        spec=ConditionSpec().model_dump_json(),
+        seed=7,
+    )
+    task = TaskSettings((-1, 1, -1, 1), (), 0.25, 2, 3, 0.3)
+    methods = ["rte", "rte_fleet", "fleet_pooled", "proposed", "proposed_select"]
+    paths = {"rte_fleet": "k/fleet_kernels.json", "fleet_pooled": "b/fleet_pooled"}
+    jobs = case_jobs(
+        case,
+        methods,
+        "ctx.npz",
+        SimSettings(),
+        task,
+        {},
+        {1.0: "m/v0001"},
+        {},
+        baseline_paths=paths,
+    )
+    model_of = {j.method: j.model_dir for j in jobs if dict(j.tags)["test_set"] == "seen"}
+    assert model_of == {
+        "rte": None,
+        "rte_fleet": "k/fleet_kernels.json",
+        "fleet_pooled": "b/fleet_pooled",
+        "proposed": "m/v0001",
+        "proposed_select": "m/v0001",
+    }
+    with pytest.raises(ValueError, match="no fleet-learned prior given for fleet_pooled"):
+        case_jobs(case, ["fleet_pooled"], "ctx.npz", SimSettings(), task, {}, {}, {})

@@ -375,3 +375,121 @@ def test_multi_wave_reruns_reproduce_and_only_the_schedule_sees_a_field_upload(
     assert not scheduled.skipped and scheduled.n_experiences == 5
     assert scheduled.version > first.clusters.version
     assert recluster(str(config)).skipped
+
+
+def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
+    first_run, smoke_config, tmp_path
+):
+    """Issue #22's rows: fleet baselines with priors learned from the fleet's archive, the
+    ablations, tested against proposed, proposed_sub and sim_mixture; the primary family."""
+    from clusterte.adapt.context import FleetKernels
+    from clusterte.config import load_config
+    from clusterte.priors import ClusterModel
+    from flows.evaluate import evaluate
+
+    results = first_run[0]
+    methods = [
+        "rte",
+        "rte_fleet",
+        "sim_mixture",
+        "sim_mixture_fleet",
+        "fleet_pooled",
+        "fleet_experiences",
+        "proposed",
+        "proposed_select",
+        "proposed_sub",
+        "proposed_truth",
+    ]
+    primary = ["proposed:fleet_pooled", "proposed_sub:fleet_experiences", "proposed:rte"]
+    cfg = load_config(
+        variant(
+            smoke_config,
+            "smoke_attribution",
+            evaluation={
+                "methods": methods,
+                "novel": None,
+                "primary": primary,
+                "left_out": True,
+            },
+        )
+    )
+    ev = evaluate(cfg, results.fleet, results.clusters, out_dir=str(tmp_path / "attr"))
+    s = ev.summary
+    assert set(s["methods"]["seen"]) == set(methods)
+    rows = s["attribution"]["seen"]
+    for m in ("rte_fleet", "sim_mixture_fleet", "fleet_pooled", "fleet_experiences"):
+        for ref in ("proposed", "proposed_sub", "sim_mixture"):
+            assert rows[f"{m}_vs_{ref}"]["actions_per_target"]["n_pairs"] == 2
+    assert "proposed_select_vs_proposed" in rows and "proposed_truth_vs_proposed_sub" in rows
+    assert set(s["tests"]["seen"]) == {"proposed_vs_rte", "proposed_vs_sim_mixture"}
+    fam = s["primary"]["seen"]
+    assert list(fam) == [p.replace(":", "_vs_") for p in primary]
+    assert all(fam[k]["p_holm"] >= fam[k]["p_value"] for k in fam)
+    used = s["provenance"]["models"]
+    n = results.clusters.n_experiences
+    for m in ("fleet_pooled", "proposed_truth", "fleet_experiences", "rte_fleet"):
+        assert used[m]["n_experiences"] == n and used[m]["experiences_hash"]
+    pooled = ClusterModel.load(used["fleet_pooled"]["model_dir"])
+    assert pooled.n_clusters == 1 and len(pooled.clusters[0].members) == n
+    truth = pd.read_parquet(results.fleet.ground_truth)
+    assert ClusterModel.load(used["proposed_truth"]["model_dir"]).n_clusters == (
+        truth["situation"].nunique()
+    )
+    singletons = ClusterModel.load(used["fleet_experiences"]["model_dir"]).subclusters
+    assert sorted(m for sub in singletons for m in sub.members) == sorted(
+        results.fleet.experience_ids
+    )
+    kernels = FleetKernels.load(used["rte_fleet"]["model_dir"])
+    assert kernels.rte[0].lengthscales[0] != cfg.rte.kernel.lengthscale
+    md = (ev.out_dir / "results.md").read_text()
+    assert "Why it wins" in md and "Holm-adjusted" in md
+    # Left out: each seen case's situation removed from the archive before clustering; the
+    # methods that do not use the fleet keep their seen episodes.
+    actions = pd.read_parquet(ev.out_dir / "actions.parquet")
+    lo, seen = actions[actions["test_set"] == "left_out"], actions[actions["test_set"] == "seen"]
+    assert set(lo["case"]) == set(seen["case"])
+    assert set(lo["method"]) == {
+        "rte",
+        "sim_mixture",
+        "proposed",
+        "proposed_select",
+        "proposed_sub",
+    }
+    for m in ("rte", "sim_mixture"):
+        a = lo[lo["method"] == m].drop(columns="test_set").reset_index(drop=True)
+        b = seen[(seen["method"] == m) & (seen["fleet_fraction"] == "1.00")]
+        pd.testing.assert_frame_equal(a, b.drop(columns="test_set").reset_index(drop=True))
+    assert "proposed_vs_rte" in s["tests"]["left_out"]
+    cases = pd.read_parquet(ev.out_dir / "cases.parquet")
+    for situation in set(cases.loc[cases["test_set"] == "seen", "condition"]):
+        record = used[f"left out: {situation}"]
+        n_situation = int((truth["situation"] == situation).sum())
+        assert record["n_experiences"] == n - n_situation
+
+
+def test_a_code_change_that_keeps_every_outcome_keeps_every_number(
+    first_run, smoke_config, tmp_path, monkeypatch
+):
+    """Regression (#21): sub-cluster orders and the fine-tuning's splits were seeded by
+    experience id, which carries the fleet stage's key (a hash of code). A code change that
+    leaves every robot's outcomes as they were (here: the fleet's code hash, changed by hand)
+    gives the fleet robots new experience ids, and must leave every number as it was."""
+    import tasks.caching as caching
+    from flows.pipeline import pipeline
+
+    real = caching.code_hash
+
+    def edited(module: str, root=caching.REPO) -> str:
+        return real(module, root) + ("-edited" if module == "tasks.adapt" else "")
+
+    monkeypatch.setattr(caching, "code_hash", edited)
+    first = first_run[0]
+    second = pipeline(smoke_config, out_dir=str(tmp_path / "edited"))
+    assert second.fleet.key != first.fleet.key
+    assert set(second.fleet.experience_ids).isdisjoint(first.fleet.experience_ids)
+    strip = ["experience_id", "plan_seconds"]  # the planner's wall clock is not an outcome
+    a = pd.read_parquet(first.fleet.steps).drop(columns=strip)
+    b = pd.read_parquet(second.fleet.steps).drop(columns=strip)
+    pd.testing.assert_frame_equal(a, b)
+    for key in ("methods", "tests", "controls", "variants", "by_condition"):
+        assert second.evaluation.summary[key] == first.evaluation.summary[key], key

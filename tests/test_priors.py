@@ -351,3 +351,35 @@ def test_solve_coefficients_batched():
             np.testing.assert_allclose(
                 got[i, d], np.linalg.solve(A[i, d] + np.diag(1 / lam[d]), b[i, d]), rtol=1e-10
             )
+
+
+def test_fit_shared_kernels_recovers_noise_and_which_mean_explains_each_experience():
+    """rte_fleet / sim_mixture_fleet (issue #22): fixed means, kernels learned from the fleet."""
+    from clusterte.gp import Kernel, default_bounds, kernel_matrix
+    from clusterte.priors import fit_shared_kernels
+
+    rng = np.random.default_rng(3)
+    K, q = 80, 2
+    X = rng.uniform(-1, 1, (K, q))
+    means = rng.normal(0, 0.3, (2, K, 3))
+    truth = Kernel("se", np.array([0.5, 0.5]), 0.01, 0.02**2)
+    cov = kernel_matrix(truth, X, X) + truth.noise_var * np.eye(K)
+    L = np.linalg.cholesky(cov + 1e-10 * np.eye(K))
+    exps, source = [], []
+    for e in range(30):
+        c = e % 2
+        pids = rng.choice(K, 20, replace=False)
+        y = means[c] + np.stack([L @ rng.standard_normal(K) for _ in range(3)], axis=1)
+        exps.append((f"e{e}", pids, y[pids]))
+        source.append(c)
+    start = tuple(Kernel("se", np.array([0.2, 0.2]), 0.05, 0.01) for _ in range(3))
+    fit = fit_shared_kernels(exps, X, means, start, default_bounds(q), iterations=2)
+    np.testing.assert_array_equal(fit.assignment, source)
+    for k in fit.kernels:
+        assert k.kind == "se"
+        assert 0.5 * truth.noise_var < k.noise_var < 2.0 * truth.noise_var
+    # One mean (rte_fleet): everyone's residuals from it; the fit explains the data worse.
+    one = fit_shared_kernels(exps, X, means[:1], start, default_bounds(q))
+    assert (one.assignment == 0).all() and one.log_marginal < fit.log_marginal
+    with pytest.raises(ValueError, match="means must have shape"):
+        fit_shared_kernels(exps, X, means[0], start, default_bounds(q))

@@ -737,3 +737,37 @@ def test_variants_are_tested_against_proposed_and_rte_and_change_nothing_else():
             assert summary["methods"][ts][m] == entry
     assert "Beyond the seed" in report.markdown_table(summary)
     assert "Beyond the seed" not in report.markdown_table(without)
+
+
+def test_holm_matches_the_step_down_formula():
+    p = [0.01, 0.04, 0.03, None, 0.005, float("nan")]
+    # m = 4 finite: sorted 0.005, 0.01, 0.03, 0.04 -> 4 x, 3 x, 2 x, 1 x, then running max
+    assert report.holm(p) == pytest.approx([0.03, 0.06, 0.06, None, 0.02, None])
+    assert report.holm([0.5, 0.9]) == [1.0, 1.0]
+    assert report.holm([]) == []
+
+
+def test_attribution_rows_and_primary_comparisons_come_last_and_change_nothing_else():
+    cases = study_cases(oracles=("oracle", "fleet_pooled"))  # fleet_pooled: a better prior
+    without = report.summarize(cases[cases["method"] != "fleet_pooled"], ["rte"], n_boot=50)
+    primary = (("proposed", "rte"), ("fleet_pooled", "proposed"), ("proposed", "nowhere"))
+    summary = report.summarize(
+        cases, ["rte"], n_boot=50, attribution=("fleet_pooled",), primary=primary
+    )
+    json.dumps(summary, allow_nan=False)
+    assert set(summary["attribution"]["seen"]) == {"fleet_pooled_vs_proposed"}
+    t = summary["attribution"]["seen"]["fleet_pooled_vs_proposed"]["actions_per_target"]
+    assert t["better"] == "fleet_pooled" and t["n_pairs"] == 4
+    fam = summary["primary"]["seen"]
+    assert set(fam) == {"proposed_vs_rte", "fleet_pooled_vs_proposed"}  # absent pairs skipped
+    raw = [fam[k]["p_value"] for k in fam]
+    assert [fam[k]["p_holm"] for k in fam] == pytest.approx(report.holm(raw))
+    assert all(fam[k]["p_holm"] >= fam[k]["p_value"] for k in fam)
+    for key in ("tests", "controls", "variants"):
+        assert summary[key] == without[key]
+    for ts, per_method in without["methods"].items():
+        for m, entry in per_method.items():
+            assert summary["methods"][ts][m] == entry
+    md = report.markdown_table(summary)
+    assert "Why it wins" in md and "Holm-adjusted" in md
+    assert "attribution" not in without and "primary" not in without

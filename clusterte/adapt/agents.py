@@ -21,7 +21,9 @@ the policies' features; a single-component mixture is RTE's GP.
 - ``oracle``: prior = the test condition's own outcomes from a reset (the positive control).
 - ``oracle_rf``: prior = each policy's mean outcome over reset-free chains in the test condition.
 
-Both oracles use the GP inputs and kernel of ``proposed`` (only the prior differs). Every prior's
+Both oracles use the GP inputs of ``proposed`` and the configured cluster kernel (the one its
+clusters start from; the clusters then learn their own hyperparameters, the oracles do not:
+prior and hyperparameters both differ). Every prior's
 observation noise is the measured reset-free spread of its condition when the context holds it
 (:mod:`clusterte.sim.reset_free`); the fleet clusters learn theirs from fleet data.
 
@@ -43,6 +45,7 @@ __all__ = [
     "Component",
     "MixtureAgent",
     "condition_components",
+    "experience_components",
     "kernels_from",
     "proposed_components",
     "single_prior_agent",
@@ -357,3 +360,54 @@ def subcluster_components(
             )
         )
     return comps + base[len(cluster_weights) :]
+
+
+def experience_components(
+    cluster_means: np.ndarray,
+    cluster_kernels,
+    experiences: list[Subcluster],
+    intact: np.ndarray,
+    intact_kernels,
+    intact_weight: float,
+) -> list[Component]:
+    """One component per fleet experience (``fleet_experiences``), plus the intact prior.
+
+    Experience ``e`` of cluster ``c`` is the cluster's prior conditioned on that one robot's
+    observations, with prior weight ``(1 - w0) / E``; the robot's own observations then weight
+    the experiences by how well each explains them (``p(D | e's posterior)``, the likelihood
+    weighting of Bayesian model averaging). Against ``proposed_sub`` this asks whether grouping
+    experiences into sub-clusters beats using each on its own.
+
+    Parameters
+    ----------
+    cluster_means : array of shape (C, K, 3)
+    cluster_kernels : sequence of C sequences of 3 Kernel
+    experiences : list of E Subcluster
+        One per experience (``members`` its id, ``pooled`` its observations, ``cluster`` its
+        cluster).
+    intact, intact_kernels, intact_weight : as :func:`proposed_components`.
+
+    Returns
+    -------
+    list of Component
+        ``"exp<e>"`` components, then ``"intact"``.
+    """
+    E = len(experiences)
+    if E == 0:
+        raise ValueError("fleet_experiences needs at least one fleet experience")
+    log_w = float(np.log((1.0 - intact_weight) / E))
+    comps = [
+        Component(
+            cluster_means[s.cluster],
+            tuple(cluster_kernels[s.cluster]),
+            log_w,
+            f"exp{e}",
+            s.pooled,
+        )
+        for e, s in enumerate(experiences)
+    ]
+    if intact_weight > 0:
+        comps.append(
+            Component(intact, tuple(intact_kernels), float(np.log(intact_weight)), "intact")
+        )
+    return comps

@@ -12,11 +12,13 @@ from clusterte._io import atomic_write
 from clusterte.adapt.agents import (
     MixtureAgent,
     condition_components,
+    experience_components,
     kernels_from,
     proposed_components,
     single_prior_agent,
     subcluster_components,
 )
+from clusterte.gp import Kernel
 from clusterte.methods import FLEET_METHODS, METHODS, VARIANTS
 from clusterte.priors import ClusterModel
 
@@ -50,6 +52,57 @@ class OraclePrior:
     def load(cls, path: Path | str) -> OraclePrior:
         with np.load(path) as z:
             return cls(z["outcomes"], z["noise_var"])
+
+
+@dataclass(frozen=True)
+class FleetKernels:
+    """Kernels learned from the fleet for priors whose means stay fixed (issue #22).
+
+    Parameters
+    ----------
+    rte : tuple of 3 Kernel
+        ``rte_fleet``: on the 2-D intact descriptor, residuals from the intact outcome.
+    sim : tuple of 3 Kernel
+        ``sim_mixture_fleet``: on the cluster priors' features, shared by the intact and every
+        simulated condition's prior.
+    """
+
+    rte: tuple[Kernel, ...]
+    sim: tuple[Kernel, ...]
+
+    def to_json(self) -> dict:
+        return {
+            name: [
+                {
+                    "kind": k.kind,
+                    "lengthscales": k.lengthscales.tolist(),
+                    "signal_var": k.signal_var,
+                    "noise_var": k.noise_var,
+                }
+                for k in kernels
+            ]
+            for name, kernels in (("rte", self.rte), ("sim", self.sim))
+        }
+
+    def save(self, path: Path | str) -> Path:
+        """Write one JSON file atomically (creating its directory); returns ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_json(), indent=2, sort_keys=True)
+        atomic_write(path, lambda fh: fh.write(text.encode()))
+        return path
+
+    @classmethod
+    def load(cls, path: Path | str) -> FleetKernels:
+        data = json.loads(Path(path).read_text())
+
+        def kernels(name: str) -> tuple[Kernel, ...]:
+            return tuple(
+                Kernel(k["kind"], np.asarray(k["lengthscales"]), k["signal_var"], k["noise_var"])
+                for k in data[name]
+            )
+
+        return cls(kernels("rte"), kernels("sim"))
 
 
 @dataclass
@@ -145,14 +198,19 @@ class AdaptationContext:
         method: str,
         model: ClusterModel | None = None,
         oracle: OraclePrior | None = None,
+        fleet_kernels: FleetKernels | None = None,
     ) -> MixtureAgent:
         """The agent of ``method``.
 
         Parameters
         ----------
         method : one of :data:`clusterte.methods.METHODS`.
-        model : the fleet's cluster model (``proposed``).
+        model : the fleet's cluster model (``proposed`` and its variants), or the model of an
+            attribution baseline: one pooled cluster (``fleet_pooled``), the clusters of the
+            hidden situations (``proposed_truth``), the clusters with one singleton
+            sub-cluster per experience (``fleet_experiences``).
         oracle : the test condition's own outcomes and noise (``oracle``, ``oracle_rf``).
+        fleet_kernels : kernels learned from the fleet (``rte_fleet``, ``sim_mixture_fleet``).
         """
         desc = self.descriptor()
         rte_k = self.kernels("rte", 2, self.intact_noise)
@@ -160,12 +218,20 @@ class AdaptationContext:
             return single_prior_agent(method, self.intact, rte_k, desc, learn=False)
         if method == "rte":
             return single_prior_agent(method, self.intact, rte_k, desc)
+        if method in ("rte_fleet", "sim_mixture_fleet") and fleet_kernels is None:
+            raise ValueError(f"{method} needs the kernels learned from the fleet")
+        if method == "rte_fleet":
+            return single_prior_agent(method, self.intact, fleet_kernels.rte, desc)
         feats = self.features()
         q = feats.shape[1]
+        if method == "sim_mixture_fleet":
+            comps = condition_components(self.intact, self.sim_outcomes_filled(), fleet_kernels.sim)
+            return MixtureAgent(method, comps, feats)
         if method in ("oracle", "oracle_rf"):
             if oracle is None:
                 raise ValueError(f"{method} needs the test condition's outcomes")
-            # The same GP inputs and kernel as proposed: only the prior differs.
+            # proposed's GP inputs and the configured cluster kernel (not the hyperparameters
+            # proposed's clusters learn from the fleet).
             kernels = self.kernels("cluster", q, oracle.noise_var)
             return single_prior_agent(method, self.filled(oracle.outcomes), kernels, feats)
         if method in ("aprol", "sim_mixture"):
@@ -181,6 +247,32 @@ class AdaptationContext:
             return MixtureAgent(
                 method, comps, feats, select="argmax" if method == "aprol" else "mixture"
             )
+        if method in ("fleet_pooled", "proposed_truth", "fleet_experiences"):
+            if model is None or model.n_clusters == 0:
+                raise ValueError(f"{method} needs its fleet model (fitted at evaluation)")
+            intact_k = self.kernels("cluster", q, self.intact_noise)
+            vectors = self.vectors if model.vectors is None else model.vectors
+            means = model.prior_means(self.intact, vectors)
+            kernels = [c.kernels for c in model.clusters]
+            if method == "fleet_experiences":
+                comps = experience_components(
+                    means,
+                    kernels,
+                    model.subclusters,
+                    self.intact,
+                    intact_k,
+                    self.intact_prior_weight,
+                )
+            else:
+                comps = proposed_components(
+                    means,
+                    kernels,
+                    model.weights,
+                    self.intact,
+                    intact_k,
+                    self.intact_prior_weight,
+                )
+            return MixtureAgent(method, comps, feats)
         if method in FLEET_METHODS:
             intact_k = self.kernels("cluster", q, self.intact_noise)
             finetuned, sub = VARIANTS.get(method, (False, False))
@@ -204,6 +296,8 @@ class AdaptationContext:
             )
             if not sub:
                 comps = proposed_components(*args, self.intact, intact_k, self.intact_prior_weight)
+                if method == "proposed_select":
+                    return MixtureAgent(method, comps, feats, select="argmax")
             elif model.subcluster_alpha is None:
                 raise ValueError(
                     f"{method} needs a model with sub-clusters: enable clustering.subclusters "

@@ -71,7 +71,7 @@ Layout (private modules; import everything from ``clusterte.dp``):
 
 from clusterte.dp._config import DPConfig, default_kernels_for
 from clusterte.dp._crp import concentration_from, log_crp_prior
-from clusterte.dp._gibbs import gibbs_cluster
+from clusterte.dp._gibbs import fit_partition, gibbs_cluster
 from clusterte.dp._subclusters import (
     PooledPosterior,
     SubclusterConfig,
@@ -88,6 +88,7 @@ __all__ = [
     "batch_posterior",
     "concentration_from",
     "default_kernels_for",
+    "fit_partition",
     "fit_subclusters",
     "gibbs_cluster",
     "log_crp_prior",

@@ -13,7 +13,7 @@ from clusterte.dp._config import DPConfig
 from clusterte.dp._sampler import Sampler
 from clusterte.priors import ClusterModel, ClusterPrior, ExperienceBlocks
 
-__all__ = ["gibbs_cluster"]
+__all__ = ["fit_partition", "gibbs_cluster"]
 
 
 def _as_labels(init: Any, ids: list[str]) -> np.ndarray:
@@ -71,6 +71,37 @@ def _build_model(
         best_sweep=best_sweep,
         config=cfg.to_dict(),
     )
+
+
+def _start_state(
+    sampler: Sampler,
+    labels: np.ndarray,
+    init_kernels: dict[int, tuple],
+    init_source: dict[int, int | None],
+) -> None:
+    """Put the experiences labelled ``>= 0`` into their clusters (their kernels, if given, and
+    source conditions), then fit the clusters' coefficients."""
+    n_init = int(labels.max()) + 1 if labels.size and labels.max() >= 0 else 0
+    if n_init:
+        sets = [sampler.default_kernels]
+        for c in range(n_init):
+            kernels = init_kernels.get(c, sampler.default_kernels)
+            if kernels not in sets:
+                sets.append(kernels)
+        sampler.set_kernel_sets(sets)
+        if sampler.capacity < n_init:
+            sampler.grow(max(n_init, 2 * sampler.capacity))
+        for c in range(n_init):
+            idx = np.flatnonzero(labels == c)
+            source = init_source.get(c)
+            if source is None or not 0 <= source < sampler.condition_alpha.shape[0]:
+                source = int(np.argmax(sampler.condition_ll[idx].sum(axis=0)))
+            sampler.kernel_idx[c] = sets.index(init_kernels.get(c, sampler.default_kernels))
+            sampler.source[c] = source
+            sampler.prior_center[c] = sampler.condition_alpha[source]
+            sampler.sizes[c] = idx.size
+            sampler.assignment[idx] = c
+        sampler.refit_coefficients(sampler.members())
 
 
 def gibbs_cluster(
@@ -182,27 +213,7 @@ def _gibbs_cluster(
         labels = np.array([remap.get(int(v), -1) for v in labels], dtype=np.int64)
     elif init is not None:
         labels = _as_labels(init, ids)
-    n_init = int(labels.max()) + 1 if labels.size and labels.max() >= 0 else 0
-    if n_init:
-        sets = [sampler.default_kernels]
-        for c in range(n_init):
-            kernels = init_kernels.get(c, sampler.default_kernels)
-            if kernels not in sets:
-                sets.append(kernels)
-        sampler.set_kernel_sets(sets)
-        if sampler.capacity < n_init:
-            sampler.grow(max(n_init, 2 * sampler.capacity))
-        for c in range(n_init):
-            idx = np.flatnonzero(labels == c)
-            source = init_source.get(c)
-            if source is None or not 0 <= source < sampler.condition_alpha.shape[0]:
-                source = int(np.argmax(sampler.condition_ll[idx].sum(axis=0)))
-            sampler.kernel_idx[c] = sets.index(init_kernels.get(c, sampler.default_kernels))
-            sampler.source[c] = source
-            sampler.prior_center[c] = sampler.condition_alpha[source]
-            sampler.sizes[c] = idx.size
-            sampler.assignment[idx] = c
-        sampler.refit_coefficients(sampler.members())
+    _start_state(sampler, labels, init_kernels, init_source)
     for e in rng.permutation(np.flatnonzero(labels < 0)):
         sampler.gibbs_step(int(e))
 
@@ -260,3 +271,83 @@ def _gibbs_cluster(
     assert best is not None
     model = _build_model(best[1], blocks, sampler, cfg, trace, best[2], repertoire_id, feature_spec)
     return model, trace
+
+
+def fit_partition(
+    experiences: Sequence[Any],
+    labels: np.ndarray | Mapping[str, int],
+    features: np.ndarray,
+    intact: np.ndarray,
+    vectors: np.ndarray,
+    sim_outcomes: np.ndarray,
+    config: DPConfig | None = None,
+    *,
+    repertoire_id: str | None = None,
+    feature_spec: Any = None,
+) -> ClusterModel:
+    """Cluster priors for a fixed partition: the DP's cluster model without the DP.
+
+    Every experience stays in the cluster ``labels`` gives it; as after each Gibbs sweep, each
+    cluster's source condition, coefficients and (``config.fit_kernels``) kernels by marginal
+    likelihood are refitted, ``config.sweeps`` times. With one label for all this is one prior
+    fitted to the whole fleet (``fleet_pooled``); with the hidden situations' labels, the
+    clustering's ceiling (``proposed_truth``).
+
+    Parameters
+    ----------
+    experiences : sequence of length E
+        Any form :func:`clusterte.priors.as_experiences` takes; unique ids.
+    labels : int array of shape (E,) or mapping str -> int
+        Cluster of every experience (any non-negative integers; a mapping by id).
+    features : array of shape (K, q)
+    intact : array of shape (K, 3)
+    vectors : array of shape (3, r, K)
+    sim_outcomes : array of shape (M, K, 3)
+    config : DPConfig, optional
+
+    Returns
+    -------
+    ClusterModel
+        One cluster per distinct label, largest first; ``trace`` has one record per refit.
+
+    Raises
+    ------
+    ValueError
+        If an experience has no label (or a negative one).
+    """
+    cfg = config or DPConfig()
+    with _blas_limit(cfg.blas_threads):
+        rng = np.random.default_rng(cfg.seed)
+        blocks = ExperienceBlocks(experiences, features, intact, vectors)
+        given = _as_labels(labels, blocks.ids)
+        if (given < 0).any():
+            missing = [blocks.ids[i] for i in np.flatnonzero(given < 0)[:3]]
+            raise ValueError(f"every experience needs a label >= 0; none for {missing}")
+        sampler = Sampler(blocks, sim_outcomes, cfg, rng)
+        _start_state(sampler, given, {}, {})
+        trace: list[dict] = []
+        for sweep in range(max(cfg.sweeps, 1)):
+            t0 = time.perf_counter()
+            t_kernels = sampler.refit(cfg.fit_kernels)
+            log_joint, log_prior, log_lik = sampler.log_joint()
+            trace.append(
+                {
+                    "sweep": sweep,
+                    "log_prob": log_joint,
+                    "log_prior": log_prior,
+                    "log_lik": log_lik,
+                    "n_clusters": int(sampler.active_slots().size),
+                    "seconds": time.perf_counter() - t0,
+                    "seconds_kernels": t_kernels,
+                }
+            )
+        return _build_model(
+            sampler.snapshot(),
+            blocks,
+            sampler,
+            cfg,
+            trace,
+            len(trace) - 1,
+            repertoire_id,
+            feature_spec,
+        )

@@ -49,6 +49,7 @@ from clusterte.priors._coefficients import (
 from clusterte.priors._experience import D_OUT, Experience, as_experiences
 from clusterte.priors._model import MODEL_FORMAT, ClusterModel, ClusterPrior, prior_mean
 from clusterte.priors._pooled import PooledData, Subcluster
+from clusterte.priors._shared import SharedKernels, fit_shared_kernels
 
 __all__ = [
     "D_OUT",
@@ -60,6 +61,7 @@ __all__ = [
     "Experience",
     "ExperienceBlocks",
     "PooledData",
+    "SharedKernels",
     "Subcluster",
     "as_experiences",
     "coefficient_prior_variance",
@@ -67,6 +69,7 @@ __all__ = [
     "condition_coefficients",
     "condition_logliks",
     "design_matrix",
+    "fit_shared_kernels",
     "loglik_from_stats",
     "prior_mean",
     "solve_coefficients",

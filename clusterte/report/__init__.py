@@ -82,6 +82,7 @@ from clusterte.report._plots import (
     plot_wave_curve,
 )
 from clusterte.report._stats import (
+    ATTRIBUTION_REFERENCES,
     CONTROL_METRICS,
     HIGHER_IS_BETTER,
     LOWER_IS_BETTER,
@@ -90,12 +91,14 @@ from clusterte.report._stats import (
     VARIANT_METRICS,
     bootstrap_ci,
     detectable_difference,
+    holm,
     paired_test,
     summarize,
 )
 from clusterte.report._tables import markdown_table
 
 __all__ = [
+    "ATTRIBUTION_REFERENCES",
     "CALIBRATION_COLUMNS",
     "CALIBRATION_DIMS",
     "CASE_KEYS",
@@ -110,6 +113,7 @@ __all__ = [
     "TEST_METRICS",
     "VARIANT_METRICS",
     "bootstrap_ci",
+    "holm",
     "by_condition",
     "calibration",
     "calibration_summary",

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from clusterte._angles import wrap_angle
-from clusterte.methods import METHODS
+from clusterte.methods import LEFT_OUT, METHODS
 
 __all__ = [
     "CALIBRATION_COLUMNS",
@@ -72,9 +72,9 @@ def _order_methods(methods: Iterable[str]) -> list[str]:
 def _order_test_sets(test_sets: Iterable[str]) -> list[str]:
     preferred = ("seen", "novel", REFERENCE)
     test_sets = list(dict.fromkeys(test_sets))
-    return [t for t in preferred if t in test_sets] + sorted(
-        t for t in test_sets if t not in preferred
-    )
+    rest = sorted(t for t in test_sets if t not in preferred and t != LEFT_OUT)
+    # left_out last: enabling it leaves every other test set's numbers as they were
+    return [t for t in preferred if t in test_sets] + rest + [LEFT_OUT] * (LEFT_OUT in test_sets)
 
 
 def _fractions(df: pd.DataFrame) -> pd.Series:

@@ -30,7 +30,9 @@ __all__ = [
     "SUMMARY_METRICS",
     "TEST_METRICS",
     "VARIANT_METRICS",
+    "ATTRIBUTION_REFERENCES",
     "bootstrap_ci",
+    "holm",
     "detectable_difference",
     "paired_test",
     "summarize",
@@ -68,6 +70,8 @@ CONTROL_BASELINE = "rte"
 #: Metrics of each ``proposed`` variant against ``proposed`` and ``rte`` (seed §5).
 VARIANT_METRICS = (*TEST_METRICS, "prediction_error_first5", "prediction_error")
 VARIANT_REFERENCES = ("proposed", "rte")
+#: What each attribution row (``clusterte.methods.ATTRIBUTION``) is tested against.
+ATTRIBUTION_REFERENCES = ("proposed", "proposed_sub", "sim_mixture")
 ALPHA = 0.05
 _CASE_HINT = "average the replicates with report.case_metrics first"
 
@@ -90,6 +94,22 @@ def _jsonable(obj: Any) -> Any:
     if obj is pd.NA or obj is pd.NaT:
         return None
     return obj
+
+
+def holm(p_values: Sequence[float | None]) -> list[float | None]:
+    """Holm-Bonferroni adjusted p-values (step-down, monotone), in the input order.
+
+    The i-th smallest of m p-values becomes ``max_{j <= i} min(1, (m - j + 1) p_(j))``.
+    ``None`` / NaN entries stay None and do not count in m.
+    """
+    finite = [(p, i) for i, p in enumerate(p_values) if p is not None and math.isfinite(p)]
+    m = len(finite)
+    out: list[float | None] = [None] * len(p_values)
+    running = 0.0
+    for rank, (p, i) in enumerate(sorted(finite)):
+        running = max(running, min(1.0, (m - rank) * p))
+        out[i] = running
+    return out
 
 
 def bootstrap_ci(
@@ -320,6 +340,8 @@ def summarize(
     *,
     calibration: pd.DataFrame | None = None,
     variants: Sequence[str] | None = None,
+    attribution: Sequence[str] = (),
+    primary: Sequence[tuple[str, str]] = (),
 ) -> dict:
     """JSON-able summary of the main comparison (largest fleet fraction only).
 
@@ -336,7 +358,12 @@ def summarize(
     ``variants`` (default: those of :data:`clusterte.methods.VARIANTS` present) are each tested against :data:`VARIANT_REFERENCES` on
     :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``
     (their intervals and tests are drawn after everything else, so adding variants leaves every
-    other number as it was).
+    other number as it was). ``attribution`` rows (``clusterte.methods.ATTRIBUTION``) come after
+    the variants, in the same way: each tested against :data:`ATTRIBUTION_REFERENCES` under
+    ``summary["attribution"][test_set]["<row>_vs_<ref>"]``. ``primary``: the declared primary
+    comparisons ``(a, b)``, tested last on ``actions_per_target`` with Holm-adjusted p-values
+    over the family of each test set (``summary["primary"][test_set]["<a>_vs_<b>"]``: the paired
+    test plus ``p_holm``).
 
     Parameters
     ----------
@@ -404,7 +431,7 @@ def summarize(
         summary["methods"][ts] = {
             m: method_entry(sub[sub["method"] == m])
             for m in _order_methods(sub["method"].unique())
-            if m not in variants
+            if m not in variants and m not in attribution
         }
         present = set(sub["method"])
         if proposed in present:
@@ -431,26 +458,52 @@ def summarize(
             }
             if controls:
                 summary["controls"][ts] = controls
-    summary["variants"] = {}
-    for ts in _order_test_sets(main["test_set"].unique()):
-        sub = main[main["test_set"] == ts]
-        present = set(sub["method"])
-        entries = {**summary["methods"].get(ts, {})}
-        for v in variants:
-            if v in present:
-                entries[v] = method_entry(sub[sub["method"] == v])
-        summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
-        tests = {
-            f"{v}_vs_{ref}": {
-                metric: paired_test(main, metric, v, ref, ts, n_boot=n_boot, rng=rng)
-                for metric in VARIANT_METRICS
-                if metric in main.columns
+
+    def extra_rows(rows: Sequence[str], references: Sequence[str]) -> dict[str, Any]:
+        """Method entries and tests of rows drawn after everything else (variants, then
+        attribution rows), so that adding them leaves every other number as it was."""
+        out: dict[str, Any] = {}
+        for ts in _order_test_sets(main["test_set"].unique()):
+            sub = main[main["test_set"] == ts]
+            present = set(sub["method"])
+            entries = {**summary["methods"].get(ts, {})}
+            for r in rows:
+                if r in present:
+                    entries[r] = method_entry(sub[sub["method"] == r])
+            summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
+            tests = {
+                f"{r}_vs_{ref}": {
+                    metric: paired_test(main, metric, r, ref, ts, n_boot=n_boot, rng=rng)
+                    for metric in VARIANT_METRICS
+                    if metric in main.columns
+                }
+                for r in rows
+                if r in present
+                for ref in references
+                if ref in present and ref != r
             }
-            for v in variants
-            if v in present
-            for ref in VARIANT_REFERENCES
-            if ref in present and ref != v
-        }
-        if tests:
-            summary["variants"][ts] = tests
+            if tests:
+                out[ts] = tests
+        return out
+
+    summary["variants"] = extra_rows(variants, VARIANT_REFERENCES)
+    if attribution:
+        summary["attribution"] = extra_rows(attribution, ATTRIBUTION_REFERENCES)
+    if primary:
+        summary["primary"] = {}
+        for ts in _order_test_sets(main["test_set"].unique()):
+            present = set(main.loc[main["test_set"] == ts, "method"])
+            family = {
+                f"{a}_vs_{b}": paired_test(
+                    main, "actions_per_target", a, b, ts, n_boot=n_boot, rng=rng
+                )
+                for a, b in primary
+                if a in present and b in present
+            }
+            adjusted = holm([t.get("p_value") for t in family.values()])
+            for t, p in zip(family.values(), adjusted, strict=True):
+                t["p_holm"] = p
+                t["significant_holm"] = p is not None and p < ALPHA
+            if family:
+                summary["primary"][ts] = family
     return _jsonable(summary)

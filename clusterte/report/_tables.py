@@ -71,6 +71,23 @@ def _paired_rows(comparisons: dict) -> list[str]:
     return lines
 
 
+_EXTRA_SECTIONS = (
+    (
+        "variants",
+        "Beyond the seed: proposed's variants",
+        "Sub-clusters (``_sub``) and the basis fine-tuned on fleet outcomes (``_ft``), each "
+        "against proposed and rte; prediction_error_first5 averages the first 5 actions (the "
+        "prior's quality).",
+    ),
+    (
+        "attribution",
+        "Why it wins: attribution rows",
+        "Fleet baselines and ablations (issue #22), each against proposed, proposed_sub and "
+        "sim_mixture: what the gain comes from.",
+    ),
+)
+
+
 def markdown_table(summary: dict) -> str:
     """Markdown: per test set a methods table (mean [95% CI]) and the paired-test tables.
 
@@ -126,16 +143,31 @@ def markdown_table(summary: dict) -> str:
         if tests:
             lines += ["", f"### Paired tests ({ts})", ""]
             lines += _paired_rows(tests)
-        variants = (summary.get("variants") or {}).get(ts) or {}
-        if variants:
-            lines += ["", f"### Beyond the seed: proposed's variants ({ts})", ""]
-            lines.append(
-                "Sub-clusters (``_sub``) and the basis fine-tuned on fleet outcomes (``_ft``), "
-                "each against proposed and rte; prediction_error_first5 averages the first 5 "
-                "actions (the prior's quality)."
-            )
-            lines.append("")
-            lines += _paired_rows(variants)
+        for key, title, caption in _EXTRA_SECTIONS[:1]:
+            rows = (summary.get(key) or {}).get(ts) or {}
+            if rows:
+                lines += ["", f"### {title} ({ts})", "", caption, ""] + _paired_rows(rows)
+        primary = (summary.get("primary") or {}).get(ts) or {}
+        if primary:
+            lines += ["", f"### Primary comparisons, Holm-adjusted ({ts})", ""]
+            lines += [
+                "| Comparison | Mean difference (actions per target) | 95% CI | Wilcoxon p "
+                "| Holm p | n | Better |",
+                "|---|---:|---|---:|---:|---:|---|",
+            ]
+            for name, t in primary.items():
+                ci = t.get("ci") or [None, None]
+                star = " *" if t.get("significant_holm") else ""
+                lines.append(
+                    f"| {name} | {_fmt(t.get('mean_difference'), 3)} | "
+                    f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {_fmt_p(t.get('p_value'))} | "
+                    f"{_fmt_p(t.get('p_holm'))}{star} | {t.get('n_pairs', 0)} | "
+                    f"{t.get('better') or '–'} |"
+                )
+        for key, title, caption in _EXTRA_SECTIONS[1:]:
+            rows = (summary.get(key) or {}).get(ts) or {}
+            if rows:
+                lines += ["", f"### {title} ({ts})", "", caption, ""] + _paired_rows(rows)
         situations = (summary.get("by_condition") or {}).get(ts) or {}
         if situations:
             lines += ["", f"### Per situation ({ts})", ""]
