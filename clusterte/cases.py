@@ -88,6 +88,8 @@ def case_jobs(
     reality_seed: int = 0,
     baseline_paths: Mapping[str, str] | None = None,
     left_out_models: Mapping[str, str] | None = None,
+    probe_path: str | None = None,
+    probe_policies: int = 0,
 ) -> list[RobotJob]:
     """Every job of one test case (a row of :func:`sample_test_cases`).
 
@@ -109,6 +111,9 @@ def case_jobs(
         experiences: a seen case of that situation also runs every fleet method with it, as
         test set ``left_out`` (the other methods' left-out rows are their seen rows: they do
         not use the fleet, see :func:`left_out_rows`).
+    probe_path, probe_policies : the test robot's oracle table and the size of the case's probe
+        set (:func:`clusterte.fleet.robot_probe`): every job of the case but the intact
+        reference is scored on the same policies.
 
     Returns
     -------
@@ -144,6 +149,7 @@ def case_jobs(
             ("replicate", str(replicate)),
         )
         suffix = (f"-r{replicate}" if replicate else "") + ("-lo" if test_set == LEFT_OUT else "")
+        probe = test_set != "reference" and probe_path is not None
         return RobotJob(
             f"test-{case.case}",
             f"{case.case}-{method}-{fraction:.2f}{suffix}",
@@ -160,6 +166,8 @@ def case_jobs(
             replicate,
             reality,
             reality_seed,
+            probe_path if probe else None,
+            probe_policies if probe else 0,
         )
 
     jobs = []

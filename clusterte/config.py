@@ -255,6 +255,10 @@ class EvaluationConfig(_Section):
     # The left-out test set: per seen situation a cluster model fitted without its experiences,
     # with which the fleet methods adapt on that situation's seen cases (issue #22).
     left_out: bool = False
+    # Prediction error on a fixed probe set: this many policies per test case, the same for
+    # every method, scored against the test robot's oracle table after 0, 5, 10 and 20 actions
+    # (issue #22). Needs `oracle` among the methods (its table is the reference); 0: off.
+    probe_policies: int = Field(32, ge=0)
 
     @model_validator(mode="after")
     def _primary(self) -> EvaluationConfig:

@@ -17,6 +17,7 @@ import pandas as pd
 from clusterte.adapt.context import AdaptationContext, FleetKernels, OraclePrior
 from clusterte.adapt.episode import (
     ArenaTask,
+    ProbeSet,
     arena_walls,
     run_episode,
     sample_targets,
@@ -28,6 +29,7 @@ from clusterte.seeding import (
     FLEET_SITUATIONS,
     episode_rng,
     fleet_robot_seed,
+    probe_rng,
     reality_rng,
     targets_rng,
 )
@@ -82,6 +84,10 @@ class RobotJob:
     # reality_rng(reality_seed, seed), see robot_reality. None: the design simulator itself.
     reality: RealityModel | None = None
     reality_seed: int = 0
+    # Test cases: the test robot's oracle table (.npz of an OraclePrior) and how many of its
+    # policies form the case's probe set (run_episode's probe_error). 0: no probe.
+    probe_path: str | None = None
+    probe_policies: int = 0
 
 
 def robot_reality(
@@ -122,6 +128,17 @@ def _model(path: str) -> ClusterModel:
     return ClusterModel.load(path)
 
 
+def robot_probe(job: RobotJob, ctx: AdaptationContext) -> ProbeSet | None:
+    """The job's probe set: ``probe_policies`` distinct policies drawn from the case's seed
+    (:func:`clusterte.seeding.probe_rng`), scored against its oracle table; None without one."""
+    if not job.probe_path or job.probe_policies <= 0:
+        return None
+    n = min(job.probe_policies, ctx.K)
+    ids = np.sort(probe_rng(job.seed).choice(ctx.K, size=n, replace=False))
+    reference = ctx.filled(OraclePrior.load(job.probe_path).outcomes)[ids]
+    return ProbeSet(ids, reference)
+
+
 def robot_task(job: RobotJob) -> ArenaTask:
     arena = job.task.arena()
     rng = targets_rng(job.seed)
@@ -159,6 +176,7 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
             MCTSConfig(**job.mcts),
             episode_rng(job.seed, job.replicate),
             measure=measure,
+            probe=robot_probe(job, ctx),
         )
     steps.insert(0, "method", job.method)
     steps.insert(0, "experience_id", job.experience_id)

@@ -35,6 +35,8 @@ _NOISE_POLICIES = 13
 _CHAIN = 17
 #: A deployed robot's reality: its jittered physics, then its odometry noise.
 _REALITY = 19
+#: The probe policies of a test case (prediction error on a fixed set, issue #22).
+_PROBE = 23
 
 
 def map_elites_rng(seed: int) -> np.random.Generator:
@@ -91,6 +93,12 @@ def reality_rng(seed: int, robot_key: int) -> np.random.Generator:
     execution order. ``robot_key`` names the robot: its job seed (:func:`fleet_robot_seed`,
     :func:`test_case_seed`), so a robot keeps its reality whatever else is drawn."""
     return np.random.default_rng([seed, _REALITY, robot_key])
+
+
+def probe_rng(job_seed: int) -> np.random.Generator:
+    """The generator of a test case's probe policies: the case's seed alone, so every method
+    and planner replicate of the case is scored on the same policies."""
+    return np.random.default_rng([job_seed, _PROBE])
 
 
 def experience_key(robot_id: str, ordinal: int) -> int:

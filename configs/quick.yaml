@@ -43,4 +43,6 @@ evaluation:
   novel_seeds: 1
   collab_fractions: [0.0, 0.5, 1.0]
   planner_seeds: 2
-  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, oracle]
+  # fleet_pooled (issue #22): one prior fitted to all fleet experiences, no clustering.
+  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, oracle, fleet_pooled]
+  primary: ["proposed:rte", "proposed:fleet_pooled", "proposed_sub:sim_mixture"]

@@ -48,4 +48,12 @@ evaluation:
   novel_seeds: 3
   collab_fractions: [0.0, 0.25, 0.5, 0.75, 1.0]
   planner_seeds: 2
-  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, proposed_ft_sub, oracle]
+  # The attribution rows of issue #22 after the oracle: fleet baselines without clustering
+  # (fleet_pooled), without grouping (fleet_experiences), with the hidden labels (proposed_truth),
+  # hard selection (proposed_select) and the fixed-mean priors with fleet-fitted kernels.
+  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, proposed_ft_sub, oracle, rte_fleet, sim_mixture_fleet, fleet_pooled, fleet_experiences, proposed_select, proposed_truth]
+  # Declared before the run (issue #22): Holm-adjusted over this family, beside the raw p.
+  primary: ["proposed_sub:sim_mixture", "proposed:sim_mixture", "proposed:fleet_pooled", "proposed_sub:fleet_experiences", "proposed:rte"]
+  # Per seen situation a model fitted without its experiences: the fleet methods on a situation
+  # the fleet never met (test set left_out).
+  left_out: true

@@ -217,6 +217,8 @@ def evaluate(
         models = fraction_models(cfg, fleet, clusters) if fleet_methods else {}
         baseline_paths = fleet_baselines(cfg, fleet, clusters, methods)
         left_out = left_out_models(cfg, fleet, cases) if ev.left_out and fleet_methods else {}
+        # The probe sets' reference: each test robot's oracle table (issue #22).
+        probes = oracles.get("oracle", {}) if ev.probe_policies else {}
         batches = []
         for case in cases.itertuples():
             jobs = case_jobs(
@@ -234,6 +236,8 @@ def evaluate(
                 cfg.seed,
                 baseline_paths,
                 left_out,
+                probes.get(robot[case.case]),
+                ev.probe_policies,
             )
             runs = cfg.stage_dir("runs", task_key(run_robot_batch, jobs) + ".parquet")
             batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))

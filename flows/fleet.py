@@ -34,7 +34,7 @@ def adaptation_context(
     conditions: ConditionOutcomes,
     basis: BasisArtifact,
 ) -> ContextArtifact:
-    """The agents' shared bundle: repertoire, simulated outcomes, basis, kernels."""
+    """The agents' shared bundle: repertoire, simulated outcomes, basis, kernels, odometry."""
     inputs = (
         repertoire,
         conditions,
@@ -43,6 +43,7 @@ def adaptation_context(
         cfg.clustering.kernel,
         cfg.clustering.features,
         cfg.evaluation.intact_prior_weight,
+        cfg.reality.odometry_noise,
     )
     out = cfg.stage_dir("context", task_key(build_context, *inputs)) / "context.npz"
     return build_context(*inputs, out)

@@ -31,10 +31,11 @@ def build_context(
     cluster_kernel: KernelConfig,
     features: str,
     intact_prior_weight: float,
+    odometry_noise: tuple[float, float, float],
     out_path: Path,
 ) -> ContextArtifact:
-    """Bundle repertoire, simulated-condition outcomes, their measured noise and the basis for
-    the agents (one .npz)."""
+    """Bundle repertoire, simulated-condition outcomes, their measured noise, the deployed
+    robots' odometry noise and the basis for the agents (one .npz)."""
     rep = repertoire.load()
     conds = pd.read_parquet(conditions.conditions)
     train = conds.loc[conds["split"] == "train", "condition_id"].tolist()
@@ -63,6 +64,7 @@ def build_context(
         cluster_kernel=cluster_kernel.model_dump(mode="json"),
         features_kind=features,
         intact_prior_weight=intact_prior_weight,
+        odometry_noise=tuple(float(v) for v in odometry_noise),
         **noise,
     )
     ctx.save(out_path)

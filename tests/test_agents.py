@@ -256,3 +256,88 @@ def test_fleet_kernels_round_trip(tmp_path):
         kernels_from("se", 0.3, 2, 0.02, 4e-3), kernels_from("matern52", 2.0, 5, 0.01, 1e-3)
     )
     assert FleetKernels.load(fk.save(tmp_path / "k" / "fleet_kernels.json")) == fk
+
+
+def test_every_measured_noise_includes_the_odometry_variance(tmp_path):
+    """The simulated chains measure noise with exact odometry; the deployed robot's sensor adds
+    its variance to every fixed-kernel prior (rte, the simulated priors, the oracle and the
+    intact component), and the context keeps it through save and load."""
+    from clusterte.adapt.context import AdaptationContext, OraclePrior
+
+    K, M = 12, 2
+    rng = np.random.default_rng(0)
+    kernel = {"kind": "se", "lengthscale": 0.3, "signal_var": 0.01, "noise_var": 5e-3}
+    intact_noise, sim_noise = np.array([1e-3, 2e-3, 3e-3]), np.full((M, 3), 4e-3)
+    sds = (0.01, 0.02, 0.05)
+    ctx = AdaptationContext(
+        params=np.zeros((K, 36)),
+        intact=rng.normal(size=(K, 3)),
+        sim_outcomes=rng.normal(size=(M, K, 3)),
+        vectors=np.linalg.qr(rng.normal(size=(K, 3)))[0].T[None].repeat(3, 0),
+        rte_kernel=kernel,
+        cluster_kernel=kernel,
+        intact_noise=intact_noise,
+        sim_noise=sim_noise,
+        odometry_noise=sds,
+    )
+    odo = np.square(sds)
+
+    def noise(agent, c=0):
+        return np.array([k.noise_var for k in agent.components[c].kernels])
+
+    np.testing.assert_allclose(noise(ctx.make_agent("rte")), intact_noise + odo)
+    sim = ctx.make_agent("sim_mixture")
+    np.testing.assert_allclose(noise(sim, 0), intact_noise + odo)
+    np.testing.assert_allclose(noise(sim, 1), sim_noise[0] + odo)
+    oracle = OraclePrior(ctx.intact, np.array([6e-3, 6e-3, 6e-3]))
+    np.testing.assert_allclose(noise(ctx.make_agent("oracle", oracle=oracle)), 6e-3 + odo)
+    np.testing.assert_allclose(noise(ctx.make_agent("proposed")), intact_noise + odo)
+    ctx.save(tmp_path / "context.npz")
+    loaded = AdaptationContext.load(tmp_path / "context.npz")
+    assert loaded.odometry_noise == sds
+    np.testing.assert_allclose(noise(loaded.make_agent("rte")), intact_noise + odo)
+    exact = AdaptationContext(**{**ctx.__dict__, "odometry_noise": (0.0, 0.0, 0.0)})
+    np.testing.assert_allclose(noise(exact.make_agent("rte")), intact_noise)
+
+
+def test_probe_error_scores_the_prediction_after_n_actions_and_changes_nothing_else(
+    setup, fake_world
+):
+    """The probe set scores, at steps 0, 5, 10 and 20, the model the agent had after that many
+    actions (replayed here from the episode's own observations) on fixed policies, and the
+    episode is otherwise bit for bit the one without a probe."""
+    from clusterte.adapt.episode import PROBE_AFTER, ArenaTask, ProbeSet, run_episode
+    from clusterte.adapt.mcts import MCTSConfig
+
+    X, a, b, kernels = setup
+    arena = Arena(-3.0, 3.0, -3.0, 3.0)
+    # The robot creeps 2 cm per action towards a target 2.5 m away: 24 actions, none reached.
+    task = ArenaTask(arena, np.array([[2.5, 0.0]]), max_actions_per_target=24)
+    probe = ProbeSet(np.array([3, 17, 40]), b[[3, 17, 40]])
+
+    def episode(with_probe):
+        return run_episode(
+            fake_world(lambda params: (0.02, False)),
+            np.zeros((K, 36)),
+            MixtureAgent("rte", [Component(a, kernels)], X),
+            task,
+            MCTSConfig(iterations=10, max_depth=2),
+            np.random.default_rng(0),
+            probe=probe if with_probe else None,
+        )
+
+    steps, plain = episode(True), episode(False)
+    assert len(steps) == 24
+    assert "probe_error" not in plain
+    assert steps.drop(columns=["probe_error", "plan_seconds"]).equals(
+        plain.drop(columns=["plan_seconds"])
+    )
+    scored = steps.loc[np.isfinite(steps["probe_error"]), "step"].tolist()
+    assert scored == list(PROBE_AFTER)
+    for n in PROBE_AFTER:
+        replay = MixtureAgent("rte", [Component(a, kernels)], X)
+        for row in steps.head(n).itertuples():
+            replay.observe(row.policy_id, np.array([row.dx, row.dy, row.dyaw]))
+        mean, _ = replay.predict()
+        err = np.hypot(*(mean[[3, 17, 40], :2] - b[[3, 17, 40], :2]).T).mean()
+        assert steps.loc[steps["step"] == n, "probe_error"].item() == pytest.approx(err)

@@ -518,3 +518,46 @@ def test_every_job_of_a_case_is_the_same_deployed_robot():
     task = TaskSettings((-1, 1, -1, 1), (), 0.25, 1, 2, 0.3)
     jobs = case_jobs(case, ["rte"], "c.npz", SimSettings(), task, {}, {}, {}, (), 2, model, 3)
     assert {(j.reality, j.reality_seed, j.seed) for j in jobs} == {(model, 3, 11)}
+
+
+def test_every_job_of_a_case_is_scored_on_the_same_probe_policies(tmp_path):
+    """The probe set follows the case (its seed and its test robot's oracle table): every
+    method and planner replicate gets the same policies; the intact reference gets none."""
+    from types import SimpleNamespace
+
+    from clusterte.adapt.context import OraclePrior
+    from clusterte.cases import case_jobs
+    from clusterte.fleet import TaskSettings, robot_probe
+
+    K = 50
+    outcomes = np.random.default_rng(0).normal(size=(K, 3))
+    outcomes[7] = np.nan
+    table = str(OraclePrior(outcomes, np.ones(3)).save(tmp_path / "oracle.npz"))
+    ctx = SimpleNamespace(K=K, filled=lambda o: np.where(np.isfinite(o), o, 0.0))
+    case = SimpleNamespace(case="seen-000", test_set="seen", condition="c", spec="{}", seed=11)
+    task = TaskSettings((-1, 1, -1, 1), (), 0.25, 1, 2, 0.3)
+    jobs = case_jobs(
+        case,
+        ["rte", "sim_mixture"],
+        "c.npz",
+        SimSettings(),
+        task,
+        {},
+        {},
+        {},
+        (),
+        2,
+        probe_path=table,
+        probe_policies=K,
+    )
+    tested = [j for j in jobs if j.method != "no_adapt"]
+    assert len(tested) == 4 and jobs[-1].probe_path is None and jobs[-1].probe_policies == 0
+    probes = [robot_probe(j, ctx) for j in tested]
+    for p in probes[1:]:
+        np.testing.assert_array_equal(p.policy_ids, probes[0].policy_ids)
+    # all K drawn: every policy once, the non-finite one as a zero move
+    np.testing.assert_array_equal(probes[0].policy_ids, np.arange(K))
+    assert np.all(probes[0].reference[7] == 0.0)
+    small = robot_probe(dataclasses.replace(tested[0], probe_policies=5), ctx)
+    assert len(set(small.policy_ids)) == 5
+    assert robot_probe(dataclasses.replace(tested[0], probe_path=None), ctx) is None

@@ -771,3 +771,38 @@ def test_attribution_rows_and_primary_comparisons_come_last_and_change_nothing_e
     md = report.markdown_table(summary)
     assert "Why it wins" in md and "Holm-adjusted" in md
     assert "attribution" not in without and "primary" not in without
+
+
+def test_probe_errors_per_step_are_summarised_last_and_change_nothing_else():
+    """probe_error on steps 0 and 2 of each episode becomes probe_error_0 / _2 per episode,
+    their case means are summarised per method (n counts the cases that got that far), and the
+    rest of the summary is the summary without them."""
+    rows = []
+    for c, case in enumerate(("c0", "c1", "c2")):
+        for method, base in (("rte", 0.3), ("proposed", 0.1)):
+            ep = pd.DataFrame(episode(method, case, [(2, True), (2, True), (1, True)]))
+            ep["probe_error"] = np.nan
+            ep.loc[ep["step"] == 0, "probe_error"] = base + 0.01 * c
+            if case != "c2":  # c2's episodes are too short for a second probe
+                ep.loc[ep["step"] == 2, "probe_error"] = base / 2
+            rows.append(ep)
+    actions = pd.concat(rows, ignore_index=True)
+    ep = report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS)
+    assert report.probe_columns(ep.columns) == ["probe_error_0", "probe_error_2"]
+    rte = ep[ep["method"] == "rte"].set_index("case")
+    assert rte.loc["c1", "probe_error_0"] == pytest.approx(0.31)
+    assert math.isnan(rte.loc["c2", "probe_error_2"])
+    cases = report.case_metrics(ep)
+    summary = report.summarize(cases, ["rte"], n_boot=50)
+    json.dumps(summary, allow_nan=False)
+    probe = summary["probe"]["seen"]
+    assert probe["rte"]["probe_error_0"]["mean"] == pytest.approx(0.31)
+    second = probe["proposed"]["probe_error_2"]
+    assert second["mean"] == pytest.approx(0.05) and second["n"] == 2
+    assert second["ci"] == pytest.approx([0.05, 0.05])
+    without = report.summarize(
+        cases.drop(columns=["probe_error_0", "probe_error_2"]), ["rte"], n_boot=50
+    )
+    assert {k: v for k, v in summary.items() if k != "probe"} == without
+    md = report.markdown_table(summary)
+    assert "fixed probe set" in md and "after 2" in md and "0.050 [0.050, 0.050] (2)" in md

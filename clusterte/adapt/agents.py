@@ -23,9 +23,11 @@ the policies' features; a single-component mixture is RTE's GP.
 
 Both oracles use the GP inputs of ``proposed`` and the configured cluster kernel (the one its
 clusters start from; the clusters then learn their own hyperparameters, the oracles do not:
-prior and hyperparameters both differ). Every prior's
-observation noise is the measured reset-free spread of its condition when the context holds it
-(:mod:`clusterte.sim.reset_free`); the fleet clusters learn theirs from fleet data.
+prior and hyperparameters both differ). Every fixed-kernel
+prior's observation noise is the measured reset-free spread of its condition when the context
+holds it (:mod:`clusterte.sim.reset_free`) plus the variance of the deployed robots' odometry
+(``reality.odometry_noise``, the sensor spec every method knows); the fleet's kernels learn
+theirs from fleet data, which carry that odometry.
 
 :class:`MixtureAgent` implements :class:`~clusterte.adapt.Agent`; the factory that builds
 each method's agent is :meth:`clusterte.adapt.context.AdaptationContext.make_agent`.

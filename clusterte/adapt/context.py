@@ -119,6 +119,10 @@ class AdaptationContext:
     # the kernels' configured noise_var.
     intact_noise: np.ndarray | None = None  # (3,)
     sim_noise: np.ndarray | None = None  # (M, 3)
+    # The deployed robots' odometry sds (m, m, rad), ``reality.odometry_noise``: the sensor spec
+    # every method knows. Its variance is added to every measured noise (simulated chains have
+    # exact odometry); the fleet-fitted kernels learn it from the robots' data instead.
+    odometry_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def K(self) -> int:
@@ -148,13 +152,21 @@ class AdaptationContext:
         coords = np.concatenate([self.vectors[d].T for d in range(3)], axis=1)
         return coords * np.sqrt(self.K)  # unit-norm vectors -> O(1) loadings
 
+    def odometry_var(self) -> np.ndarray:
+        """Variance (3,) of the deployed robots' odometry noise per dim."""
+        return np.asarray(self.odometry_noise, float) ** 2
+
     def kernels(self, which: str, q: int, noise_var: np.ndarray | None = None):
         """Three kernels of RTE's (``which="rte"``) or the cluster priors' configuration.
 
-        ``noise_var`` (3,), if given, replaces the configured noise variances.
+        ``noise_var`` (3,), a measured (simulated, exact-odometry) noise, if given replaces the
+        configured noise variances, plus :meth:`odometry_var`.
         """
         k = self.rte_kernel if which == "rte" else self.cluster_kernel
-        noise = k["noise_var"] if noise_var is None else noise_var
+        if noise_var is None:
+            noise = k["noise_var"]
+        else:
+            noise = np.asarray(noise_var, float) + self.odometry_var()
         return kernels_from(k["kind"], k["lengthscale"], q, k["signal_var"], noise)
 
     def sim_noise_of(self, m: int) -> np.ndarray | None:
@@ -169,6 +181,7 @@ class AdaptationContext:
             "cluster_kernel": self.cluster_kernel,
             "features_kind": self.features_kind,
             "intact_prior_weight": self.intact_prior_weight,
+            "odometry_noise": list(self.odometry_noise),
         }
         noise = {}
         if self.intact_noise is not None and self.sim_noise is not None:
@@ -190,6 +203,7 @@ class AdaptationContext:
     def load(cls, path: Path | str) -> AdaptationContext:
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
+            meta["odometry_noise"] = tuple(meta.get("odometry_noise", (0.0, 0.0, 0.0)))
             noise = {k: z[k] for k in ("intact_noise", "sim_noise") if k in z.files}
             return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta, **noise)
 

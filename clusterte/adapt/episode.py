@@ -19,9 +19,19 @@ from clusterte.adapt._agent import Agent
 from clusterte.adapt.mcts import Arena, MCTSConfig, plan
 from clusterte.sim.world import HexapodWorld, Walls
 
-__all__ = ["ArenaTask", "arena_walls", "episode_summary", "run_episode", "sample_targets"]
+__all__ = [
+    "PROBE_AFTER",
+    "ArenaTask",
+    "ProbeSet",
+    "arena_walls",
+    "episode_summary",
+    "run_episode",
+    "sample_targets",
+]
 
 WALL_THICKNESS = 0.05
+#: Action counts after which an episode scores its agent on the probe set (``probe_error``).
+PROBE_AFTER = (0, 5, 10, 20)
 
 
 @dataclass(frozen=True)
@@ -42,6 +52,31 @@ class ArenaTask:
     targets: np.ndarray  # (T, 2)
     max_actions_per_target: int
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ProbeSet:
+    """Fixed policies an agent's predictions are scored on, off its own choices (issue #22).
+
+    The on-policy prediction error scores each method on the actions it chose, which favours a
+    method that avoids policies it cannot predict; a probe set is the same for every method of
+    a test case.
+
+    Parameters
+    ----------
+    policy_ids : array of shape (n,)
+        Distinct indices into the repertoire.
+    reference : array of shape (n, 3)
+        Their true outcomes on the test robot (its oracle table; non-finite: a zero move).
+    """
+
+    policy_ids: np.ndarray
+    reference: np.ndarray
+
+    def error(self, mean: np.ndarray) -> float:
+        """Mean Euclidean (dx, dy) error of the predicted ``mean`` (K, 3) on the probe set."""
+        d = mean[self.policy_ids, :2] - self.reference[:, :2]
+        return float(np.hypot(d[:, 0], d[:, 1]).mean())
 
 
 def arena_walls(arena: Arena, height: float = 0.5) -> Walls:
@@ -126,6 +161,7 @@ def run_episode(
     rng: np.random.Generator,
     on_step: Callable[[dict], None] | None = None,
     measure: Callable[[np.ndarray], np.ndarray] | None = None,
+    probe: ProbeSet | None = None,
 ) -> pd.DataFrame:
     """Run the task with ``agent`` in ``world`` (reset-free); one row per executed action.
 
@@ -151,6 +187,10 @@ def run_episode(
     measure : callable, optional
         The robot's odometry: true outcome (3,) -> the measured one the agent observes and the
         row records (``dx``, ``dy``, ``dyaw``); the poses stay the physics'. None: exact.
+    probe : ProbeSet, optional
+        Adds ``probe_error``: on the rows of steps :data:`PROBE_AFTER`, the error on the probe
+        set of the prediction made before that step's action (after ``step`` actions); NaN on
+        the others. It draws no random numbers: every other column is as without it.
 
     Returns
     -------
@@ -160,7 +200,8 @@ def run_episode(
         ``pred_sd_dy``, ``pred_sd_dyaw``, ``dx``, ``dy``, ``dyaw``, ``start_x``, ``start_y``, ``start_yaw``,
         ``end_x``, ``end_y``, ``end_yaw``, ``distance_before``, ``distance_after``,
         ``reached``, ``collision``, ``flipped``, ``valid``, ``time`` (simulated seconds),
-        ``plan_seconds``, ``top_weight``, ``top_component``, ``weights`` (comma-separated).
+        ``plan_seconds``, ``top_weight``, ``top_component``, ``weights`` (comma-separated),
+        and ``probe_error`` with a ``probe``.
     """
     world.reset(task.start_pose)
     rows: list[dict] = []
@@ -229,6 +270,8 @@ def run_episode(
                 "top_component": int(np.argmax(w)),
                 "weights": ",".join(f"{x:.4f}" for x in w),
             }
+            if probe is not None:
+                row["probe_error"] = probe.error(mean) if step in PROBE_AFTER else math.nan
             rows.append(row)
             if on_step is not None:
                 on_step(row)

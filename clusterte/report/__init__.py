@@ -71,6 +71,7 @@ from clusterte.report._metrics import (
     episode_metrics,
     main_fraction,
     prediction_error_by_index,
+    probe_columns,
 )
 from clusterte.report._plots import (
     plot_by_condition,
@@ -132,5 +133,6 @@ __all__ = [
     "plot_prediction_error",
     "plot_wave_curve",
     "prediction_error_by_index",
+    "probe_columns",
     "summarize",
 ]

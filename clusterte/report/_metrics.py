@@ -32,6 +32,7 @@ __all__ = [
     "episode_metrics",
     "main_fraction",
     "prediction_error_by_index",
+    "probe_columns",
 ]
 
 #: One test case under one method and fleet fraction (replicates averaged).
@@ -61,6 +62,15 @@ EPISODE_COLUMNS = (
     "prediction_error",
     "prediction_error_first5",
 )
+#: Prefix of the probe-set columns: ``probe_error_<n>``, the prediction error on the case's
+#: fixed probe policies after ``n`` actions (:class:`clusterte.adapt.episode.ProbeSet`).
+PROBE_PREFIX = "probe_error_"
+
+
+def probe_columns(columns: Iterable[str]) -> list[str]:
+    """The ``probe_error_<n>`` columns among ``columns``, by ``n``."""
+    cols = [c for c in columns if c.startswith(PROBE_PREFIX) and c[len(PROBE_PREFIX) :].isdigit()]
+    return sorted(cols, key=lambda c: int(c[len(PROBE_PREFIX) :]))
 
 
 def _order_methods(methods: Iterable[str]) -> list[str]:
@@ -161,6 +171,13 @@ def _one_episode(ep: pd.DataFrame, n_targets: int, max_actions: int, key) -> dic
     cost = np.where(hit, n_per, max_actions)
     progress = ep["distance_before"].astype(float) - ep["distance_after"].astype(float)
     success = float(hit.mean())
+    probe = {}
+    if "probe_error" in ep:
+        scored = ep[np.isfinite(ep["probe_error"].astype(float))]
+        probe = {
+            f"{PROBE_PREFIX}{int(n)}": float(e)
+            for n, e in zip(scored["step"], scored["probe_error"], strict=True)
+        }
     return {
         "condition": str(ep["condition"].iloc[0]) if "condition" in ep and len(ep) else "",
         "actions_per_target": float(cost.mean()),
@@ -176,6 +193,7 @@ def _one_episode(ep: pd.DataFrame, n_targets: int, max_actions: int, key) -> dic
         "prediction_error": _mean(_action_errors(ep)),
         # episode_metrics hands over each episode in step order
         "prediction_error_first5": _mean(_action_errors(ep.head(EARLY_ACTIONS))),
+        **probe,
     }
 
 
@@ -188,8 +206,11 @@ def episode_metrics(actions: pd.DataFrame, n_targets: int, max_actions: int) -> 
     ``targets_started``, ``collisions``, ``flips``, ``n_actions``, ``progress_per_action`` (mean
     of ``distance_before - distance_after``), ``prediction_error`` (mean over the observed
     actions: ``valid`` or ``flipped``, finite numbers) and ``prediction_error_first5`` (the same
-    over the first :data:`EARLY_ACTIONS` actions: how good the prior was).  A frame without ``replicate`` is one
-    replicate, ``"0"``.
+    over the first :data:`EARLY_ACTIONS` actions: how good the prior was); both are on-policy
+    (scored on the actions the method chose). With a ``probe_error`` column
+    (:func:`~clusterte.adapt.episode.run_episode` with a probe set) also ``probe_error_<n>``
+    per probed step ``n`` (NaN where an episode is shorter). A frame without ``replicate`` is
+    one replicate, ``"0"``.
 
     Parameters
     ----------
@@ -222,7 +243,8 @@ def episode_metrics(actions: pd.DataFrame, n_targets: int, max_actions: int) -> 
         for key, ep in actions.groupby(list(EPISODE_KEYS), sort=True, dropna=False):
             metrics = _one_episode(ep.sort_values("step"), n_targets, max_actions, key)
             rows.append(dict(zip(EPISODE_KEYS, key, strict=True)) | metrics)
-    out = pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
+    probes = probe_columns({k for r in rows for k in r})
+    out = pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, *probes])
     return out.reset_index(drop=True)
 
 

@@ -21,6 +21,7 @@ from clusterte.report._metrics import (
     calibration_summary,
     capability_recovered,
     main_fraction,
+    probe_columns,
 )
 
 __all__ = [
@@ -363,7 +364,9 @@ def summarize(
     ``summary["attribution"][test_set]["<row>_vs_<ref>"]``. ``primary``: the declared primary
     comparisons ``(a, b)``, tested last on ``actions_per_target`` with Holm-adjusted p-values
     over the family of each test set (``summary["primary"][test_set]["<a>_vs_<b>"]``: the paired
-    test plus ``p_holm``).
+    test plus ``p_holm``). With probe-set columns (``probe_error_<n>``) ``summary["probe"]
+    [test_set][method][column]`` holds their mean, CI and n (cases with that many actions),
+    drawn last.
 
     Parameters
     ----------
@@ -506,4 +509,24 @@ def summarize(
                 t["significant_holm"] = p is not None and p < ALPHA
             if family:
                 summary["primary"][ts] = family
+    probes = probe_columns(main.columns)
+    if probes:
+        # drawn last: a probe set leaves every other number as it was
+        summary["probe"] = {}
+        for ts in _order_test_sets(main["test_set"].unique()):
+            sub = main[main["test_set"] == ts]
+            table = {}
+            for m in _order_methods(sub["method"].unique()):
+                rows = sub[sub["method"] == m]
+                table[m] = {}
+                for col in probes:
+                    v = rows[col].astype(float).to_numpy()
+                    if np.isfinite(v).any():
+                        table[m][col] = {
+                            "mean": _mean(v),
+                            "ci": list(bootstrap_ci(v, n_boot, rng)),
+                            "n": int(np.isfinite(v).sum()),
+                        }
+            if any(table.values()):
+                summary["probe"][ts] = {m: t for m, t in table.items() if t}
     return _jsonable(summary)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from clusterte.report._metrics import PROBE_PREFIX, probe_columns
+
 __all__ = ["markdown_table"]
 
 _METHOD_METRICS = (
@@ -14,15 +16,15 @@ _METHOD_METRICS = (
     ("capability_recovered", "Capability recovered ↑"),
     ("collisions", "Collisions ↓"),
     ("flips", "Flips ↓"),
-    ("prediction_error", "Prediction error (m) ↓"),
+    ("prediction_error", "Prediction error, on-policy (m) ↓"),
 )
 _CONDITION_METRICS = (
     ("actions_per_target", "Actions / target", 2),
     ("actions_per_reached_target", "Actions / reached target", 2),
     ("miss_rate", "Miss rate", 2),
     ("flips", "Flips", 2),
-    ("prediction_error", "Prediction error (m)", 3),
-    ("prediction_error_first5", "Prediction error, first 5 (m)", 3),
+    ("prediction_error", "Prediction error, on-policy (m)", 3),
+    ("prediction_error_first5", "Prediction error, first 5, on-policy (m)", 3),
 )
 _CALIBRATION_DIMS = ("dx", "dy", "dyaw")
 
@@ -46,13 +48,14 @@ def _fmt_p(p) -> str:
     return "<0.001" if p < 0.001 else f"{p:.3f}"
 
 
-def _paired_rows(comparisons: dict) -> list[str]:
-    """The header and rows of a paired-tests table ``{name: {metric: paired_test(...)}}``."""
-    lines = [
+def _paired_rows(comparisons: dict, holm: bool = False) -> list[str]:
+    """The header and rows of a paired-tests table ``{name: {metric: paired_test(...)}}``;
+    ``holm``: a column of Holm-adjusted p-values (``p_holm``, * when below 0.05)."""
+    header = (
         "| Comparison | Metric | Mean difference | 95% CI | sd of differences | "
-        "Detectable (80 % power) | Wilcoxon p | n | Better |",
-        "|---|---|---:|---|---:|---:|---:|---:|---|",
-    ]
+        "Detectable (80 % power) | Wilcoxon p | " + ("Holm p | " if holm else "") + "n | Better |"
+    )
+    lines = [header, "|---|---|---:|---|---:|---:|---:|" + ("---:|" if holm else "") + "---:|---|"]
     for name, per_metric in comparisons.items():
         for metric, t in (per_metric or {}).items():
             t = t or {}
@@ -60,13 +63,17 @@ def _paired_rows(comparisons: dict) -> list[str]:
             p = _fmt_p(t.get("p_value"))
             if t.get("all_zero"):
                 p += " (all differences zero)"
-            elif t.get("significant"):
+            elif t.get("significant") and not holm:
                 p += " *"
+            adjusted = ""
+            if holm:
+                adjusted = _fmt_p(t.get("p_holm")) + (" *" if t.get("significant_holm") else "")
+                adjusted += " | "
             lines.append(
                 f"| {name} | {metric} | {_fmt(t.get('mean_difference'), 3)} | "
                 f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {_fmt(t.get('sd_difference'), 3)} | "
-                f"{_fmt(t.get('detectable_difference'), 3)} | {p} | {t.get('n_pairs', 0)} | "
-                f"{t.get('better') or '–'} |"
+                f"{_fmt(t.get('detectable_difference'), 3)} | {p} | {adjusted}"
+                f"{t.get('n_pairs', 0)} | {t.get('better') or '–'} |"
             )
     return lines
 
@@ -150,20 +157,7 @@ def markdown_table(summary: dict) -> str:
         primary = (summary.get("primary") or {}).get(ts) or {}
         if primary:
             lines += ["", f"### Primary comparisons, Holm-adjusted ({ts})", ""]
-            lines += [
-                "| Comparison | Mean difference (actions per target) | 95% CI | Wilcoxon p "
-                "| Holm p | n | Better |",
-                "|---|---:|---|---:|---:|---:|---|",
-            ]
-            for name, t in primary.items():
-                ci = t.get("ci") or [None, None]
-                star = " *" if t.get("significant_holm") else ""
-                lines.append(
-                    f"| {name} | {_fmt(t.get('mean_difference'), 3)} | "
-                    f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {_fmt_p(t.get('p_value'))} | "
-                    f"{_fmt_p(t.get('p_holm'))}{star} | {t.get('n_pairs', 0)} | "
-                    f"{t.get('better') or '–'} |"
-                )
+            lines += _paired_rows({n: {"actions_per_target": t} for n, t in primary.items()}, True)
         for key, title, caption in _EXTRA_SECTIONS[1:]:
             rows = (summary.get(key) or {}).get(ts) or {}
             if rows:
@@ -197,6 +191,29 @@ def markdown_table(summary: dict) -> str:
             for m, per_dim in cal.items():
                 per_dim = per_dim or {}
                 cells = [_fmt(per_dim.get(d), 2) for d in _CALIBRATION_DIMS]
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        probe = (summary.get("probe") or {}).get(ts) or {}
+        if probe:
+            cols = probe_columns({c for per in probe.values() for c in per})
+            lines += ["", f"### Prediction error on a fixed probe set ({ts})", ""]
+            lines.append(
+                "Mean (dx, dy) error (m) on the same policies for every method of a case, against "
+                "the test robot's own outcomes, after n actions (mean [95% CI], cases with that "
+                "many actions); the tables above score each method on its own actions."
+            )
+            lines.append("")
+            lines.append(
+                "| Method | "
+                + " | ".join(f"after {c.removeprefix(PROBE_PREFIX)}" for c in cols)
+                + " |"
+            )
+            lines.append("|---|" + "---:|" * len(cols))
+            for m, per in probe.items():
+                cells = []
+                for c in cols:
+                    e = per.get(c) or {}
+                    cell = _fmt_ci(e.get("mean"), e.get("ci"), 3)
+                    cells.append(cell + (f" ({e['n']})" if e else ""))
                 lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
