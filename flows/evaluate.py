@@ -287,6 +287,13 @@ def evaluate(
                     child.metrics(
                         {f"{test_set}.{m}": per_method.get(method, {}).get(m) for m in METRICS}
                     )
+                for test_set, per_method in summary.get("probe", {}).items():
+                    child.metrics(
+                        {
+                            f"{test_set}.{col}": e.get("mean")
+                            for col, e in per_method.get(method, {}).items()
+                        }
+                    )
         for test_set, tests in {**summary["tests"], **_prefixed(summary)}.items():
             for name, per_metric in tests.items():
                 run.metrics(

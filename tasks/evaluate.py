@@ -192,6 +192,7 @@ def write_report(
             missing
         ).to_dict("list")
     write_json(summary, out / "summary.json")
+    save_figure(report.plot_method_means(summary), out / "method_means.png")
     if (main["method"] == "proposed").any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
     for test_set in sorted(main["test_set"].unique()):

@@ -770,6 +770,11 @@ def test_attribution_rows_and_primary_comparisons_come_last_and_change_nothing_e
             assert summary["methods"][ts][m] == entry
     md = report.markdown_table(summary)
     assert "Why it wins" in md and "Holm-adjusted" in md
+    fig = report.plot_method_means(summary)
+    (ax,) = [a for a in fig.axes if a.get_title() == "seen"]
+    labels = [t.get_text().split(" (")[0] for t in ax.get_yticklabels()]
+    assert labels == list(summary["methods"]["seen"])  # every method, attribution rows too
+    plt.close(fig)
     assert "attribution" not in without and "primary" not in without
 
 

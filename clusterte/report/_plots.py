@@ -34,6 +34,7 @@ __all__ = [
     "plot_cluster_weights",
     "plot_collab_curve",
     "plot_learning_curves",
+    "plot_method_means",
     "plot_paths",
     "plot_prediction_error",
     "plot_wave_curve",
@@ -392,6 +393,48 @@ def plot_by_condition(
     ax.invert_yaxis()
     ax.set(xlabel=metric.replace("_", " "), title=f"{test_set}: per situation")
     ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_method_means(summary: dict, metric: str = "actions_per_target") -> Figure:
+    """Every method's mean and 95 % CI of ``metric``, one panel per test set (the reference
+    set left out), RTE's mean as a dashed line.
+
+    Parameters
+    ----------
+    summary : dict
+        Output of :func:`~clusterte.report.summarize` (``summary["methods"]``).
+    metric : str, default="actions_per_target"
+
+    Returns
+    -------
+    Figure
+    """
+    sets = {
+        ts: per
+        for ts, per in (summary.get("methods") or {}).items()
+        if ts != REFERENCE and any((e or {}).get(metric) is not None for e in per.values())
+    }
+    if not sets:
+        return _empty_figure(f"no {metric.replace('_', ' ')}")
+    n_methods = max(len(per) for per in sets.values())
+    fig, axes = _subplots(len(sets), width=4.2, height=0.8 + 0.32 * n_methods)
+    colors = _method_colors(m for per in sets.values() for m in per)
+    for ax, (ts, per) in zip(axes, sets.items(), strict=True):
+        rows = [(m, e) for m, e in per.items() if (e or {}).get(metric) is not None]
+        y = np.arange(len(rows))
+        for i, (m, e) in enumerate(rows):
+            lo, hi = e.get(f"{metric}_ci") or (None, None)
+            err = None if lo is None or hi is None else [[e[metric] - lo], [hi - e[metric]]]
+            ax.errorbar(e[metric], i, xerr=err, fmt="o", color=colors[m], capsize=3)
+        rte = (per.get("rte") or {}).get(metric)
+        if rte is not None:
+            ax.axvline(rte, color="0.5", ls="--", lw=0.8)
+        ax.set_yticks(y)
+        ax.set_yticklabels([f"{m} (n={e.get('n', '?')})" for m, e in rows], fontsize=8)
+        ax.invert_yaxis()
+        ax.set(title=ts, xlabel=metric.replace("_", " ") + " (95% CI)")
     fig.tight_layout()
     return fig
 
