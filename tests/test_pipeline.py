@@ -64,9 +64,22 @@ def test_pipeline_outputs(first_run):
         .unstack()
     )
     assert targets.nunique(axis=1).max() == 1
-    for png in ("learning_curves.png", "prediction_error.png", "paths_seen.png"):
+    for png in (
+        "learning_curves.png",
+        "prediction_error.png",
+        "paths_seen.png",
+        "method_means.png",
+    ):
         assert (out / png).stat().st_size > 1000
     assert "| proposed |" in (out / "results.md").read_text()
+    # The probe set (issue #22): every method scored before its first action on every case.
+    n_seen = summary["methods"]["seen"]["rte"]["n"]
+    probe = summary["probe"]["seen"]
+    assert set(probe) == set(summary["methods"]["seen"])
+    assert {e["probe_error_0"]["n"] for e in probe.values()} == {n_seen}
+    scored = actions[actions["test_set"] != "reference"].dropna(subset=["probe_error"])
+    assert set(scored["step"]) <= {0, 5, 10, 20} and 0 in set(scored["step"])
+    assert actions.loc[actions["test_set"] == "reference", "probe_error"].isna().all()
 
 
 def test_seed_section5_variants_end_to_end(first_run):
@@ -381,7 +394,7 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
     first_run, smoke_config, tmp_path
 ):
     """Issue #22's rows: fleet baselines with priors learned from the fleet's archive, the
-    ablations, tested against proposed, proposed_sub and sim_mixture; the primary family."""
+    ablations, tested against proposed, proposed_sub, sim_mixture and rte; the primary family."""
     from clusterte.adapt.context import FleetKernels
     from clusterte.config import load_config
     from clusterte.priors import ClusterModel

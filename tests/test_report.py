@@ -755,7 +755,10 @@ def test_attribution_rows_and_primary_comparisons_come_last_and_change_nothing_e
         cases, ["rte"], n_boot=50, attribution=("fleet_pooled",), primary=primary
     )
     json.dumps(summary, allow_nan=False)
-    assert set(summary["attribution"]["seen"]) == {"fleet_pooled_vs_proposed"}
+    assert set(summary["attribution"]["seen"]) == {
+        "fleet_pooled_vs_proposed",
+        "fleet_pooled_vs_rte",
+    }
     t = summary["attribution"]["seen"]["fleet_pooled_vs_proposed"]["actions_per_target"]
     assert t["better"] == "fleet_pooled" and t["n_pairs"] == 4
     fam = summary["primary"]["seen"]

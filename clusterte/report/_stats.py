@@ -72,7 +72,8 @@ CONTROL_BASELINE = "rte"
 VARIANT_METRICS = (*TEST_METRICS, "prediction_error_first5", "prediction_error")
 VARIANT_REFERENCES = ("proposed", "rte")
 #: What each attribution row (``clusterte.methods.ATTRIBUTION``) is tested against.
-ATTRIBUTION_REFERENCES = ("proposed", "proposed_sub", "sim_mixture")
+#: rte too: rte_fleet - rte asks whether fleet-fitted hyperparameters alone help.
+ATTRIBUTION_REFERENCES = ("proposed", "proposed_sub", "sim_mixture", "rte")
 ALPHA = 0.05
 _CASE_HINT = "average the replicates with report.case_metrics first"
 

@@ -89,8 +89,8 @@ _EXTRA_SECTIONS = (
     (
         "attribution",
         "Why it wins: attribution rows",
-        "Fleet baselines and ablations (issue #22), each against proposed, proposed_sub and "
-        "sim_mixture: what the gain comes from.",
+        "Fleet baselines and ablations (issue #22), each against proposed, proposed_sub, "
+        "sim_mixture and rte: what the gain comes from.",
     ),
 )
 
