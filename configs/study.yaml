@@ -46,7 +46,9 @@ evaluation:
   n_seen: 48
   novel: conditions/novel.yaml
   novel_seeds: 3
-  collab_fractions: [0.0, 0.25, 0.5, 0.75, 1.0]
+  # Trimmed from [0, 0.25, 0.5, 0.75, 1] when issue #22's rows and left-out set joined (the
+  # issue's rule: archive fractions or novel seeds, never the 48 seen cases), to stay in 90 min.
+  collab_fractions: [0.0, 0.5, 1.0]
   planner_seeds: 2
   # The attribution rows of issue #22 after the oracle: fleet baselines without clustering
   # (fleet_pooled), without grouping (fleet_experiences), with the hidden labels (proposed_truth),
