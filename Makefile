@@ -8,7 +8,7 @@ CONFIG ?= configs/quick.yaml
 export PREFECT_HOME ?= $(CURDIR)/.prefect
 export MLFLOW_TRACKING_URI ?= sqlite:///$(CURDIR)/mlruns/mlflow.db
 
-.PHONY: setup run smoke study ablation test test-fast lint format bench ui clean
+.PHONY: setup run smoke study ablation robustness test test-fast lint format bench ui clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,9 @@ study: setup  ## the study of issue #13 (configs/study.yaml, at most 90 minutes 
 
 ablation: setup  ## the reality-gap ablation of issue #22 (configs/ablation.yaml, the study without the shared shift)
 	$(BIN)/clusterte run configs/ablation.yaml
+
+robustness: setup  ## the study over drawn deployments of issue #23 (configs/robustness.yaml)
+	$(BIN)/clusterte robustness configs/robustness.yaml
 
 test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
 	$(BIN)/ruff check .

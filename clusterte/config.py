@@ -349,3 +349,100 @@ def load_config(path: str | Path) -> ExperimentConfig:
     cfg.world_distribution()
     cfg.novel_conditions()
     return cfg
+
+
+class DrawRangesConfig(_Section):
+    """The meta-distribution of deployments (:class:`clusterte.robustness.DrawRanges`)."""
+
+    n_situations: int = Field(8, ge=2, le=32)
+    compound_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    gap_scale: tuple[float, float] = (0.4, 1.6)
+    factor_spread: float = Field(0.5, ge=0.0, lt=1.0)
+    robots_per_situation: tuple[int, ...] = (3, 4, 6, 8)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> DrawRangesConfig:
+        self.ranges()  # the library's ValueError
+        return self
+
+    def ranges(self):
+        from clusterte.robustness import DrawRanges
+
+        return DrawRanges(**self.model_dump())
+
+
+class RobustnessConfig(_Section):
+    """A study over a family of drawn deployments (issue #23, ``configs/robustness.yaml``).
+
+    ``base`` is an experiment config (relative to this file): its design-time stages
+    (repertoire, simulated conditions, basis) are shared by every draw, and every section the
+    draws do not change. Each draw replaces the fleet's world, ``reality.systematic`` and
+    ``fleet.n_robots`` (:func:`clusterte.robustness.draw_deployment`, seeded by ``seed`` and
+    the draw's index); ``fleet`` and ``evaluation`` here override the base's keys for every
+    draw. ``comparisons`` ("a:b") are each draw's primary family and what is pooled.
+    """
+
+    name: str
+    base: str
+    seed: int = 0
+    draws: int = Field(6, ge=1, le=100)
+    ranges: DrawRangesConfig = DrawRangesConfig()
+    fleet: dict = {}
+    evaluation: dict = {}
+    comparisons: tuple[str, ...] = ("proposed:rte", "oracle:rte")
+    source: str = Field("", exclude=True, description="the file this config was read from")
+
+    @model_validator(mode="after")
+    def _comparisons(self) -> RobustnessConfig:
+        for pair in self.comparisons:
+            a, sep, b = pair.partition(":")
+            if not sep or not a or not b or a == b:
+                raise ValueError(f"comparisons {pair!r}: write two methods as 'a:b'")
+        if not any(p.split(":") == ["oracle", "rte"] for p in self.comparisons):
+            raise ValueError("comparisons must include 'oracle:rte' (the positive control)")
+        return self
+
+    def base_path(self) -> Path:
+        return (Path(self.source).parent / self.base).resolve() if self.source else Path(self.base)
+
+    def comparison_pairs(self) -> tuple[tuple[str, str], ...]:
+        return tuple(tuple(p.split(":", 1)) for p in self.comparisons)  # type: ignore[misc]
+
+
+def load_robustness_config(path: str | Path) -> RobustnessConfig:
+    """Read and validate a robustness config and the base experiment config it names (with
+    every draw's evaluation overrides applied, so a wrong method fails here, not mid-study)."""
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigFileError(f"{path}: expected a mapping at the top level")
+    try:
+        cfg = RobustnessConfig.model_validate({**data, "source": str(Path(path).resolve())})
+    except ValidationError as err:
+        raise ConfigFileError(format_validation_error(path, err)) from None
+    base = cfg.base_path()
+    if not base.is_file():
+        raise ConfigFileError(f"{path}: base config {cfg.base!r} not found (looked at {base})")
+    base_cfg = load_config(base)
+    methods = cfg.evaluation.get("methods", base_cfg.evaluation.methods)
+    for a, b in cfg.comparison_pairs():
+        for m in (a, b):
+            if m not in methods:
+                raise ConfigFileError(
+                    f"{path}: comparison {a}:{b}: {m!r} is not among the draws' evaluation "
+                    f"methods ({', '.join(methods)})"
+                )
+    try:
+        ExperimentConfig.model_validate(
+            {
+                **base_cfg.model_dump(mode="json"),
+                "fleet": {**base_cfg.fleet.model_dump(mode="json"), **cfg.fleet},
+                "evaluation": {
+                    **base_cfg.evaluation.model_dump(mode="json"),
+                    **cfg.evaluation,
+                    "primary": list(cfg.comparisons),
+                },
+            }
+        )
+    except ValidationError as err:
+        raise ConfigFileError(format_validation_error(path, err)) from None
+    return cfg

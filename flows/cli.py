@@ -38,6 +38,17 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_robustness(args) -> int:
+    from clusterte.config import load_robustness_config
+
+    load_robustness_config(args.config)
+    from flows.robustness import robustness
+
+    res = robustness(args.config, args.address, draws=args.draws)
+    print(f"\nresults: {res.out_dir / 'results.md'}")
+    return 0
+
+
 def _stage_report(res, stage: str) -> dict:
     """The few facts of a stage's artifact a user wants to see after running it."""
     if stage == "evolve":
@@ -272,6 +283,18 @@ def build_parser() -> argparse.ArgumentParser:
             )
             s.add_argument("--out", help="directory for summary.json, results.md, plots and tables")
         s.set_defaults(func=cmd_stage(stage))
+
+    rb = sub.add_parser(
+        "robustness",
+        help="the pipeline over a family of drawn deployments, pooled (issue #23)",
+        description="Draw fleet worlds, reality gaps and fleet sizes from a robustness config "
+        "(e.g. configs/robustness.yaml), run the pipeline on each (the base config's first "
+        "three stages shared) and pool the comparisons by random effects.",
+    )
+    rb.add_argument("config", help="robustness config, e.g. configs/robustness.yaml")
+    rb.add_argument("--draws", type=int, help="run only the first N draws")
+    rb.add_argument("--address", help="dask scheduler address (optional)")
+    rb.set_defaults(func=cmd_robustness)
 
     sc = sub.add_parser(
         "schedule", help="deploy the scheduled re-clustering (cron from the config)"

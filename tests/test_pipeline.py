@@ -506,3 +506,57 @@ def test_a_code_change_that_keeps_every_outcome_keeps_every_number(
     pd.testing.assert_frame_equal(a, b)
     for key in ("methods", "tests", "controls", "variants", "by_condition"):
         assert second.evaluation.summary[key] == first.evaluation.summary[key], key
+
+
+def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_pools(
+    first_run, smoke_config, tmp_path
+):
+    """Issue #23: two drawn deployments on smoke's design-time stages (reused, not re-run),
+    each its own world, gap, fleet and evaluation; the summary holds both draws and the pooled
+    comparisons; a rerun is a cache hit with the same summary."""
+    from flows.pipeline import pipeline
+    from flows.robustness import robustness
+
+    config = tmp_path / "robustness.yaml"
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "name": "smoke_robustness",
+                "base": smoke_config,
+                "seed": 3,
+                "draws": 2,
+                "ranges": {"n_situations": 3, "robots_per_situation": [2]},
+                "evaluation": {
+                    "n_seen": 3,
+                    "novel": None,
+                    "planner_seeds": 1,
+                    "collab_fractions": [1.0],
+                    "methods": ["rte", "proposed", "oracle"],
+                },
+                "comparisons": ["oracle:rte", "proposed:rte"],
+            }
+        )
+    )
+    study = robustness(str(config))
+    s = study.summary
+    json.dumps(s, allow_nan=False)
+    assert len(s["draws"]) == 2
+    specs = [d["spec"] for d in s["draws"]]
+    assert specs[0]["world"] != specs[1]["world"]
+    assert specs[0]["systematic"] != specs[1]["systematic"]
+    assert all(len(sp["world"]["conditions"]) == 3 and sp["n_robots"] == 6 for sp in specs)
+    base = first_run[0]
+    for d in s["draws"]:
+        assert set(d["primary"]["seen"]) == {"oracle_vs_rte", "proposed_vs_rte"}
+        assert d["reality_gap"]["intact_prediction_error"] > 0
+        assert (Path(d["results_dir"]) / "summary.json").is_file()
+    for k in range(2):
+        path = study.out_dir / f"draw-{k}" / "config.yaml"
+        res = pipeline(str(path), until="basis")
+        assert res.repertoire == base.repertoire and res.basis == base.basis
+    for name in ("oracle_vs_rte", "proposed_vs_rte"):
+        assert s["pooled"][name]["n_draws"] == 2 and len(s["pooled"][name]["per_draw"]) == 2
+    assert (study.out_dir / "forest.png").stat().st_size > 1000
+    assert "Pooled (random effects" in (study.out_dir / "results.md").read_text()
+    again = robustness(str(config))
+    assert again.summary["pooled"] == s["pooled"] and again.out_dir == study.out_dir

@@ -34,6 +34,7 @@ __all__ = [
     "plot_cluster_weights",
     "plot_collab_curve",
     "plot_learning_curves",
+    "plot_forest",
     "plot_method_means",
     "plot_paths",
     "plot_prediction_error",
@@ -393,6 +394,55 @@ def plot_by_condition(
     ax.invert_yaxis()
     ax.set(xlabel=metric.replace("_", " "), title=f"{test_set}: per situation")
     ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_forest(summary: dict) -> Figure:
+    """Forest plot of a robustness study: per comparison, each draw's mean difference with its
+    95 % interval and the pooled random-effects estimate (a diamond).
+
+    Parameters
+    ----------
+    summary : dict
+        ``{"draws": [{"spec": {"index", "gap_scale", "robots_per_situation"}, "primary":
+        {"seen": {"a_vs_b": paired test}}}, ...], "pooled": {"a_vs_b": {"estimate", "ci"}}}``
+        (:func:`flows.robustness.robustness`).
+
+    Returns
+    -------
+    Figure
+    """
+    pooled = summary.get("pooled") or {}
+    draws = summary.get("draws") or []
+    if not pooled or not draws:
+        return _empty_figure("no draws")
+    fig, axes = _subplots(len(pooled), width=4.0, height=1.2 + 0.4 * (len(draws) + 1))
+    for ax, (name, entry) in zip(axes, pooled.items(), strict=True):
+        labels = []
+        for i, d in enumerate(draws):
+            t = ((d.get("primary") or {}).get("seen") or {}).get(name) or {}
+            spec = d["spec"]
+            labels.append(
+                f"draw {spec['index']} (g {spec['gap_scale']:.2f}, "
+                f"{spec['robots_per_situation']}/sit.)"
+            )
+            m, ci = t.get("mean_difference"), t.get("ci")
+            if m is None:
+                continue
+            err = None if not ci or None in ci else [[m - ci[0]], [ci[1] - m]]
+            ax.errorbar(m, i, xerr=err, fmt="s", color="k", ms=4, capsize=2)
+        y = len(draws)
+        labels.append("pooled (random effects)")
+        if "estimate" in entry:
+            lo, hi = entry["ci"]
+            est = entry["estimate"]
+            ax.fill([lo, est, hi, est], [y, y - 0.3, y, y + 0.3], color="tab:red")
+        ax.axvline(0.0, color="0.5", ls="--", lw=0.8)
+        ax.set_yticks(range(len(labels)))
+        ax.set_yticklabels(labels, fontsize=7)
+        ax.invert_yaxis()
+        ax.set(title=name.replace("_vs_", " − "), xlabel="actions per target (95% CI)")
     fig.tight_layout()
     return fig
 

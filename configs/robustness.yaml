@@ -1,0 +1,41 @@
+# The robustness study of issue #23 (`make robustness`): quick's design-time stages (a clone that
+# ran `make run` reuses its repertoire, simulated conditions and basis) and a family of drawn
+# deployments. Each draw: a fleet world of 8 situations (the intact robot and 7 composed at
+# random from the damage, terrain and load families, singles and compounds, with jitter), a
+# systematic reality gap (every factor's offset from the design g * u times quick's, g uniform
+# in [0.4, 1.6], u in [0.5, 1.5] per factor: milder and harsher than quick's) and a fleet size
+# (robots per situation from 3 to 8), then its own fleet, re-clustering and evaluation. The
+# draws' seeds are fixed here; their specs are saved with the results
+# (outputs/robustness/<key>/draw-<k>/, summary.json "draws").
+#
+# Seen cases per draw from a power analysis of the pooled effect (not per draw): quick's paired
+# sd of proposed_sub - rte is about 1.2 actions per target, so 6 draws x 16 cases = 96 pairs
+# detect a pooled 0.35 with 80 % power without heterogeneity (paired t, alpha 0.05); each draw
+# alone detects about 0.9, its positive control included (quick's oracle - rte: about 1).
+name: robustness
+base: quick.yaml
+seed: 2300
+draws: 6
+ranges:
+  n_situations: 8
+  compound_fraction: 0.5
+  gap_scale: [0.4, 1.6]
+  factor_spread: 0.5
+  robots_per_situation: [3, 4, 6, 8]
+fleet: {waves: 1, batch_size: 8}
+evaluation:
+  n_seen: 16
+  novel: null
+  collab_fractions: [1.0]
+  planner_seeds: 2
+  methods: [rte, sim_mixture, proposed, proposed_sub, fleet_pooled, oracle]
+# Each draw's primary family (Holm within the draw) and what is pooled over draws.
+comparisons:
+  - "oracle:rte"
+  - "proposed:rte"
+  - "proposed_sub:rte"
+  - "fleet_pooled:rte"
+  - "proposed:sim_mixture"
+  - "proposed_sub:sim_mixture"
+  - "sim_mixture:rte"
+  - "proposed:fleet_pooled"
