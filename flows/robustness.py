@@ -154,7 +154,7 @@ def robustness(
     evaluation = {**rcfg.evaluation, "primary": list(rcfg.comparisons)}
     entries = []
     with mlflow_run(base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
-        run.params({"draws": n, "seed": rcfg.seed, "base": rcfg.base})
+        run.params({"draws": n, "draw_seed": rcfg.seed, "base": rcfg.base})
         for k in range(n):
             dep = draw_deployment(rcfg.seed, k, rcfg.ranges.ranges(), base_cfg.reality.systematic)
             print(
