@@ -108,6 +108,7 @@ class Deployment:
     def to_json(self) -> dict:
         return {
             "index": self.index,
+            "situations": [c.spec.name for c in self.world.conditions],
             "world": self.world.model_dump(mode="json", exclude_defaults=True),
             "systematic": dict(self.systematic),
             "gap_scale": self.gap_scale,

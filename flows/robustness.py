@@ -114,7 +114,7 @@ def markdown(summary: dict) -> str:
         spec = d["spec"]
         ctrl = (d["primary"]["seen"].get("oracle_vs_rte") or {}) if d["primary"] else {}
         err = d["reality_gap"]["intact_prediction_error"]
-        names = ", ".join(c["spec"]["name"] for c in spec["world"]["conditions"])
+        names = ", ".join(spec["situations"])
         diff = ctrl.get("mean_difference")
         lines.append(
             f"| {spec['index']} | {spec['gap_scale']:.2f} | {spec['robots_per_situation']} | "

@@ -545,6 +545,7 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     assert specs[0]["world"] != specs[1]["world"]
     assert specs[0]["systematic"] != specs[1]["systematic"]
     assert all(len(sp["world"]["conditions"]) == 3 and sp["n_robots"] == 6 for sp in specs)
+    assert all(sp["situations"][0] == "intact" and len(set(sp["situations"])) == 3 for sp in specs)
     base = first_run[0]
     for d in s["draws"]:
         assert set(d["primary"]["seen"]) == {"oracle_vs_rte", "proposed_vs_rte"}
@@ -557,6 +558,7 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     for name in ("oracle_vs_rte", "proposed_vs_rte"):
         assert s["pooled"][name]["n_draws"] == 2 and len(s["pooled"][name]["per_draw"]) == 2
     assert (study.out_dir / "forest.png").stat().st_size > 1000
-    assert "Pooled (random effects" in (study.out_dir / "results.md").read_text()
+    results = (study.out_dir / "results.md").read_text()
+    assert "Pooled (random effects" in results and specs[1]["situations"][1] in results
     again = robustness(str(config))
     assert again.summary["pooled"] == s["pooled"] and again.out_dir == study.out_dir
