@@ -4,6 +4,8 @@
   (``name``, ``predict() -> (mean (K, 3), var (K, 3))``, ``observe(policy_id, outcome (3,))``).
 * :mod:`clusterte.adapt.agents` -- :class:`MixtureAgent` (every method's agent) and the
   component builders.
+* :class:`AdaptationSession` -- one robot's adaptation, simulated or in the field: ``act(pose,
+  target) -> Decision``, ``observe(policy_id, outcome, start_pose, time)``, ``steps()``.
 * :mod:`clusterte.adapt.mcts` -- :class:`Arena`, :class:`MCTSConfig`, :func:`plan`.
 * :mod:`clusterte.adapt.episode` -- the arena task and the episode loop (imports the
   simulator, so it is not imported here).
@@ -12,7 +14,18 @@
 """
 
 from clusterte.adapt._agent import Agent
+from clusterte.adapt._session import AdaptationSession, Decision, SessionError
 from clusterte.adapt.agents import Component, MixtureAgent
 from clusterte.adapt.mcts import Arena, MCTSConfig, plan
 
-__all__ = ["Agent", "Arena", "Component", "MCTSConfig", "MixtureAgent", "plan"]
+__all__ = [
+    "AdaptationSession",
+    "Agent",
+    "Arena",
+    "Component",
+    "Decision",
+    "MCTSConfig",
+    "MixtureAgent",
+    "SessionError",
+    "plan",
+]

@@ -7,8 +7,6 @@ that record is the robot's *experience*. Shapes: ``K`` policies, ``P`` policy pa
 
 from __future__ import annotations
 
-import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -16,7 +14,8 @@ import numpy as np
 import pandas as pd
 
 from clusterte.adapt._agent import Agent
-from clusterte.adapt.mcts import Arena, MCTSConfig, plan
+from clusterte.adapt._session import AdaptationSession
+from clusterte.adapt.mcts import Arena, MCTSConfig
 from clusterte.sim.world import HexapodWorld, Walls
 
 __all__ = [
@@ -203,27 +202,31 @@ def run_episode(
         ``plan_seconds``, ``top_weight``, ``top_component``, ``weights`` (comma-separated),
         and ``probe_error`` with a ``probe``.
     """
+    session = AdaptationSession(
+        agent,
+        params,
+        task.arena,
+        mcts,
+        rng,
+        probe_error=None if probe is None else probe.error,
+        probe_steps=PROBE_AFTER,
+    )
     world.reset(task.start_pose)
-    rows: list[dict] = []
-    step, sim_time = 0, 0.0
+    sim_time = 0.0
     duration = world.settings.policy_duration + world.settings.settle_duration
     for t_idx, target in enumerate(task.targets):
         for _ in range(task.max_actions_per_target):
             pose = np.array(world.pose())
-            mean, var = agent.predict()
-            t0 = time.perf_counter()
-            a = plan(pose, target, mean, var, task.arena, mcts, rng)
-            plan_s = time.perf_counter() - t0
-            roll = world.rollout(params[a])
+            decision = session.act(pose, target, target_index=t_idx)
+            roll = world.rollout(params[decision.policy_id])
             end = np.array(roll.end_pose)
             hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
             # Flips are data: the agent learns where the action left the robot (a policy that
             # tumbles gets nowhere, or somewhere random, and the model must say so). A
-            # non-finite rollout is put back where it started: a zero move.
-            observed = roll.outcome if not roll.nonfinite else np.zeros(3)
+            # non-finite rollout is a lost measurement: the session learns a zero move.
+            observed = roll.outcome
             if measure is not None and not roll.nonfinite:
                 observed = measure(observed)
-            agent.observe(a, observed)
             if roll.flipped or roll.nonfinite:
                 # Reset-free, but a flipped robot is put back on its feet where it lies.
                 safe = end if np.all(np.isfinite(end)) else pose
@@ -232,53 +235,21 @@ def run_episode(
             elif not task.arena.inside(end[None, :2], margin=task.arena.robot_radius)[0]:
                 world.reset(_inside(task.arena, end))  # thrown out of the arena: put back in
                 end = np.array(world.pose())
-            d_before = float(np.linalg.norm(pose[:2] - target))
-            d_after = float(np.linalg.norm(end[:2] - target))
-            reached = d_after <= task.arena.target_radius
             sim_time += duration
-            w = agent.weights() if hasattr(agent, "weights") else np.ones(1)
-            row = {
-                "step": step,
-                "target_index": t_idx,
-                "target_x": float(target[0]),
-                "target_y": float(target[1]),
-                "policy_id": int(a),
-                "pred_dx": float(mean[a, 0]),
-                "pred_dy": float(mean[a, 1]),
-                "pred_dyaw": float(mean[a, 2]),
-                "pred_sd_dx": math.sqrt(var[a, 0]),
-                "pred_sd_dy": math.sqrt(var[a, 1]),
-                "pred_sd_dyaw": math.sqrt(var[a, 2]),
-                "dx": float(observed[0]) if not roll.nonfinite else roll.dx,
-                "dy": float(observed[1]) if not roll.nonfinite else roll.dy,
-                "dyaw": float(observed[2]) if not roll.nonfinite else roll.dyaw,
-                "start_x": float(pose[0]),
-                "start_y": float(pose[1]),
-                "start_yaw": float(pose[2]),
-                "end_x": float(end[0]),
-                "end_y": float(end[1]),
-                "end_yaw": float(end[2]),
-                "distance_before": d_before,
-                "distance_after": d_after,
-                "reached": reached,
-                "collision": hit,
-                "flipped": bool(roll.flipped),
-                "valid": bool(roll.valid),
-                "time": sim_time,
-                "plan_seconds": plan_s,
-                "top_weight": float(w.max()),
-                "top_component": int(np.argmax(w)),
-                "weights": ",".join(f"{x:.4f}" for x in w),
-            }
-            if probe is not None:
-                row["probe_error"] = probe.error(mean) if step in PROBE_AFTER else math.nan
-            rows.append(row)
+            row = session.observe(
+                decision.policy_id,
+                observed,
+                pose,
+                sim_time,
+                end,
+                collision=hit,
+                flipped=bool(roll.flipped),
+            )
             if on_step is not None:
                 on_step(row)
-            step += 1
-            if reached:
+            if row["reached"]:
                 break
-    return pd.DataFrame(rows)
+    return session.steps()
 
 
 def episode_summary(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:

@@ -87,7 +87,7 @@ of :data:`FAULT_POINTS`, an ingest SIGKILLs its own process at that point.
 """
 
 from clusterte.archive._bounds import DEFAULT_BOUNDS_MULTIPLE, YAW_LIMIT, OutcomeBounds
-from clusterte.archive._fleet import upload_fleet_steps
+from clusterte.archive._fleet import episode_experience, upload_fleet_steps
 from clusterte.archive._schema import (
     COLUMNS,
     FLOAT_COLUMNS,
@@ -130,6 +130,7 @@ __all__ = [
     "FileSummary",
     "IngestReport",
     "OutcomeBounds",
+    "episode_experience",
     "experience_frame",
     "read_upload",
     "upload_fleet_steps",

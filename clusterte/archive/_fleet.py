@@ -9,6 +9,48 @@ from clusterte.archive._schema import IngestReport, experience_frame
 from clusterte.archive._store import ExperienceArchive
 
 
+def episode_experience(
+    steps: pd.DataFrame,
+    robot_id: str,
+    experience_id: str,
+    batch: str,
+    repertoire_id: str,
+    duration: float,
+) -> pd.DataFrame:
+    """One episode's step log as a schema-conforming experience.
+
+    Parameters
+    ----------
+    steps : pandas.DataFrame, shape (n, ...)
+        The episode's rows (:func:`clusterte.adapt.episode.run_episode` or
+        :meth:`clusterte.adapt.AdaptationSession.steps`), with at least ``step, policy_id, dx,
+        dy, dyaw, start_x, start_y, start_yaw, time`` (``time``: at the action's end).
+    robot_id, experience_id, batch, repertoire_id : str
+    duration : float
+        Seconds per action, subtracted from ``time`` (the archive holds start times).
+
+    Returns
+    -------
+    pandas.DataFrame
+        :func:`experience_frame` of the rows with a finite outcome, renumbered 0..m-1 in step
+        order (m = 0: nothing to upload).
+    """
+    if steps.empty:
+        return experience_frame(robot_id, experience_id, [], [], [], [], batch, repertoire_id)
+    finite = np.isfinite(steps[["dx", "dy", "dyaw"]].to_numpy(float)).all(axis=1)
+    g = steps[finite].sort_values("step")
+    return experience_frame(
+        robot_id,
+        experience_id,
+        g["policy_id"].to_numpy(),
+        g[["dx", "dy", "dyaw"]].to_numpy(),
+        g[["start_x", "start_y", "start_yaw"]].to_numpy(),
+        (g["time"] - duration).to_numpy(),
+        batch,
+        repertoire_id,
+    )
+
+
 def upload_fleet_steps(
     archive: ExperienceArchive, steps: pd.DataFrame, batch: str, duration: float
 ) -> IngestReport:
@@ -42,22 +84,9 @@ def upload_fleet_steps(
     """
     frames = []
     for (robot, exp), g in steps.groupby(["robot_id", "experience_id"], sort=True):
-        finite = np.isfinite(g[["dx", "dy", "dyaw"]].to_numpy(float)).all(axis=1)
-        g = g[finite].sort_values("step")
-        if g.empty:
-            continue
-        frames.append(
-            experience_frame(
-                robot,
-                exp,
-                g["policy_id"].to_numpy(),
-                g[["dx", "dy", "dyaw"]].to_numpy(),
-                g[["start_x", "start_y", "start_yaw"]].to_numpy(),
-                (g["time"] - duration).to_numpy(),
-                batch,
-                archive.repertoire_id,
-            )
-        )
+        frame = episode_experience(g, robot, exp, batch, archive.repertoire_id, duration)
+        if len(frame):
+            frames.append(frame)
     if not frames:
         return IngestReport(str(batch), None, 0, 0, (), ())
     return archive.append(pd.concat(frames, ignore_index=True), batch)
