@@ -8,7 +8,7 @@ CONFIG ?= configs/quick.yaml
 export PREFECT_HOME ?= $(CURDIR)/.prefect
 export MLFLOW_TRACKING_URI ?= sqlite:///$(CURDIR)/mlruns/mlflow.db
 
-.PHONY: setup run smoke study ablation robustness test test-fast lint format bench ui clean
+.PHONY: setup run smoke study ablation robustness serve test test-fast lint format bench ui clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,9 @@ ablation: setup  ## the reality-gap ablation of issue #22 (configs/ablation.yaml
 robustness: setup  ## the study over drawn deployments of issue #23 (configs/robustness.yaml)
 	$(BIN)/clusterte robustness configs/robustness.yaml
 
+serve: setup  ## the field service for robots on http://127.0.0.1:8765 (issue #24; CONFIG=...)
+	$(BIN)/clusterte serve $(CONFIG)
+
 test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
@@ -55,6 +58,7 @@ bench: setup
 	$(BIN)/python benchmarks/dp.py --subclusters --sizes 1000 2000 --out benchmarks/results/dp_subclusters.json
 	$(BIN)/python benchmarks/noise.py
 	$(BIN)/python benchmarks/subclusters.py
+	$(BIN)/python benchmarks/field.py --config $(CONFIG)
 
 ui: setup  ## MLflow UI on http://127.0.0.1:5000
 	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) --host 127.0.0.1 --port 5000

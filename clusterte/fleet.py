@@ -7,7 +7,8 @@ pool or a Dask worker), loading the shared adaptation context once per process.
 from __future__ import annotations
 
 import concurrent.futures as cf
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -146,8 +147,8 @@ def robot_task(job: RobotJob) -> ArenaTask:
     return ArenaTask(arena, targets, job.task.max_actions_per_target)
 
 
-def run_robot(job: RobotJob) -> pd.DataFrame:
-    """One robot's episode; the rows carry the job's ids and tags."""
+def robot_agent(job: RobotJob):
+    """The agent of ``job``'s method (its cluster model, fleet kernels or oracle table)."""
     ctx = _context(job.context_path)
     model, kernels = None, None
     if job.model_dir and job.method in KERNEL_BASELINES:
@@ -155,7 +156,12 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
     elif job.model_dir:
         model = _model(job.model_dir)
     oracle = OraclePrior.load(job.oracle_path) if job.oracle_path else None
-    agent = ctx.make_agent(job.method, model, oracle, kernels)
+    return ctx.make_agent(job.method, model, oracle, kernels)
+
+
+@contextmanager
+def deployed_robot(job: RobotJob) -> Iterator[tuple[HexapodWorld, ArenaTask, Callable | None]]:
+    """The job's robot in its world: its physics, task and odometry (``measure``, None: exact)."""
     task = robot_task(job)
     settings, odometry_rng = robot_reality(job.reality, job.settings, job.reality_seed, job.seed)
     measure = None
@@ -168,6 +174,14 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
     with HexapodWorld(
         ConditionSpec.model_validate_json(job.spec_json), settings, arena_walls(task.arena)
     ) as world:
+        yield world, task, measure
+
+
+def run_robot(job: RobotJob) -> pd.DataFrame:
+    """One robot's episode; the rows carry the job's ids and tags."""
+    ctx = _context(job.context_path)
+    agent = robot_agent(job)
+    with deployed_robot(job) as (world, task, measure):
         steps = run_episode(
             world,
             ctx.params,
@@ -178,6 +192,11 @@ def run_robot(job: RobotJob) -> pd.DataFrame:
             measure=measure,
             probe=robot_probe(job, ctx),
         )
+    return tag_steps(steps, job)
+
+
+def tag_steps(steps: pd.DataFrame, job: RobotJob) -> pd.DataFrame:
+    """``steps`` with the job's ids in front and its tags at the end."""
     steps.insert(0, "method", job.method)
     steps.insert(0, "experience_id", job.experience_id)
     steps.insert(0, "robot_id", job.robot_id)

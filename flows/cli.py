@@ -49,6 +49,52 @@ def cmd_robustness(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    _check_config(args.config)
+    from flows.field import serve
+
+    serve(args.config, args.host, args.port, args.state_dir)
+    return 0
+
+
+def cmd_field_sim(args) -> int:
+    _check_config(args.config)
+    import os
+
+    import pandas as pd
+
+    from clusterte.field import FieldClient, FieldRequestError
+    from clusterte.field.robots import run_field_robot
+    from flows.field import TOKEN_ENV, field_jobs
+
+    jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, args.first)
+    model = args.model if args.model == "current" else int(args.model)
+    rows = []
+    with FieldClient(args.url, token=os.environ.get(TOKEN_ENV)) as client:
+        try:
+            health = client.health()
+        except FieldRequestError as err:
+            raise SystemExit(f"{args.url}: {err}") from None
+        print(f"{args.url}: {health}")
+        for i, job in enumerate(jobs):
+            try:
+                steps, record = run_field_robot(job, client, repertoire_id, model)
+            except FieldRequestError as err:
+                print(f"{job.robot_id}: refused by the service: {err}", file=sys.stderr)
+                return 2
+            print(
+                f"[{i + 1}/{len(jobs)}] {job.robot_id} ({args.method}, model "
+                f"{record['model_version']}): {len(steps)} actions, "
+                f"{int(steps['reached'].sum())} targets reached; archived: "
+                f"{record['closed']['archived']}"
+            )
+            rows.append(steps)
+    if args.out and rows:
+        pd.concat(rows, ignore_index=True).to_parquet(args.out, index=False)
+        print(f"steps: {args.out}")
+    return 0
+
+
 def _stage_report(res, stage: str) -> dict:
     """The few facts of a stage's artifact a user wants to see after running it."""
     if stage == "evolve":
@@ -295,6 +341,39 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--draws", type=int, help="run only the first N draws")
     rb.add_argument("--address", help="dask scheduler address (optional)")
     rb.set_defaults(func=cmd_robustness)
+
+    sv = sub.add_parser(
+        "serve",
+        help="the field service: robots adapt with the fleet's model over HTTP (issue #24)",
+        description="Serve the config's adaptation context, archive and re-clustering model "
+        "store to field robots (OpenAPI at /docs). Binds 127.0.0.1 by default; on any other "
+        "address it needs CLUSTERTE_TOKEN (robots send 'Authorization: Bearer <token>').",
+    )
+    sv.add_argument(
+        "config", help="the experiment config whose pipeline ran, e.g. configs/quick.yaml"
+    )
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8765)
+    sv.add_argument("--state-dir", help="session journals (default: <output_dir>/field)")
+    sv.set_defaults(func=cmd_serve)
+
+    fs = sub.add_parser(
+        "field-sim",
+        help="simulated deployed robots that adapt over the field service",
+        description="Deployed robots of the config's world and reality gap, each talking to "
+        "the service only over HTTP: open a session, act / observe, close (its experience is "
+        "archived). CLUSTERTE_TOKEN is sent when set.",
+    )
+    fs.add_argument("config")
+    fs.add_argument("--url", default="http://127.0.0.1:8765")
+    fs.add_argument("--robots", type=int, default=4, help="how many robots (one after another)")
+    fs.add_argument("--method", default="proposed", help="the robots' method (default proposed)")
+    fs.add_argument("--model", default="current", help="model version or 'current'")
+    fs.add_argument(
+        "--first", type=int, default=100_000, help="index of the first robot (its situation draw)"
+    )
+    fs.add_argument("--out", help="write every robot's steps to this Parquet file")
+    fs.set_defaults(func=cmd_field_sim)
 
     sc = sub.add_parser(
         "schedule", help="deploy the scheduled re-clustering (cron from the config)"

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import yaml
 
 _TMP = Path(tempfile.mkdtemp(prefix="clusterte-tests-"))
 os.environ["PREFECT_HOME"] = str(_TMP / "prefect")
@@ -87,3 +89,29 @@ def forward_gait():
         p[leg, 0] = (1.0, (group + side) % 1.0, 0.5)
         p[leg, 1] = (1.0, (group + 0.75) % 1.0, 0.5)
     return p.ravel()
+
+
+def smoke_copy(repo: Path, root: Path, name: str) -> str:
+    root.mkdir(parents=True, exist_ok=True)
+    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
+    data["output_dir"] = str(root / "outputs")
+    path = root / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    if not (root / "conditions").exists():
+        (root / "conditions").symlink_to(repo / "configs/conditions")
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def smoke_config(repo, tmp_root) -> str:
+    return smoke_copy(repo, tmp_root / "smoke", "smoke")
+
+
+@pytest.fixture(scope="session")
+def first_run(prefect_harness, smoke_config):
+    """The smoke pipeline, run once per test session (its results and seconds)."""
+    from flows.pipeline import pipeline
+
+    t0 = time.perf_counter()
+    results = pipeline(smoke_config)
+    return results, time.perf_counter() - t0

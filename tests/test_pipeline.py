@@ -10,33 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from conftest import smoke_copy
 
 pytestmark = pytest.mark.slow
-
-
-def smoke_copy(repo: Path, root: Path, name: str) -> str:
-    root.mkdir(parents=True, exist_ok=True)
-    data = yaml.safe_load((repo / "configs/smoke.yaml").read_text())
-    data["output_dir"] = str(root / "outputs")
-    path = root / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(data))
-    if not (root / "conditions").exists():
-        (root / "conditions").symlink_to(repo / "configs/conditions")
-    return str(path)
-
-
-@pytest.fixture(scope="session")
-def smoke_config(repo, tmp_root) -> str:
-    return smoke_copy(repo, tmp_root / "smoke", "smoke")
-
-
-@pytest.fixture(scope="session")
-def first_run(prefect_harness, smoke_config):
-    from flows.pipeline import pipeline
-
-    t0 = time.perf_counter()
-    results = pipeline(smoke_config)
-    return results, time.perf_counter() - t0
 
 
 def test_pipeline_outputs(first_run):

@@ -23,6 +23,7 @@ __all__ = [
     "ArenaTask",
     "ProbeSet",
     "arena_walls",
+    "drive_episode",
     "episode_summary",
     "run_episode",
     "sample_targets",
@@ -211,14 +212,36 @@ def run_episode(
         probe_error=None if probe is None else probe.error,
         probe_steps=PROBE_AFTER,
     )
+    return drive_episode(world, session, task, on_step, measure)
+
+
+def drive_episode(
+    world: HexapodWorld,
+    session,
+    task: ArenaTask,
+    on_step: Callable[[dict], None] | None = None,
+    measure: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> pd.DataFrame:
+    """The simulated robot of :func:`run_episode`, asking ``session`` what to do.
+
+    ``session`` is an :class:`~clusterte.adapt.AdaptationSession` in this process or a
+    :class:`~clusterte.field.RemoteSession` on the field service: anything with its ``act`` and
+    ``observe``. The robot executes each decision's controller parameters.
+
+    Returns
+    -------
+    DataFrame
+        The rows ``session.observe`` answered (:func:`run_episode`'s columns).
+    """
     world.reset(task.start_pose)
+    rows: list[dict] = []
     sim_time = 0.0
     duration = world.settings.policy_duration + world.settings.settle_duration
     for t_idx, target in enumerate(task.targets):
         for _ in range(task.max_actions_per_target):
             pose = np.array(world.pose())
             decision = session.act(pose, target, target_index=t_idx)
-            roll = world.rollout(params[decision.policy_id])
+            roll = world.rollout(decision.params)
             end = np.array(roll.end_pose)
             hit = bool(roll.collision or task.arena.collides(end[None, :2])[0])
             # Flips are data: the agent learns where the action left the robot (a policy that
@@ -245,11 +268,12 @@ def run_episode(
                 collision=hit,
                 flipped=bool(roll.flipped),
             )
+            rows.append(row)
             if on_step is not None:
                 on_step(row)
             if row["reached"]:
                 break
-    return session.steps()
+    return pd.DataFrame(rows)
 
 
 def episode_summary(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:

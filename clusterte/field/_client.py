@@ -1,0 +1,158 @@
+"""A robot's client of the field service (httpx)."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import httpx
+import numpy as np
+
+from clusterte.adapt import Decision
+
+__all__ = ["FieldClient", "FieldRequestError", "RemoteSession"]
+
+
+class FieldRequestError(RuntimeError):
+    """The service refused a request: ``status`` and the service's ``detail``."""
+
+    def __init__(self, status: int, detail: Any) -> None:
+        super().__init__(f"{status}: {detail}")
+        self.status, self.detail = status, detail
+
+
+def _floats(values) -> list[float]:
+    return [float(x) for x in np.asarray(values, dtype=np.float64).ravel()]
+
+
+class FieldClient:
+    """HTTP client of ``clusterte serve``.
+
+    Parameters
+    ----------
+    url : str
+        e.g. ``"http://127.0.0.1:8765"``.
+    token : str, optional
+        The service's bearer token (``CLUSTERTE_TOKEN``).
+    timeout : float, default=60
+    retries : int, default=3
+        Attempts on a connection error (every request is safe to retry: see the service).
+    """
+
+    def __init__(
+        self, url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3
+    ) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.http = httpx.Client(base_url=url, headers=headers, timeout=timeout)
+        self.retries = retries
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> FieldClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request(self, method: str, path: str, json: dict | None = None) -> dict:
+        for attempt in range(self.retries):
+            try:
+                r = self.http.request(method, path, json=json)
+                break
+            except httpx.TransportError:
+                if attempt == self.retries - 1:
+                    raise
+                time.sleep(0.2 * 2**attempt)
+        if r.status_code >= 400:
+            try:
+                detail = r.json().get("detail")
+            except ValueError:
+                detail = r.text
+            raise FieldRequestError(r.status_code, detail)
+        return r.json()
+
+    def health(self) -> dict:
+        return self.request("GET", "/health")
+
+    def models(self) -> dict:
+        return self.request("GET", "/models")
+
+    def open(
+        self,
+        robot_id: str,
+        method: str,
+        repertoire_id: str,
+        model: int | str = "current",
+        seed: int = 0,
+        replicate: int = 0,
+    ) -> RemoteSession:
+        record = self.request(
+            "POST",
+            "/sessions",
+            {
+                "robot_id": robot_id,
+                "method": method,
+                "repertoire_id": repertoire_id,
+                "model": model,
+                "seed": seed,
+                "replicate": replicate,
+            },
+        )
+        return RemoteSession(self, record)
+
+
+class RemoteSession:
+    """A session on the service, with :class:`~clusterte.adapt.AdaptationSession`'s ``act`` and
+    ``observe``: :func:`clusterte.adapt.episode.drive_episode` drives either."""
+
+    def __init__(self, client: FieldClient, record: dict) -> None:
+        self.client, self.record = client, record
+        self.session_id: str = record["session_id"]
+        self._last: Decision | None = None
+
+    def act(self, pose, target, target_index: int | None = None) -> Decision:
+        body = {"pose": _floats(pose), "target": _floats(target), "target_index": target_index}
+        d = self.client.request("POST", f"/sessions/{self.session_id}/act", body)
+        self._last = Decision(
+            step=d["step"],
+            target_index=d["target_index"],
+            policy_id=d["policy_id"],
+            params=np.asarray(d["params"], dtype=np.float64),
+            mean=np.asarray(d["prediction"]["mean"], dtype=np.float64),
+            sd=np.asarray(d["prediction"]["sd"], dtype=np.float64),
+            plan_seconds=d["plan_seconds"],
+        )
+        return self._last
+
+    def observe(
+        self,
+        policy_id: int,
+        outcome,
+        start_pose,
+        time: float,
+        end_pose=None,
+        *,
+        collision: bool = False,
+        flipped: bool = False,
+    ) -> dict:
+        """Send the measured outcome (non-finite: a lost measurement, sent as null); the step's
+        row, with NaN where the service answered null."""
+        measured = _floats(outcome)
+        body = {
+            "policy_id": int(policy_id),
+            "outcome": measured if all(math.isfinite(x) for x in measured) else None,
+            "start_pose": _floats(start_pose),
+            "time": float(time),
+            "end_pose": None if end_pose is None else _floats(end_pose),
+            "collision": bool(collision),
+            "flipped": bool(flipped),
+            "step": None if self._last is None else self._last.step,
+        }
+        row = self.client.request("POST", f"/sessions/{self.session_id}/observe", body)
+        row.pop("session_id", None)
+        return {k: (math.nan if v is None else v) for k, v in row.items()}
+
+    def close(self) -> dict:
+        return self.client.request("POST", f"/sessions/{self.session_id}/close")
