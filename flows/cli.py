@@ -49,6 +49,28 @@ def cmd_robustness(args) -> int:
     return 0
 
 
+def cmd_recluster(args) -> int:
+    """The scheduled deployment's re-clustering, now: the config's whole current archive (field
+    uploads included), a new version when something arrived, alias ``current`` moved."""
+    _check_config(args.config)
+    from flows.recluster import recluster
+
+    try:
+        c = recluster(args.config)
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
+    report = {
+        "model_dir": c.model_dir,
+        "version": c.version,
+        "skipped": c.skipped,
+        "n_experiences": c.n_experiences,
+        "n_clusters": c.n_clusters,
+        "scores": c.scores,
+    }
+    print(json.dumps(report, indent=2, default=str))
+    return 0
+
+
 def cmd_serve(args) -> int:
     _check_config(args.config)
     from flows.field import serve
@@ -310,9 +332,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.set_defaults(func=cmd_run)
 
+    rc = sub.add_parser(
+        "recluster",
+        help="re-cluster the config's whole archive now (as the scheduled deployment does)",
+        description="Re-cluster every experience of the config's current archive (the fleet's "
+        "and any uploaded since, e.g. field robots'): a new model version in its store when "
+        "something arrived, registered in MLflow with the alias 'current'; otherwise it "
+        "reports the model fitted on them. The pipeline's own re-clustering after each fleet "
+        "wave is `clusterte run CONFIG --until recluster`.",
+    )
+    rc.add_argument("config")
+    rc.set_defaults(func=cmd_recluster)
+
     for stage, helptext in (
         ("evolve", "evolve the repertoire (MAP-Elites)"),
-        ("recluster", "re-cluster the archive now"),
         ("evaluate", "evaluate every method on test conditions"),
     ):
         s = sub.add_parser(

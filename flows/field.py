@@ -79,7 +79,13 @@ def serve(config_path: str, host: str, port: int, state_dir: str | None = None) 
             f"another service already serves {settings.state_dir}: stop it, or pass "
             "--state-dir for a second one"
         ) from None
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    # Its own handler: importing Prefect configures the root logger, so basicConfig is a no-op.
+    log = logging.getLogger("clusterte.field")
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
     sessions = FieldSessions(settings)
     reopened = sessions.open_sessions()
     models = sessions.models()

@@ -15,6 +15,9 @@ COMMANDS = [
     "validate-config",
     "render",
     "archive",
+    "robustness",
+    "serve",
+    "field-sim",
 ]
 
 
