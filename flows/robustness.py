@@ -16,6 +16,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
 import yaml
 from prefect import flow
 
@@ -26,7 +27,12 @@ from clusterte.sim.conditions import read_yaml
 from flows.pipeline import pipeline
 from flows.provenance import git_commit
 from flows.tracking import mlflow_run
-from tasks.common import save_figure, write_json, write_text
+from tasks.common import save_figure, write_json, write_parquet, write_text
+
+#: The methods whose shortfall against the oracle is diagnosed per situation.
+DIAGNOSED = ("proposed", "proposed_sub", "fleet_pooled")
+#: Fleet robots per situation, binned for the pooled diagnostics table.
+ROBOT_BINS = ((0, 0), (1, 3), (4, 6), (7, 10**6))
 
 
 @dataclass(frozen=True)
@@ -91,6 +97,53 @@ def draw_entry(deployment, summary: dict, pairs, results_dir: Path) -> dict:
     }
 
 
+def draw_diagnostics(result, index: int) -> pd.DataFrame:
+    """:func:`clusterte.report.situation_diagnostics` of one draw's pipeline result."""
+    out = result.evaluation.out_dir
+    diag = report.situation_diagnostics(
+        pd.read_parquet(out / "cases_metrics.parquet"),
+        pd.read_parquet(out / "actions.parquet"),
+        pd.read_parquet(result.fleet.steps),
+        pd.read_parquet(result.fleet.ground_truth),
+        methods=DIAGNOSED,
+    )
+    if not diag.empty:
+        diag.insert(0, "draw", index)
+    return diag
+
+
+def diagnostics_markdown(diag: pd.DataFrame) -> list[str]:
+    """Where the fleet priors fall short: per method and fleet robots per situation (binned),
+    the mean gap closure, prior errors (the method's, and the intact simulated prior's) and the
+    mixture's top weight after 5 actions, over every (draw, situation)."""
+    if diag.empty:
+        return []
+    lines = [
+        "",
+        "## Where the fleet priors fall short (per situation, every draw)",
+        "",
+        "Gap closure = (rte − method) / (rte − oracle) per situation (situations where the "
+        "oracle does not beat rte left out); prior error: the probe set's error before any "
+        "action (m), the method's and rte's (the intact simulated prior).",
+        "",
+        "| method | fleet robots in the situation | situations | gap closure | prior error "
+        "| rte's prior error | top weight after 5 |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for method, g in diag.groupby("method", sort=False):
+        for lo, hi in ROBOT_BINS:
+            b = g[(g["fleet_robots"] >= lo) & (g["fleet_robots"] <= hi)]
+            if b.empty:
+                continue
+            label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**6 else f">= {lo}")
+            lines.append(
+                f"| {method} | {label} | {len(b)} | {b['gap_closure'].mean():+.2f} | "
+                f"{b['prior_error'].mean():.3f} | {b['prior_error_reference'].mean():.3f} | "
+                f"{b['top_weight_5'].mean():.2f} |"
+            )
+    return lines
+
+
 def _p(p) -> str:
     return "–" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")
 
@@ -152,7 +205,7 @@ def robustness(
     n = rcfg.draws if draws is None else min(draws, rcfg.draws)
     out = base_cfg.stage_dir("robustness", _study_key(Path(config_path), base_path))
     evaluation = {**rcfg.evaluation, "primary": list(rcfg.comparisons)}
-    entries = []
+    entries, diagnostics = [], []
     with mlflow_run(base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
         run.params({"draws": n, "draw_seed": rcfg.seed, "base": rcfg.base})
         for k in range(n):
@@ -174,19 +227,24 @@ def robustness(
             entries.append(
                 draw_entry(dep, result.evaluation.summary, pairs, result.evaluation.out_dir)
             )
+            diagnostics.append(draw_diagnostics(result, k))
         pooled = pool_draws([{"primary": e["primary"]} for e in entries], pairs)
         summary = {
             "draws": entries,
             "pooled": pooled,
             "provenance": {"commit": git_commit(), "config": rcfg.name, "config_key": out.name},
         }
+        diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
         write_json(summary, out / "summary.json")
-        write_text(markdown(summary), out / "results.md")
+        write_parquet(diag, out / "diagnostics.parquet")
+        write_text(
+            markdown(summary) + "\n".join(diagnostics_markdown(diag)) + "\n", out / "results.md"
+        )
         save_figure(report.plot_forest(summary), out / "forest.png")
         for name, e in pooled.items():
             if "estimate" in e:
                 run.metrics({f"pooled.{name}": e["estimate"], f"pooled.{name}.p": e["p_value"]})
-        for f in ("summary.json", "results.md", "forest.png"):
+        for f in ("summary.json", "results.md", "forest.png", "diagnostics.parquet"):
             run.artifact(out / f)
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
     print(f"\nresults: {out / 'results.md'}")

@@ -536,5 +536,8 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     assert (study.out_dir / "forest.png").stat().st_size > 1000
     results = (study.out_dir / "results.md").read_text()
     assert "Pooled (random effects" in results and specs[1]["situations"][1] in results
+    diag = pd.read_parquet(study.out_dir / "diagnostics.parquet")
+    assert set(diag["draw"]) == {0, 1} and set(diag["method"]) == {"proposed"}
+    assert "Where the fleet priors fall short" in results
     again = robustness(str(config))
     assert again.summary["pooled"] == s["pooled"] and again.out_dir == study.out_dir

@@ -163,3 +163,62 @@ def test_a_robustness_config_is_checked_against_its_base(tmp_path, repo):
     missing.write_text("name: r\nbase: nowhere.yaml\n")
     with pytest.raises(ConfigFileError, match="not found"):
         load_robustness_config(missing)
+
+
+def test_situation_diagnostics_says_how_much_of_the_gap_each_situation_closed():
+    import pandas as pd
+
+    from clusterte.report import situation_diagnostics
+
+    apt = {  # case -> (situation, rte, proposed, oracle)
+        "seen-0": ("ice", 6.0, 5.0, 4.0),
+        "seen-1": ("ice", 6.0, 4.0, 4.0),
+        "seen-2": ("leg", 5.0, 5.0, 5.0),  # the oracle does not beat rte: no closure
+    }
+    cases = pd.DataFrame(
+        [
+            {
+                "method": m,
+                "case": case,
+                "condition": sit,
+                "test_set": "seen",
+                "fleet_fraction": 1.0,
+                "actions_per_target": v,
+                "probe_error_0": {"rte": 0.2, "proposed": 0.1, "oracle": 0.0}[m],
+                "probe_error_10": 0.05,
+            }
+            for case, (sit, *values) in apt.items()
+            for m, v in zip(("rte", "proposed", "oracle"), values, strict=True)
+        ]
+    )
+    actions = pd.DataFrame(
+        [
+            {
+                "method": "proposed",
+                "case": case,
+                "condition": apt[case][0],
+                "test_set": "seen",
+                "fleet_fraction": 1.0,
+                "step": step,
+                "top_weight": 0.5 if step == 0 else 0.9,
+            }
+            for case in apt
+            for step in range(20)
+        ]
+    )
+    fleet_steps = pd.DataFrame(
+        {
+            "robot_id": ["r1"] * 3 + ["r2"] * 2 + ["r3"],
+            "experience_id": ["r1-e"] * 3 + ["r2-e"] * 2 + ["r3-e"],
+            "policy_id": [1, 1, 2, 3, 4, 5],
+        }
+    )
+    truth = pd.DataFrame({"robot_id": ["r1", "r2", "r3"], "situation": ["ice", "ice", "leg"]})
+    d = situation_diagnostics(cases, actions, fleet_steps, truth, methods=("proposed",))
+    ice = d.set_index("situation").loc["ice"]
+    assert ice["cases"] == 2 and ice["fleet_robots"] == 2
+    assert ice["fleet_actions_per_robot"] == 2.5 and ice["fleet_policies_per_robot"] == 2.0
+    assert ice["gap_closure"] == pytest.approx((6.0 - 4.5) / (6.0 - 4.0))
+    assert ice["prior_error"] == 0.1 and ice["prior_error_reference"] == 0.2
+    assert ice["top_weight_0"] == 0.5 and ice["top_weight_5"] == 0.9
+    assert np.isnan(d.set_index("situation").loc["leg", "gap_closure"])

@@ -53,8 +53,11 @@ Layout (private modules; use ``from clusterte import report`` and ``report.<name
   :func:`summarize`.
 * ``_tables``: :func:`markdown_table`.
 * ``_plots``: ``plot_*``.
+* ``_diagnostics``: :func:`situation_diagnostics` (why a fleet prior falls short of the oracle,
+  per situation: fleet coverage, gap closure, prior error, mixture weights; issue #23).
 """
 
+from clusterte.report._diagnostics import WEIGHT_STEPS, situation_diagnostics
 from clusterte.report._metrics import (
     CALIBRATION_COLUMNS,
     CALIBRATION_DIMS,
@@ -101,6 +104,7 @@ from clusterte.report._stats import (
 from clusterte.report._tables import markdown_table
 
 __all__ = [
+    "WEIGHT_STEPS",
     "ATTRIBUTION_REFERENCES",
     "CALIBRATION_COLUMNS",
     "CALIBRATION_DIMS",
@@ -138,5 +142,6 @@ __all__ = [
     "plot_wave_curve",
     "prediction_error_by_index",
     "probe_columns",
+    "situation_diagnostics",
     "summarize",
 ]
