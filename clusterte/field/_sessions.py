@@ -219,7 +219,12 @@ class FieldSessions:
             "replicate": int(replicate),
             "repertoire_id": repertoire_id,
         }
-        live = self._build(record)
+        try:
+            live = self._build(record)
+        except ValueError as err:  # e.g. proposed_sub on a model without sub-clusters
+            raise FieldError(
+                409, f"{method} cannot adapt with model version {version}: {err}"
+            ) from None
         folder = self.root / record["session_id"]
         folder.mkdir()
         live.journal.touch()
