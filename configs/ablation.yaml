@@ -46,11 +46,12 @@ fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, w
 # The seed's §5 extensions (issue #16), each its own method row: sub-clusters (a second DP) and
 # the SVD basis fine-tuned on the fleet's outcomes.
 clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}
+# The study's 48 seen cases and planner seeds; no novel set and no collaborative curve (the
+# question is the seen situations' gain without the shared shift; 60 minutes at most).
 evaluation:
   n_seen: 48
-  novel: conditions/novel.yaml
-  novel_seeds: 3
-  collab_fractions: [0.0, 1.0]
+  novel: null
+  collab_fractions: [1.0]
   planner_seeds: 2
   methods: [rte, rte_fleet, sim_mixture, sim_mixture_fleet, fleet_pooled, proposed, proposed_sub, oracle]
   primary: ["proposed_sub:sim_mixture", "proposed:sim_mixture", "proposed:fleet_pooled", "proposed:rte"]
