@@ -59,7 +59,13 @@ def cmd_recluster(args) -> int:
         c = recluster(args.config)
     except FileNotFoundError as err:
         raise SystemExit(str(err)) from None
-    report = {
+    print(json.dumps(_cluster_report(c), indent=2, default=str))
+    return 0
+
+
+def _cluster_report(c) -> dict:
+    """What a user wants to see of a re-clustering's ``ClusterArtifact``."""
+    return {
         "model_dir": c.model_dir,
         "version": c.version,
         "skipped": c.skipped,
@@ -67,8 +73,6 @@ def cmd_recluster(args) -> int:
         "n_clusters": c.n_clusters,
         "scores": c.scores,
     }
-    print(json.dumps(report, indent=2, default=str))
-    return 0
 
 
 def cmd_serve(args) -> int:
@@ -122,15 +126,6 @@ def _stage_report(res, stage: str) -> dict:
     if stage == "evolve":
         r = res.repertoire
         return {"repertoire": r.table, "repertoire_id": r.repertoire_id, "final": r.final}
-    if stage == "recluster":
-        c = res.clusters
-        return {
-            "model_dir": c.model_dir,
-            "version": c.version,
-            "skipped": c.skipped,
-            "n_clusters": c.n_clusters,
-            "scores": c.scores,
-        }
     return {"out_dir": res.evaluation.out_dir, "results": res.evaluation.results_md}
 
 

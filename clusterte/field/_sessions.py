@@ -106,6 +106,7 @@ class _Live:
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: dict[str, Any] | None = None
     pending_inputs: tuple[list[float], list[float]] | None = None
+    last_time: float = -math.inf  # of the last observed action (time must not go backwards)
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -380,8 +381,7 @@ class FieldSessions:
         pending = live.session.pending
         if entry["policy_id"] != pending.policy_id:
             return  # the session names the error
-        steps = live.session.steps()
-        last = float(steps["time"].max()) if len(steps) else -math.inf
+        last = live.last_time
         if entry["time"] < last:
             raise FieldError(
                 422, f"time {entry['time']} is before the previous action's time {last}"
@@ -407,7 +407,7 @@ class FieldSessions:
     def _apply_observe(live: _Live, entry: dict[str, Any]) -> dict[str, Any]:
         session = live.session
         outcome = [math.nan] * 3 if entry["outcome"] is None else entry["outcome"]
-        return session.observe(
+        row = session.observe(
             entry["policy_id"],
             outcome,
             entry["start_pose"],
@@ -416,6 +416,8 @@ class FieldSessions:
             collision=entry["collision"],
             flipped=entry["flipped"],
         )
+        live.last_time = max(live.last_time, entry["time"])
+        return row
 
     @staticmethod
     def _row(live: _Live, row: dict[str, Any]) -> dict[str, Any]:
