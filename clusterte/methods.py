@@ -7,6 +7,10 @@
 - ``proposed``: the mixture over the fleet's cluster priors (seed eqs. 25-28).
 - ``proposed_sub``: clusters x sub-clusters, each sub-cluster's prior conditioned on its pooled
   fleet observations (a second DP, seed §5; ``clustering.subclusters``).
+- ``proposed_hybrid``: ``proposed_sub`` whose fallback (the prior mass ``w0`` of a situation no
+  cluster explains) is ``sim_mixture``'s components instead of the intact prior alone: where the
+  fleet is thin or a cluster merges situations, the simulated conditions stay available
+  (issue #23).
 - ``proposed_ft``: ``proposed`` on the model clustered with the SVD basis fine-tuned on fleet
   outcomes (seed §5; ``clustering.finetune``).
 - ``proposed_ft_sub``: both.
@@ -32,7 +36,12 @@ from typing import Literal, get_args
 
 #: Methods that adapt with the fleet's cluster model.
 FleetMethod = Literal[
-    "proposed", "proposed_select", "proposed_sub", "proposed_ft", "proposed_ft_sub"
+    "proposed",
+    "proposed_select",
+    "proposed_sub",
+    "proposed_hybrid",
+    "proposed_ft",
+    "proposed_ft_sub",
 ]
 #: Attribution baselines with a prior of their own learned from the fleet (issue #22).
 FleetBaseline = Literal[
@@ -59,9 +68,12 @@ FLEET_BASELINES: tuple[str, ...] = get_args(FleetBaseline)
 #: ``proposed`` built on the seed's §5 extensions: method -> (fine-tuned basis, sub-clusters).
 VARIANTS = {
     "proposed_sub": (False, True),
+    "proposed_hybrid": (False, True),
     "proposed_ft": (True, False),
     "proposed_ft_sub": (True, True),
 }
+#: Fleet methods whose fallback is the simulated mixture, not the intact prior alone.
+SIM_FALLBACK = ("proposed_hybrid",)
 #: The rows that say what the gain comes from (issue #22), each tested against
 #: ``clusterte.report.ATTRIBUTION_REFERENCES``.
 ATTRIBUTION = (*FLEET_BASELINES, "proposed_select")

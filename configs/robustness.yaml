@@ -28,7 +28,9 @@ evaluation:
   novel: null
   collab_fractions: [1.0]
   planner_seeds: 2
-  methods: [rte, sim_mixture, proposed, proposed_sub, fleet_pooled, oracle]
+  # proposed_hybrid: the method change of issue #23 (proposed_sub falling back to the simulated
+  # mixture instead of the intact prior), judged on every draw against proposed_sub.
+  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, fleet_pooled, oracle]
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:
   - "oracle:rte"
@@ -39,3 +41,6 @@ comparisons:
   - "proposed_sub:sim_mixture"
   - "sim_mixture:rte"
   - "proposed:fleet_pooled"
+  - "proposed_hybrid:rte"
+  - "proposed_hybrid:sim_mixture"
+  - "proposed_hybrid:proposed_sub"

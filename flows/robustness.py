@@ -30,7 +30,7 @@ from flows.tracking import mlflow_run
 from tasks.common import save_figure, write_json, write_parquet, write_text
 
 #: The methods whose shortfall against the oracle is diagnosed per situation.
-DIAGNOSED = ("proposed", "proposed_sub", "fleet_pooled")
+DIAGNOSED = ("proposed", "proposed_sub", "proposed_hybrid", "fleet_pooled")
 #: Fleet robots per situation, binned for the pooled diagnostics table.
 ROBOT_BINS = ((0, 0), (1, 3), (4, 6), (7, 10**6))
 

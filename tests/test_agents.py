@@ -341,3 +341,30 @@ def test_probe_error_scores_the_prediction_after_n_actions_and_changes_nothing_e
         mean, _ = replay.predict()
         err = np.hypot(*(mean[[3, 17, 40], :2] - b[[3, 17, 40], :2]).T).mean()
         assert steps.loc[steps["step"] == n, "probe_error"].item() == pytest.approx(err)
+
+
+def test_hybrid_without_a_fleet_model_is_the_simulated_mixture():
+    from clusterte.adapt.context import AdaptationContext
+    from clusterte.dp import synthetic_problem
+
+    prob = synthetic_problem(n_policies=30, n_clusters=2, per_cluster=2, seed=3)
+    ctx = AdaptationContext(
+        params=np.zeros((30, 36)),
+        intact=prob.intact,
+        sim_outcomes=prob.sim_outcomes,
+        vectors=prob.vectors,
+        rte_kernel={"kind": "se", "lengthscale": 0.1, "signal_var": 0.01, "noise_var": 1e-3},
+        cluster_kernel={
+            "kind": "matern52",
+            "lengthscale": 1.0,
+            "signal_var": 0.01,
+            "noise_var": 1e-3,
+        },
+        features_kind="svd",
+    )
+    hybrid, sim = ctx.make_agent("proposed_hybrid"), ctx.make_agent("sim_mixture")
+    assert [c.label for c in hybrid.components] == [f"sim:{c.label}" for c in sim.components]
+    for h, s in zip(hybrid.components, sim.components, strict=True):
+        np.testing.assert_array_equal(h.mean, s.mean)
+        assert h.kernels == s.kernels
+    np.testing.assert_allclose(hybrid.weights(), sim.weights())

@@ -302,3 +302,44 @@ def test_seed_keys_make_subclusters_independent_of_experience_ids(two_level):
     for sa, sb in zip(a, b, strict=True):
         np.testing.assert_array_equal(sa.pooled.mean, sb.pooled.mean)
         assert sa.weight == sb.weight
+
+
+def test_hybrid_falls_back_to_the_simulated_conditions_where_no_cluster_explains(two_level):
+    """proposed_hybrid (issue #23): proposed_sub's fleet components with their weights, and
+    the fallback mass w0 shared by sim_mixture's components; a robot that behaves like a
+    simulated condition no cluster covers is predicted by that condition, not by RTE's prior."""
+    from clusterte.adapt.agents import condition_components, with_sim_fallback
+
+    prob, model = two_level
+    subs = fit_subclusters(
+        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
+    )
+    means = model.prior_means(prob.intact, prob.vectors)
+    kernels = [c.kernels for c in model.clusters]
+    fleet = subcluster_components(
+        means, kernels, model.weights, subs, 1.0, prob.intact, kernels[0], 0.05
+    )
+    sim = condition_components(prob.intact, prob.sim_outcomes, kernels[0])
+    hybrid = with_sim_fallback(fleet, sim, 0.05)
+    assert [c.label for c in hybrid] == [c.label for c in fleet[:-1]] + [
+        f"sim:{c.label}" for c in sim
+    ]
+    w = np.exp([c.log_weight for c in hybrid])
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w[len(fleet) - 1 :], 0.05 / len(sim))
+    np.testing.assert_allclose(w[: len(fleet) - 1], np.exp([c.log_weight for c in fleet[:-1]]))
+    # No fleet: all the mass on the simulated mixture, equally weighted (sim_mixture).
+    alone = with_sim_fallback([fleet[-1]], sim, 0.05)
+    np.testing.assert_allclose(np.exp([c.log_weight for c in alone]), 1 / len(sim))
+
+    # A robot that follows the simulated condition farthest from every cluster's prior.
+    far = int(np.argmax([np.abs(means - s).mean(axis=(1, 2)).min() for s in prob.sim_outcomes]))
+    truth = prob.sim_outcomes[far]
+    errors = {}
+    for name, comps in (("proposed_sub", fleet), ("proposed_hybrid", hybrid)):
+        agent = MixtureAgent(name, comps, prob.features)
+        for i in range(10):
+            agent.observe(i, truth[i])
+        mean, _ = agent.predict()
+        errors[name] = float(np.abs(mean[10:] - truth[10:]).mean())
+    assert errors["proposed_hybrid"] < 0.5 * errors["proposed_sub"]

@@ -16,6 +16,9 @@ the policies' features; a single-component mixture is RTE's GP.
   sub-cluster's pooled fleet observations, weight N_c / N * N_s / (N_c + alpha), and per cluster
   its plain prior for a new sub-cluster (weight N_c / N * alpha / (N_c + alpha)): a robot starts
   from what the fleet observed and falls back to the prior when that fails to explain it.
+- ``proposed_hybrid``: ``proposed_sub`` with ``sim_mixture``'s components as its fallback: the
+  prior mass ``w0`` that ``proposed`` gives the intact prior is shared equally by the intact
+  prior and every simulated condition (:func:`with_sim_fallback`).
 - ``proposed_ft``, ``proposed_ft_sub``: the same on the model clustered with the basis fine-tuned
   on fleet outcomes (:mod:`clusterte.basis_finetune`).
 - ``oracle``: prior = the test condition's own outcomes from a reset (the positive control).
@@ -52,6 +55,7 @@ __all__ = [
     "proposed_components",
     "single_prior_agent",
     "subcluster_components",
+    "with_sim_fallback",
 ]
 
 D_OUT = 3
@@ -413,3 +417,40 @@ def experience_components(
             Component(intact, tuple(intact_kernels), float(np.log(intact_weight)), "intact")
         )
     return comps
+
+
+def with_sim_fallback(
+    fleet: list[Component], simulated: list[Component], fallback_weight: float
+) -> list[Component]:
+    """A fleet mixture whose fallback is the simulated mixture (``proposed_hybrid``).
+
+    The fleet's own fallback (its ``"intact"`` component, prior weight ``w0``) is replaced by
+    ``simulated``, each with prior weight ``w0 / S``: a robot that no cluster explains falls
+    back to ``sim_mixture`` rather than to RTE's prior. The fleet components keep their weights
+    (they sum to ``1 - w0``), so the prior weights still sum to one.
+
+    Parameters
+    ----------
+    fleet : list of Component
+        From :func:`proposed_components` or :func:`subcluster_components` (``"intact"`` last
+        when ``w0 > 0``).
+    simulated : list of S Component
+        From :func:`condition_components` (the intact outcome and each simulated condition).
+    fallback_weight : float
+        ``w0``; with no fleet components the simulated ones share all the mass.
+
+    Returns
+    -------
+    list of Component
+        The fleet components, then ``"sim:<label>"`` ones.
+    """
+    if not simulated:
+        raise ValueError("the simulated fallback needs at least one component")
+    kept = [c for c in fleet if c.label != "intact"]
+    mass = fallback_weight if kept else 1.0
+    if mass <= 0:
+        return kept
+    log_w = float(np.log(mass / len(simulated)))
+    return kept + [
+        Component(c.mean, c.kernels, log_w, f"sim:{c.label}", c.pooled) for c in simulated
+    ]

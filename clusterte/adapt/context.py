@@ -10,6 +10,7 @@ import numpy as np
 
 from clusterte._io import atomic_write
 from clusterte.adapt.agents import (
+    Component,
     MixtureAgent,
     condition_components,
     experience_components,
@@ -17,9 +18,10 @@ from clusterte.adapt.agents import (
     proposed_components,
     single_prior_agent,
     subcluster_components,
+    with_sim_fallback,
 )
 from clusterte.gp import Kernel
-from clusterte.methods import FLEET_METHODS, METHODS, VARIANTS
+from clusterte.methods import FLEET_METHODS, METHODS, SIM_FALLBACK, VARIANTS
 from clusterte.priors import ClusterModel
 
 
@@ -207,6 +209,19 @@ class AdaptationContext:
             noise = {k: z[k] for k in ("intact_noise", "sim_noise") if k in z.files}
             return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta, **noise)
 
+    def _simulated_components(self, q: int) -> list[Component]:
+        """``sim_mixture``'s priors: the intact outcome and each simulated condition, each with
+        the configured cluster kernel on ``q`` inputs and its own measured noise."""
+        return condition_components(
+            self.intact,
+            self.sim_outcomes_filled(),
+            [
+                self.kernels("cluster", q, noise)
+                for noise in [self.intact_noise]
+                + [self.sim_noise_of(m) for m in range(len(self.sim_outcomes))]
+            ],
+        )
+
     def make_agent(
         self,
         method: str,
@@ -249,15 +264,7 @@ class AdaptationContext:
             kernels = self.kernels("cluster", q, oracle.noise_var)
             return single_prior_agent(method, self.filled(oracle.outcomes), kernels, feats)
         if method in ("aprol", "sim_mixture"):
-            comps = condition_components(
-                self.intact,
-                self.sim_outcomes_filled(),
-                [
-                    self.kernels("cluster", q, noise)
-                    for noise in [self.intact_noise]
-                    + [self.sim_noise_of(m) for m in range(len(self.sim_outcomes))]
-                ],
-            )
+            comps = self._simulated_components(q)
             return MixtureAgent(
                 method, comps, feats, select="argmax" if method == "aprol" else "mixture"
             )
@@ -301,6 +308,8 @@ class AdaptationContext:
                 comps = proposed_components(
                     np.zeros((0, self.K, 3)), [], np.zeros(0), self.intact, intact_k, 1.0
                 )
+                if method in SIM_FALLBACK:
+                    comps = with_sim_fallback([], self._simulated_components(q), 1.0)
                 return MixtureAgent(method, comps, feats)
             vectors = self.vectors if model.vectors is None else model.vectors
             args = (
@@ -325,6 +334,10 @@ class AdaptationContext:
                     self.intact,
                     intact_k,
                     self.intact_prior_weight,
+                )
+            if method in SIM_FALLBACK:
+                comps = with_sim_fallback(
+                    comps, self._simulated_components(q), self.intact_prior_weight
                 )
             return MixtureAgent(method, comps, feats)
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
