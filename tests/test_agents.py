@@ -200,15 +200,12 @@ def test_fleet_experiences_weights_each_robot_by_how_well_it_explains_the_new_on
         experience_components(a[None], [kernels], [], b, kernels, 0.05)
 
 
-def test_attribution_agents_from_the_context():
-    """proposed_select is proposed with hard selection; rte_fleet is rte with the fleet's
-    kernels; the model baselines refuse to run without their model."""
-    from clusterte.adapt.context import AdaptationContext, FleetKernels
-    from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
+def _context(prob):
+    """An adaptation context on a synthetic problem (SVD features, fixed kernels)."""
+    from clusterte.adapt.context import AdaptationContext
 
-    prob = synthetic_problem(n_policies=40, n_clusters=2, per_cluster=4, seed=1)
-    ctx = AdaptationContext(
-        params=np.zeros((40, 36)),
+    return AdaptationContext(
+        params=np.zeros((prob.intact.shape[0], 36)),
         intact=prob.intact,
         sim_outcomes=prob.sim_outcomes,
         vectors=prob.vectors,
@@ -221,6 +218,16 @@ def test_attribution_agents_from_the_context():
         },
         features_kind="svd",
     )
+
+
+def test_attribution_agents_from_the_context():
+    """proposed_select is proposed with hard selection; rte_fleet is rte with the fleet's
+    kernels; the model baselines refuse to run without their model."""
+    from clusterte.adapt.context import FleetKernels
+    from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
+
+    prob = synthetic_problem(n_policies=40, n_clusters=2, per_cluster=4, seed=1)
+    ctx = _context(prob)
     model, _ = gibbs_cluster(
         prob.experiences,
         ctx.features(),
@@ -344,24 +351,10 @@ def test_probe_error_scores_the_prediction_after_n_actions_and_changes_nothing_e
 
 
 def test_hybrid_without_a_fleet_model_is_the_simulated_mixture():
-    from clusterte.adapt.context import AdaptationContext
     from clusterte.dp import synthetic_problem
 
     prob = synthetic_problem(n_policies=30, n_clusters=2, per_cluster=2, seed=3)
-    ctx = AdaptationContext(
-        params=np.zeros((30, 36)),
-        intact=prob.intact,
-        sim_outcomes=prob.sim_outcomes,
-        vectors=prob.vectors,
-        rte_kernel={"kind": "se", "lengthscale": 0.1, "signal_var": 0.01, "noise_var": 1e-3},
-        cluster_kernel={
-            "kind": "matern52",
-            "lengthscale": 1.0,
-            "signal_var": 0.01,
-            "noise_var": 1e-3,
-        },
-        features_kind="svd",
-    )
+    ctx = _context(prob)
     hybrid, sim = ctx.make_agent("proposed_hybrid"), ctx.make_agent("sim_mixture")
     assert [c.label for c in hybrid.components] == [f"sim:{c.label}" for c in sim.components]
     for h, s in zip(hybrid.components, sim.components, strict=True):

@@ -188,8 +188,9 @@ def test_model_with_subclusters_round_trips(two_level, tmp_path):
         ClusterModel.load(tmp_path / "m")
 
 
-def test_subcluster_agent_starts_from_the_fleet_posterior_and_can_reject_it(two_level):
-    prob, model = two_level
+def _sub_components(prob, model):
+    """proposed_sub's components on ``model`` (w0 = 0.05): sub-clusters, prior means, kernels,
+    components."""
     subs = fit_subclusters(
         model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
     )
@@ -198,6 +199,12 @@ def test_subcluster_agent_starts_from_the_fleet_posterior_and_can_reject_it(two_
     comps = subcluster_components(
         means, kernels, model.weights, subs, 1.0, prob.intact, kernels[0], 0.05
     )
+    return subs, means, kernels, comps
+
+
+def test_subcluster_agent_starts_from_the_fleet_posterior_and_can_reject_it(two_level):
+    prob, model = two_level
+    subs, means, kernels, comps = _sub_components(prob, model)
     assert [c.label for c in comps][-1] == "intact"
     w = np.exp([c.log_weight for c in comps])
     assert w.sum() == pytest.approx(1.0)
@@ -311,14 +318,7 @@ def test_hybrid_falls_back_to_the_simulated_conditions_where_no_cluster_explains
     from clusterte.adapt.agents import condition_components, with_sim_fallback
 
     prob, model = two_level
-    subs = fit_subclusters(
-        model, prob.experiences, prob.features, prob.intact, prob.vectors, SubclusterConfig()
-    )
-    means = model.prior_means(prob.intact, prob.vectors)
-    kernels = [c.kernels for c in model.clusters]
-    fleet = subcluster_components(
-        means, kernels, model.weights, subs, 1.0, prob.intact, kernels[0], 0.05
-    )
+    _, means, kernels, fleet = _sub_components(prob, model)
     sim = condition_components(prob.intact, prob.sim_outcomes, kernels[0])
     hybrid = with_sim_fallback(fleet, sim, 0.05)
     assert [c.label for c in hybrid] == [c.label for c in fleet[:-1]] + [
