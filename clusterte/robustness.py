@@ -255,9 +255,10 @@ class PooledEffect:
     Attributes
     ----------
     estimate, se : float
-        Pooled mean difference and its standard error.
+        Pooled mean difference and its standard error (Hartung-Knapp, see
+        :func:`random_effects`).
     ci : (float, float)
-        95 % interval (normal).
+        95 % interval.
     p_value : float
         Two-sided, of estimate = 0.
     tau2 : float
@@ -287,8 +288,17 @@ class PooledEffect:
         }
 
 
-def random_effects(estimates: Sequence[float], variances: Sequence[float]) -> PooledEffect:
-    """DerSimonian-Laird random-effects pooling of per-draw estimates.
+def random_effects(
+    estimates: Sequence[float], variances: Sequence[float], interval: str = "hartung_knapp"
+) -> PooledEffect:
+    """Random-effects pooling of per-draw estimates: DerSimonian-Laird's between-draw variance,
+    and the interval of Hartung and Knapp.
+
+    With a handful of draws the DerSimonian-Laird interval (normal quantile, ``se`` taken as
+    known) is too narrow; the Hartung-Knapp interval estimates the spread of the draws around
+    the pooled estimate and uses Student's t with ``k - 1`` degrees of freedom. Its standard
+    error is never taken below DerSimonian-Laird's (the modification of Röver et al., 2015,
+    for draws that agree more than their variances say).
 
     Parameters
     ----------
@@ -296,6 +306,8 @@ def random_effects(estimates: Sequence[float], variances: Sequence[float]) -> Po
         Per-draw mean differences.
     variances : sequence of k float
         Their sampling variances (se**2), > 0.
+    interval : {"hartung_knapp", "normal"}, default="hartung_knapp"
+        ``"normal"``: DerSimonian-Laird's own interval. One draw always gets it.
 
     Returns
     -------
@@ -306,6 +318,8 @@ def random_effects(estimates: Sequence[float], variances: Sequence[float]) -> Po
     ValueError
         With no draw, mismatched lengths or a variance <= 0 or not finite.
     """
+    if interval not in ("hartung_knapp", "normal"):
+        raise ValueError(f"unknown interval {interval!r}: 'hartung_knapp' or 'normal'")
     y = np.asarray(estimates, float)
     v = np.asarray(variances, float)
     if y.size == 0 or y.shape != v.shape:
@@ -321,17 +335,16 @@ def random_effects(estimates: Sequence[float], variances: Sequence[float]) -> Po
     w_star = 1.0 / (v + tau2)
     est = float(np.sum(w_star * y) / np.sum(w_star))
     se = float(math.sqrt(1.0 / np.sum(w_star)))
-    z = est / se
     i2 = max(0.0, (q - (k - 1)) / q) if q > 0 and k > 1 else 0.0
-    return PooledEffect(
-        est,
-        se,
-        (est - 1.959963984540054 * se, est + 1.959963984540054 * se),
-        float(2 * stats.norm.sf(abs(z))),
-        tau2,
-        i2,
-        int(k),
-    )
+    if interval == "hartung_knapp" and k > 1:
+        spread = float(np.sum(w_star * (y - est) ** 2) / ((k - 1) * np.sum(w_star)))
+        se = max(se, math.sqrt(spread))
+        quantile = float(stats.t.ppf(0.975, k - 1))
+        p = float(2 * stats.t.sf(abs(est / se), k - 1))
+    else:
+        quantile = float(stats.norm.ppf(0.975))
+        p = float(2 * stats.norm.sf(abs(est / se)))
+    return PooledEffect(est, se, (est - quantile * se, est + quantile * se), p, tau2, i2, int(k))
 
 
 def draw_config(

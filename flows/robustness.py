@@ -155,7 +155,10 @@ def markdown(summary: dict) -> str:
     lines.append(
         "Per draw: a fleet world, a systematic reality gap (severity g: 1 is the base config's "
         "gap) and robots per situation; seen cases, actions per target, paired Wilcoxon per "
-        "draw; pooled: DerSimonian-Laird random effects over the draws' mean differences."
+        "draw; pooled: random effects over the draws' mean differences (the draw a random "
+        "effect: the question is the family of deployments, not these six), DerSimonian-Laird "
+        "tau², Hartung-Knapp interval and p (t with draws − 1 df: with few draws the normal "
+        "interval is too narrow)."
     )
     lines += ["", "## Draws", ""]
     lines.append(
@@ -174,7 +177,7 @@ def markdown(summary: dict) -> str:
             f"{'–' if err is None else f'{err:.3f}'} | "
             f"{'–' if diff is None else f'{diff:+.2f}'} ({fmt(ctrl.get('p_value'))}) | {names} |"
         )
-    lines += ["", "## Pooled (random effects over draws)", ""]
+    lines += ["", "## Pooled (random effects over draws, Hartung-Knapp)", ""]
     lines.append("| comparison | estimate [95% CI] | p | tau² | I² | gap closure | per draw |")
     lines.append("|---|---:|---:|---:|---:|---:|---|")
     for name, e in summary["pooled"].items():

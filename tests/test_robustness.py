@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from clusterte.robustness import (
     DrawRanges,
@@ -103,13 +104,21 @@ def test_random_effects_matches_dersimonian_laird_by_hand():
     tau2 = max(0.0, (q - 3) / (w.sum() - (w**2).sum() / w.sum()))
     ws = 1 / (v + tau2)
     est, se = (ws * y).sum() / ws.sum(), math.sqrt(1 / ws.sum())
-    r = random_effects(y, v)
+    r = random_effects(y, v, interval="normal")
     assert r.tau2 == pytest.approx(tau2) and tau2 > 0
     assert r.estimate == pytest.approx(est) and r.se == pytest.approx(se)
     assert r.ci == pytest.approx((est - 1.96 * se, est + 1.96 * se), abs=1e-3)
     assert r.i2 == pytest.approx((q - 3) / q)
+    # Hartung-Knapp: the draws' weighted spread around the estimate, t with k - 1 = 3 df.
+    hk = math.sqrt((ws * (y - est) ** 2).sum() / (3 * ws.sum()))
+    r = random_effects(y, v)
+    assert r.estimate == pytest.approx(est) and r.se == pytest.approx(max(hk, se))
+    assert r.ci == pytest.approx((est - 3.182 * r.se, est + 3.182 * r.se), abs=1e-3)
+    assert r.p_value == pytest.approx(2 * stats.t.sf(abs(est) / r.se, 3))
     homogeneous = random_effects([0.3, 0.3, 0.3], [0.01, 0.02, 0.04])
     assert homogeneous.tau2 == 0 and homogeneous.estimate == pytest.approx(0.3)
+    # draws that agree better than their variances say: never narrower than DerSimonian-Laird
+    assert homogeneous.se == pytest.approx(math.sqrt(1 / (1 / 0.01 + 1 / 0.02 + 1 / 0.04)))
     assert random_effects([1.0], [0.25]).p_value == pytest.approx(0.0455, abs=1e-4)
     for bad in (([], []), ([1.0], [0.0]), ([1.0, 2.0], [0.1]), ([math.nan], [0.1])):
         with pytest.raises(ValueError):
