@@ -244,10 +244,17 @@ def robustness(
             markdown(summary) + "\n".join(diagnostics_markdown(diag)) + "\n", out / "results.md"
         )
         save_figure(report.plot_forest(summary), out / "forest.png")
+        save_figure(report.plot_gap_closure(summary), out / "gap_closure.png")
         for name, e in pooled.items():
             if "estimate" in e:
                 run.metrics({f"pooled.{name}": e["estimate"], f"pooled.{name}.p": e["p_value"]})
-        for f in ("summary.json", "results.md", "forest.png", "diagnostics.parquet"):
+        for f in (
+            "summary.json",
+            "results.md",
+            "forest.png",
+            "gap_closure.png",
+            "diagnostics.parquet",
+        ):
             run.artifact(out / f)
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
     print(f"\nresults: {out / 'results.md'}")

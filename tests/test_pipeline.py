@@ -534,6 +534,7 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     for name in ("oracle_vs_rte", "proposed_vs_rte"):
         assert s["pooled"][name]["n_draws"] == 2 and len(s["pooled"][name]["per_draw"]) == 2
     assert (study.out_dir / "forest.png").stat().st_size > 1000
+    assert (study.out_dir / "gap_closure.png").stat().st_size > 1000
     results = (study.out_dir / "results.md").read_text()
     assert "Pooled (random effects" in results and specs[1]["situations"][1] in results
     diag = pd.read_parquet(study.out_dir / "diagnostics.parquet")

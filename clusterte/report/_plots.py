@@ -447,6 +447,55 @@ def plot_forest(summary: dict) -> Figure:
     return fig
 
 
+def plot_gap_closure(summary: dict) -> Figure:
+    """Each draw's gap closure (rte - method) / (rte - oracle) of every method, against the
+    draw's robots per situation and its reality gap (the intact robot's prediction error under
+    the intact simulated prior): where a method helps and where it does not.
+
+    Parameters
+    ----------
+    summary : dict
+        A robustness summary (:func:`plot_forest`), each draw with ``"gap_closure"`` ``{method:
+        float or None}`` and ``"reality_gap"`` ``{"intact_prediction_error": float}``.
+
+    Returns
+    -------
+    Figure
+    """
+    draws = summary.get("draws") or []
+    methods = list(dict.fromkeys(m for d in draws for m in d.get("gap_closure", {})))
+    if not draws or not methods:
+        return _empty_figure("no draws")
+    fig, axes = _subplots(2, width=4.2, height=3.2)
+    xs = (
+        ("robots per situation", lambda d: d["spec"]["robots_per_situation"]),
+        (
+            "reality gap: intact prediction error (m)",
+            lambda d: d["reality_gap"].get("intact_prediction_error"),
+        ),
+    )
+    n = len(methods)
+    for ax, (label, x_of) in zip(axes, xs, strict=True):
+        spread = [x_of(d) for d in draws if x_of(d) is not None]
+        width = 0.02 * (max(spread) - min(spread) or 1.0) if spread else 0.0
+        for j, method in enumerate(methods):
+            pts = [
+                (x_of(d), d["gap_closure"].get(method))
+                for d in draws
+                if x_of(d) is not None and d["gap_closure"].get(method) is not None
+            ]
+            if pts:
+                x, y = np.array(pts, dtype=float).T
+                ax.plot(x + (j - (n - 1) / 2) * width, y, "o", ms=5, label=method, alpha=0.8)
+        ax.axhline(0.0, color="0.5", ls="--", lw=0.8)
+        ax.axhline(1.0, color="0.5", ls=":", lw=0.8)
+        ax.set(xlabel=label, ylabel="gap closure (1 = oracle, 0 = rte)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Gap closure per draw", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 def plot_method_means(summary: dict, metric: str = "actions_per_target") -> Figure:
     """Every method's mean and 95 % CI of ``metric``, one panel per test set (the reference
     set left out), RTE's mean as a dashed line.
