@@ -297,3 +297,59 @@ def test_off_loopback_the_service_needs_a_token(field_config, monkeypatch):
     monkeypatch.delenv("CLUSTERTE_TOKEN", raising=False)
     with pytest.raises(SystemExit, match="set CLUSTERTE_TOKEN"):
         serve(field_config, "0.0.0.0", free_port())
+
+
+def test_an_act_on_a_session_busy_elsewhere_waits_off_the_event_loop(field_config, tmp_path):
+    """Act and observe run on the event loop; one whose session another request holds (a
+    close in a worker thread) waits in the thread pool, and health answers meanwhile."""
+    from fastapi.testclient import TestClient
+
+    from clusterte.field import FieldSessions, create_app
+    from clusterte.field._sessions import SessionBusy
+    from flows.field import field_settings
+
+    settings = replace(field_settings(field_config), state_dir=tmp_path / "state")
+    sessions = FieldSessions(settings)
+    sid = sessions.open(
+        robot_id="r1", method="rte", repertoire_id=settings.repertoire_id, model="current"
+    )["session_id"]
+    live = sessions._get(sid)
+    live.lock = _WatchedLock()
+    with TestClient(create_app(sessions)) as app:
+        live.lock.acquire()
+        with pytest.raises(SessionBusy):
+            sessions.act(sid, [0, 0, 0], [0.5, 0], wait=False)
+        answer = {}
+        body = {"pose": [0, 0, 0], "target": [0.5, 0]}
+        worker = threading.Thread(
+            target=lambda: answer.setdefault("act", app.post(f"/sessions/{sid}/act", json=body))
+        )
+        worker.start()
+        assert live.lock.waiting.wait(timeout=60)  # the act waits for the lock, in the pool
+        assert app.get("/health").json()["open_sessions"] == 1  # and the loop answers
+        assert "act" not in answer
+        live.lock.release()
+        worker.join(timeout=60)
+        assert answer["act"].status_code == 200 and answer["act"].json()["step"] == 0
+
+
+class _WatchedLock:
+    """A lock that says when someone waits for it."""
+
+    def __init__(self) -> None:
+        self._lock, self.waiting = threading.Lock(), threading.Event()
+
+    def acquire(self, blocking: bool = True) -> bool:
+        if blocking and self._lock.locked():
+            self.waiting.set()
+        return self._lock.acquire(blocking)
+
+    def release(self) -> None:
+        self._lock.release()
+
+    def __enter__(self):
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

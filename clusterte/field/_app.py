@@ -11,8 +11,9 @@ from fastapi import Depends, FastAPI, Header, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
 
-from clusterte.field._sessions import FieldError, FieldSessions
+from clusterte.field._sessions import FieldError, FieldSessions, SessionBusy
 
 __all__ = ["create_app"]
 
@@ -69,7 +70,8 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
         version="1",
     )
 
-    def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
+    # async: a sync dependency would cost every request a hop to the thread pool.
+    async def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
         if token is None:
             return
         given = (authorization or "").removeprefix("Bearer ").strip()
@@ -122,10 +124,20 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
     def get_session(session_id: str) -> dict:
         return sessions.describe(session_id)
 
+    async def on_loop(call, *args, **kwargs):
+        """Act and observe run on the event loop: planning is Python holding the GIL, so a
+        worker thread would add two thread switches to every act (up to several ms at p95 on
+        a busy machine) and no parallelism. A session busy in a worker thread (its close)
+        is waited for there, not on the loop."""
+        try:
+            return call(*args, **kwargs, wait=False)
+        except SessionBusy:
+            return await run_in_threadpool(call, *args, **kwargs)
+
     @app.post("/sessions/{session_id}/act", dependencies=auth)
-    def act(session_id: str, body: ActRequest) -> dict:
+    async def act(session_id: str, body: ActRequest) -> dict:
         t0 = time.perf_counter()
-        d = sessions.act(session_id, body.pose, body.target, body.target_index)
+        d = await on_loop(sessions.act, session_id, body.pose, body.target, body.target_index)
         log.info(
             "act %s step %d: policy %d (plan %.1f ms, request %.1f ms)",
             session_id,
@@ -137,8 +149,8 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
         return d
 
     @app.post("/sessions/{session_id}/observe", dependencies=auth)
-    def observe(session_id: str, body: ObserveRequest) -> dict:
-        row = sessions.observe(session_id, **body.model_dump())
+    async def observe(session_id: str, body: ObserveRequest) -> dict:
+        row = await on_loop(sessions.observe, session_id, **body.model_dump())
         log.info(
             "observe %s step %d: %s", session_id, row["step"], "reached" if row["reached"] else "-"
         )

@@ -24,6 +24,7 @@ import os
 import re
 import threading
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,13 +47,27 @@ from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
 from clusterte.seeding import episode_rng
 
-__all__ = ["FIELD_METHODS", "FieldError", "FieldSessions", "FieldSettings"]
+__all__ = ["FIELD_METHODS", "FieldError", "FieldSessions", "FieldSettings", "SessionBusy"]
 
 #: Methods a field robot can adapt with: the simulated priors and the fleet's cluster model
 #: (the oracles need the robot's own outcome table, the attribution baselines models of the
 #: evaluation).
 FIELD_METHODS: tuple[str, ...] = ("rte", "aprol", "sim_mixture", *FLEET_METHODS)
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class SessionBusy(Exception):
+    """Another request holds the session (e.g. its close) and the caller would not wait."""
+
+
+@contextmanager
+def _holding(lock: threading.Lock, wait: bool):
+    if not lock.acquire(blocking=wait):
+        raise SessionBusy
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 class FieldError(Exception):
@@ -300,15 +315,23 @@ class FieldSessions:
                 self._live.pop(live.record["session_id"], None)
             raise FieldError(503, f"could not journal the request ({err}); retry it") from None
 
-    def act(self, session_id: str, pose, target, target_index: int | None = None) -> dict[str, Any]:
+    def act(
+        self,
+        session_id: str,
+        pose,
+        target,
+        target_index: int | None = None,
+        wait: bool = True,
+    ) -> dict[str, Any]:
         """The next policy for the robot at ``pose`` (3,) heading for ``target`` (2,).
 
         A repeated act with the same pose and target while its action is pending answers the
-        same decision (a retry after a lost answer).
+        same decision (a retry after a lost answer). ``wait=False``: raise
+        :class:`SessionBusy` instead of waiting for another request on this session.
         """
         live = self._get(session_id)
         p, g = _finite("pose", pose, 3), _finite("target", target, 2)
-        with live.lock:
+        with _holding(live.lock, wait):
             self._check_open(live)
             pending = live.session.pending
             if pending is not None and live.pending_inputs == (p, g):
@@ -344,13 +367,15 @@ class FieldSessions:
         collision: bool = False,
         flipped: bool = False,
         step: int | None = None,
+        wait: bool = True,
     ) -> dict[str, Any]:
         """What the robot measured for the pending action (``outcome`` None: lost).
 
         With ``step`` of an action already observed, answers its recorded row (a retry).
+        ``wait``: as :meth:`act`.
         """
         live = self._get(session_id)
-        with live.lock:
+        with _holding(live.lock, wait):
             self._check_open(live)
             if step is not None and 0 <= step < live.session.n_steps:
                 return self._row(live, live.session.steps().iloc[step].to_dict())
