@@ -355,6 +355,24 @@ def test_jittered_joint_damping_stays_below_the_stability_bound():
     assert min(d) == 0.0 and max(d) == pytest.approx(JOINT_DAMPING_LIMIT / SHORT.timestep)
 
 
+def test_a_damping_clipped_to_the_bound_passes_the_simulators_check():
+    """Regression (a robustness draw, issue #23): LIMIT * mass / timestep can round one ulp
+    above the bound SimSettings checks, which then refused the robot."""
+    design = dataclasses.replace(SHORT, timestep=1 / 120)
+    masses = np.linspace(0.8, 1.6, 801)
+    limit = JOINT_DAMPING_LIMIT
+    naive = [m for m in masses if (limit * m / design.timestep) * design.timestep > limit * m]
+    assert naive  # the rounding this guards against occurs at this timestep
+    for mass in naive[:50]:
+        model = RealityModel(
+            systematic={"mass_scale": float(mass), "joint_damping": 0.03},
+            jitter={"joint_damping": 1.0},
+        )
+        for k in range(4):
+            settings = model.robot_settings(design, reality_rng(2, k))  # validates
+            assert settings.joint_damping * settings.timestep <= limit * settings.mass_scale
+
+
 def test_odometry_noise_statistics():
     sd = (0.01, 0.02, 0.05)
     m = RealityModel(odometry_noise=sd)

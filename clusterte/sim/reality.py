@@ -254,9 +254,7 @@ class RealityModel:
         if "joint_damping" in fields and jittered:  # a draw may cross the stability bound
             timestep = fields.get("timestep", design.timestep)
             mass = fields.get("mass_scale", design.mass_scale)
-            fields["joint_damping"] = min(
-                fields["joint_damping"], JOINT_DAMPING_LIMIT * mass / timestep
-            )
+            fields["joint_damping"] = _stable_damping(fields["joint_damping"], timestep, mass)
         return dataclasses.replace(design, **fields)
 
     def measure(self, outcome: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -290,3 +288,15 @@ def _design_value(design: SimSettings, name: str) -> float:
     if name in _SCALES:
         return 1.0
     return float(getattr(design, name))
+
+
+def _stable_damping(damping: float, timestep: float, mass_scale: float) -> float:
+    """``damping`` clipped to the stability bound that :class:`SimSettings` checks,
+    ``damping * timestep <= JOINT_DAMPING_LIMIT * mass_scale``; the bound computed as
+    ``LIMIT * mass_scale / timestep`` can round one ulp above it, so it steps down until the
+    check holds (values below the bound are returned unchanged)."""
+    limit = JOINT_DAMPING_LIMIT * mass_scale
+    damping = min(damping, limit / timestep)
+    while damping * timestep > limit:
+        damping = math.nextafter(damping, 0.0)
+    return damping
