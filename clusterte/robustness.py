@@ -21,8 +21,10 @@ from scipy import stats
 
 from clusterte.sim.conditions import ConditionDistribution, Jitter, Payload, WeightedCondition
 from clusterte.sim.conditions import ConditionSpec as Spec
+from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
 
 __all__ = [
+    "stable_gap",
     "DAMAGES",
     "Deployment",
     "DrawRanges",
@@ -235,15 +237,44 @@ def draw_reality(
     return out
 
 
+def stable_gap(systematic: Mapping[str, float], design: SimSettings) -> dict[str, float]:
+    """``systematic`` with its ``joint_damping`` capped at the simulator's stability bound.
+
+    :class:`~clusterte.sim.world.SimSettings` needs ``joint_damping * timestep <=
+    JOINT_DAMPING_LIMIT * mass_scale`` (the deployed robot's timestep and mass scale); a drawn
+    severity can ask for more damping than the simulator can integrate. The cap is rounded down
+    to the 6 decimals a drawn damping has, so the gap a draw's spec records is the one its
+    robots run with.
+    """
+    out = dict(systematic)
+    if "joint_damping" not in out:
+        return out
+    timestep = float(out.get("timestep", design.timestep))
+    mass = design.mass_scale * float(out.get("mass_scale", 1.0))
+    damping = min(
+        float(out["joint_damping"]), math.floor(JOINT_DAMPING_LIMIT * mass / timestep * 1e6) / 1e6
+    )
+    while damping * timestep > JOINT_DAMPING_LIMIT * mass:  # the bound, rounded, may sit above
+        damping = round(damping - 1e-6, 6)
+    out["joint_damping"] = damping
+    return out
+
+
 def draw_deployment(
-    seed: int, index: int, ranges: DrawRanges, reference_gap: Mapping[str, float]
+    seed: int,
+    index: int,
+    ranges: DrawRanges,
+    reference_gap: Mapping[str, float],
+    design: SimSettings,
 ) -> Deployment:
-    """Draw ``index`` of the family seeded by ``seed`` (independent of every other draw)."""
+    """Draw ``index`` of the family seeded by ``seed`` (independent of every other draw); its
+    gap is capped where the ``design`` simulator is stable (:func:`stable_gap`)."""
     rng = np.random.default_rng([seed, 23, index])
     world = draw_world(rng, ranges)
     lo, hi = ranges.gap_scale
     g = round(float(rng.uniform(lo, hi)), 3)
     systematic = draw_reality(rng, reference_gap, g, ranges.factor_spread)
+    systematic = stable_gap(systematic, design)
     rps = int(ranges.robots_per_situation[int(rng.integers(len(ranges.robots_per_situation)))])
     return Deployment(index, world, systematic, g, rps)
 

@@ -205,6 +205,7 @@ def robustness(
     base_path = rcfg.base_path()
     base_cfg, base_data = load_config(base_path), read_yaml(base_path)
     pairs = rcfg.comparison_pairs()
+    design = base_cfg.sim.settings()
     n = rcfg.draws if draws is None else min(draws, rcfg.draws)
     out = base_cfg.stage_dir("robustness", _study_key(Path(config_path), base_path))
     evaluation = {**rcfg.evaluation, "primary": list(rcfg.comparisons)}
@@ -212,7 +213,9 @@ def robustness(
     with mlflow_run(base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
         run.params({"draws": n, "draw_seed": rcfg.seed, "base": rcfg.base})
         for k in range(n):
-            dep = draw_deployment(rcfg.seed, k, rcfg.ranges.ranges(), base_cfg.reality.systematic)
+            dep = draw_deployment(
+                rcfg.seed, k, rcfg.ranges.ranges(), base_cfg.reality.systematic, design
+            )
             print(
                 f"draw {k + 1}/{n}: gap g = {dep.gap_scale}, {dep.robots_per_situation} robots "
                 f"per situation, {', '.join(c.spec.name for c in dep.world.conditions)}"

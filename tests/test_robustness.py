@@ -17,8 +17,11 @@ from clusterte.robustness import (
     gap_closure,
     pool_draws,
     random_effects,
+    stable_gap,
 )
+from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
 
+DESIGN = SimSettings(timestep=1 / 120)
 QUICK_GAP = {
     "mass_scale": 1.15,
     "joint_damping": 0.025,
@@ -70,12 +73,12 @@ def test_the_gap_scales_every_factors_offset_from_the_design():
 def test_draws_are_fixed_by_seed_and_index_and_valid_configs():
     from clusterte.config import RealityConfig
 
-    a = draw_deployment(5, 3, DrawRanges(), QUICK_GAP)
-    b = draw_deployment(5, 3, DrawRanges(), QUICK_GAP)
+    a = draw_deployment(5, 3, DrawRanges(), QUICK_GAP, DESIGN)
+    b = draw_deployment(5, 3, DrawRanges(), QUICK_GAP, DESIGN)
     assert a.to_json() == b.to_json()
-    assert draw_deployment(5, 4, DrawRanges(), QUICK_GAP).to_json() != a.to_json()
+    assert draw_deployment(5, 4, DrawRanges(), QUICK_GAP, DESIGN).to_json() != a.to_json()
     for k in range(10):
-        d = draw_deployment(1, k, DrawRanges(gap_scale=(0.4, 1.6)), QUICK_GAP)
+        d = draw_deployment(1, k, DrawRanges(gap_scale=(0.4, 1.6)), QUICK_GAP, DESIGN)
         assert 0.4 <= d.gap_scale <= 1.6
         RealityConfig(systematic=d.systematic)  # within every factor's valid range
         assert d.n_robots == 8 * d.robots_per_situation
@@ -94,6 +97,24 @@ def test_draws_are_fixed_by_seed_and_index_and_valid_configs():
         "world": "conditions/world.yaml",
     }
     assert data["evaluation"] == {"n_seen": 4}
+
+
+def test_a_drawn_gap_is_capped_where_the_simulator_is_stable():
+    """Regression: draw 5 of configs/robustness.yaml asked for joint damping 0.0429 N m s/rad,
+    above the bound (0.0358 at its mass scale); its robots ran clipped to the bound while its
+    spec recorded 0.0429. The draw now records (and runs) the capped value."""
+    harsh = {"mass_scale": 1.1947, "joint_damping": 0.042941}
+    capped = stable_gap(harsh, DESIGN)
+    bound = JOINT_DAMPING_LIMIT * 1.1947 / DESIGN.timestep
+    assert capped["joint_damping"] <= bound and bound - capped["joint_damping"] < 1e-6
+    assert capped["mass_scale"] == harsh["mass_scale"]
+    SimSettings(timestep=DESIGN.timestep, mass_scale=1.1947, joint_damping=capped["joint_damping"])
+    mild = {"mass_scale": 1.1, "joint_damping": 0.02}
+    assert stable_gap(mild, DESIGN) == mild and stable_gap({}, DESIGN) == {}
+    for k in range(40):
+        s = draw_deployment(2300, k, DrawRanges(gap_scale=(0.4, 1.6)), QUICK_GAP, DESIGN).systematic
+        m = s.get("mass_scale", 1.0)
+        assert s.get("joint_damping", 0.0) * DESIGN.timestep <= JOINT_DAMPING_LIMIT * m
 
 
 def test_random_effects_matches_dersimonian_laird_by_hand():
