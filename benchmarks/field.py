@@ -15,7 +15,7 @@ back to back, also reported). Reported per method and gap: p50 and p95 of both, 
 overhead at p95 (HTTP p95 - in-process p95), and per request the round trip minus the planning
 time the service measured (what HTTP, validation and the journal add to that act).
 
-    python benchmarks/field.py --config configs/study.yaml --out benchmarks/results/field.json
+    python benchmarks/field.py --config configs/quick.yaml --out benchmarks/results/field.json
 """
 
 from __future__ import annotations
