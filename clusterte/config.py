@@ -93,6 +93,9 @@ class RepertoireConfig(_Section):
     descriptor_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.6), (-0.6, 0.6))
     checkpoint_every: int = Field(5, ge=1)
     cvt_samples: int = Field(20000, ge=100)
+    # The QD reference (random search on MAP-Elites' budget) costs as much as MAP-Elites itself;
+    # the study config runs it, the default run does not (issue #29: make run <= 25 min).
+    random_search: bool = False
 
 
 class ConditionsConfig(_Section):

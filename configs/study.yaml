@@ -20,6 +20,7 @@ repertoire:
   # archive kept 54 elites, 13.5 % coverage); the anchor robot's full repertoire reaches 1.23 m.
   descriptor_bounds: [[-0.5, 0.5], [-0.5, 0.5]]
   checkpoint_every: 4
+  random_search: true  # the QD reference (quick skips it: issue #29)
 # Every prior's noise: the reset-free spread of 12 policies over 3 chains per condition.
 conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4, noise_chains: 3, noise_policies: 12}
 basis: {explained_variance: 0.9}

@@ -10,6 +10,8 @@ from pathlib import Path
 
 
 def _env_defaults() -> None:
+    # The numeric mode is already in place (importing `flows` applied it, before numpy):
+    # CLUSTERTE_NUMERICS=native runs unpinned; see clusterte.numerics.
     os.environ.setdefault("PREFECT_HOME", str(Path(".prefect").resolve()))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
@@ -35,7 +37,30 @@ def cmd_run(args) -> int:
     res = pipeline(args.config, args.address if args.runner == "dask" else None, until=args.until)
     if res.evaluation is not None:
         print(f"\nresults: {res.evaluation.results_md}")
+        if args.publish:
+            for path in _publish(res.evaluation.out_dir, args.config):
+                print(f"published {path}")
+        # The last line: does this machine reproduce the committed summary (issue #29)?
+        print(res.evaluation.reproduction_line)
+        if args.require_reproduction and res.evaluation.reproduction == "beyond":
+            return 3
     return 0
+
+
+def _publish(out_dir: Path, config: str) -> list[Path]:
+    """Copy a run's summary.json and results.md to docs/results/<config name>-*."""
+    from clusterte._io import atomic_write_bytes
+    from clusterte.config import load_config
+    from flows.provenance import COMMITTED
+
+    name = load_config(config).name
+    written = []
+    for src, dst in (
+        ("summary.json", f"{name}-summary.json"),
+        ("results.md", f"{name}-results.md"),
+    ):
+        written.append(atomic_write_bytes(COMMITTED / dst, (Path(out_dir) / src).read_bytes()))
+    return written
 
 
 def cmd_robustness(args) -> int:
@@ -324,6 +349,18 @@ def build_parser() -> argparse.ArgumentParser:
         default="evaluate",
         choices=["evolve", "conditions", "basis", "fleet", "recluster", "evaluate"],
         help="stop after this stage",
+    )
+    r.add_argument(
+        "--require-reproduction",
+        action="store_true",
+        help="exit with status 3 if the summary differs from the committed "
+        "docs/results/<config>-summary.json beyond its headline comparisons' intervals",
+    )
+    r.add_argument(
+        "--publish",
+        action="store_true",
+        help="copy the run's summary.json and results.md to docs/results/<config name>-* "
+        "(what the README quotes; commit them with the code that made them)",
     )
     r.set_defaults(func=cmd_run)
 

@@ -311,7 +311,14 @@ def evaluate(
                 }
             )
         prov = summary["provenance"]
-        run.tags({k: v for k, v in prov.items() if k != "models"})
+        run.tags({k: v for k, v in prov.items() if k not in ("models", "machine")})
+        run.tags(
+            {
+                f"machine.{k}": v
+                for k, v in prov["machine"].items()
+                if isinstance(v, str | int | float)
+            }
+        )
         for name, m in prov.get("models", {}).items():
             run.tags(
                 {
@@ -320,5 +327,6 @@ def evaluate(
                 }
             )
     print((base / "results.md").read_text())
-    print(compare_with_committed(summary, cfg.name))
-    return EvaluationArtifact(base, summary)
+    reproduction = compare_with_committed(summary, cfg.name)
+    print(reproduction.line)
+    return EvaluationArtifact(base, summary, reproduction.verdict, reproduction.line)

@@ -20,7 +20,9 @@ evaluate   evaluate              evaluate     tasks.evaluate    evaluation/, run
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 from prefect import flow
 
@@ -55,6 +57,31 @@ class PipelineResult:
     fleet: FleetArtifact | None = None
     clusters: ClusterArtifact | None = None
     evaluation: EvaluationArtifact | None = None
+    # Wall-clock seconds per stage of this call (a cached stage counts its cache look-up).
+    seconds: dict[str, float] = field(default_factory=dict, compare=False)
+
+
+class StageClock:
+    """Seconds per pipeline stage, summed over waves (the README's per-stage table)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+    def table(self) -> str:
+        total = sum(self.seconds.values())
+        rows = [f"{'stage':12s} {'min:s':>8s} {'share':>6s}"]
+        for name, s in self.seconds.items():
+            rows.append(f"{name:12s} {int(s // 60):5d}:{int(s % 60):02d} {s / total:6.0%}")
+        rows.append(f"{'total':12s} {int(total // 60):5d}:{int(total % 60):02d}")
+        return "\n".join(rows)
 
 
 @flow(name="clusterte-pipeline", log_prints=True)
@@ -71,33 +98,47 @@ def pipeline(
         raise ValueError(f"unknown stage {until!r}; stages are {', '.join(STAGES)}")
     cfg = load_config(config_path)
     last = STAGES.index(until)
+    clock = StageClock()
+
+    def done(*artifacts) -> PipelineResult:
+        run.metrics({f"stage_seconds.{k}": v for k, v in clock.seconds.items()})
+        print("seconds per stage (this run):\n" + clock.table())
+        return PipelineResult(*artifacts, seconds=dict(clock.seconds))
+
     with mlflow_run(cfg, "pipeline", sections=("seed", "workers")) as run:
         run.tags({"until": until, "runner": "dask" if dask_address else "local"})
-        rep = evolve_repertoire(cfg, dask_address, run.run_id)
+        with clock.stage("evolve"):
+            rep = evolve_repertoire(cfg, dask_address, run.run_id)
         if last < 1:
-            return PipelineResult(rep)
-        cond = evaluate_conditions(cfg, rep, dask_address, run.run_id)
+            return done(rep)
+        with clock.stage("conditions"):
+            cond = evaluate_conditions(cfg, rep, dask_address, run.run_id)
         if last < 2:
-            return PipelineResult(rep, cond)
-        basis = build_basis(cfg, cond, run.run_id)
+            return done(rep, cond)
+        with clock.stage("basis"):
+            basis = build_basis(cfg, cond, run.run_id)
         if last < 3:
-            return PipelineResult(rep, cond, basis)
-        fleet = deploy_fleet(cfg, rep, cond, basis, None, dask_address, run.run_id)
+            return done(rep, cond, basis)
+        with clock.stage("fleet"):
+            fleet = deploy_fleet(cfg, rep, cond, basis, None, dask_address, run.run_id)
         # The scheduled re-clustering deployment has no upstream results: it reads this.
         save_pointer(pointer_path(cfg), fleet, None)
         if last < 4:
-            return PipelineResult(rep, cond, basis, fleet)
-        clusters = recluster(config_path, fleet, run.run_id)
+            return done(rep, cond, basis, fleet)
+        with clock.stage("recluster"):
+            clusters = recluster(config_path, fleet, run.run_id)
         save_pointer(pointer_path(cfg), fleet, clusters)
         waves = [fleet]
         for wave in range(1, cfg.fleet.waves):
             # Wave k adapts with the model re-clustered after wave k - 1; then the experiences
             # of waves 0..k (not whatever the archive holds by now) are re-clustered.
-            fleet = deploy_fleet(
-                cfg, rep, cond, basis, clusters, dask_address, run.run_id, wave, fleet
-            )
+            with clock.stage("fleet"):
+                fleet = deploy_fleet(
+                    cfg, rep, cond, basis, clusters, dask_address, run.run_id, wave, fleet
+                )
             waves.append(fleet)
-            clusters = recluster(config_path, fleet, run.run_id, init=clusters)
+            with clock.stage("recluster"):
+                clusters = recluster(config_path, fleet, run.run_id, init=clusters)
             save_pointer(pointer_path(cfg), fleet, clusters)
         for wave, f in enumerate(waves):  # the collaborative-learning curve over time
             run.metrics({"fleet.wave_actions_per_target": wave_actions_per_target(f)}, step=wave)
@@ -105,11 +146,13 @@ def pipeline(
             png = wave_curve(waves, cfg.stage_dir("fleet", f"waves-{fleet.key}.png"))
             run.artifact(png, "plots")
         if last < 5:
-            return PipelineResult(rep, cond, basis, fleet, clusters)
-        ev = evaluate(cfg, fleet, clusters, test_conditions, out_dir, dask_address, run.run_id)
+            return done(rep, cond, basis, fleet, clusters)
+        with clock.stage("evaluate"):
+            ev = evaluate(cfg, fleet, clusters, test_conditions, out_dir, dask_address, run.run_id)
         seen = ev.summary["methods"].get("seen", {})
         run.metrics(
             {f"seen.{m}.actions_per_target": v.get("actions_per_target") for m, v in seen.items()}
         )
         run.tags({"results_dir": str(ev.out_dir)})
-    return PipelineResult(rep, cond, basis, fleet, clusters, ev)
+        result = done(rep, cond, basis, fleet, clusters, ev)
+    return result

@@ -183,6 +183,9 @@ class EvaluationArtifact:
 
     out_dir: Path
     summary: dict = field(compare=False, hash=False)
+    # How the summary compares with the committed one (flows.provenance.Reproduction.verdict).
+    reproduction: str = field(default="missing", compare=False, hash=False)
+    reproduction_line: str = field(default="", compare=False, hash=False)
 
     @property
     def results_md(self) -> Path:

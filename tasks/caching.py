@@ -23,6 +23,8 @@ import pandas as pd
 from prefect.cache_policies import CachePolicy
 from pydantic import BaseModel
 
+from clusterte import numerics
+
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("clusterte", "tasks")
 
@@ -170,8 +172,9 @@ def content_key(*parts: Any) -> str:
 
 
 def stage_key(module: str, *parts: Any) -> str:
-    """The content key of a stage: its inputs and the code of ``module``'s closure."""
-    return content_key(code_hash(module), *parts)
+    """The content key of a stage: its inputs, the code of ``module``'s closure and the numeric
+    mode it runs under (a native-mode result is not a portable one)."""
+    return content_key(code_hash(module), numerics.key(), *parts)
 
 
 def task_key(task: Any, *parts: Any) -> str:

@@ -131,7 +131,7 @@ def run_random_search(
 
 
 @task(name="qd-curves")
-def plot_qd_curves(history: tuple[dict, ...], random: dict, out_dir: Path) -> Path:
+def plot_qd_curves(history: tuple[dict, ...], random: dict | None, out_dir: Path) -> Path:
     return save_figure(
         qd_curves(pd.DataFrame(list(history)), random), Path(out_dir) / "qd_curves.png"
     )

@@ -11,6 +11,12 @@ from types import SimpleNamespace
 import pytest
 import yaml
 
+from clusterte import numerics
+
+# Before numpy loads: the test session runs the pipeline's portable numerics, so its smoke
+# summary can be compared bit for bit with the committed one (issue #29).
+numerics.apply()
+
 _TMP = Path(tempfile.mkdtemp(prefix="clusterte-tests-"))
 os.environ["PREFECT_HOME"] = str(_TMP / "prefect")
 os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"

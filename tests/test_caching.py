@@ -141,8 +141,53 @@ def test_provenance_line_says_whether_the_summary_moved(tmp_path):
     summary = {"methods": {"seen": {"rte": {"actions_per_target": 5.05}}}, "provenance": {}}
     committed = {**summary, "provenance": {"commit": "abc123"}}
     (tmp_path / "quick-summary.json").write_text(json.dumps(committed))
-    assert "matches" in compare_with_committed(summary, "quick", tmp_path)
+    same = compare_with_committed(summary, "quick", tmp_path)
+    assert same.verdict == "identical" and "identical" in same.line
     moved = {"methods": {"seen": {"rte": {"actions_per_target": 4.9}}}}
-    line = compare_with_committed(moved, "quick", tmp_path)
-    assert "DIFFERS" in line and "5.05 -> 4.9" in line and "abc123" in line
-    assert "no committed summary" in compare_with_committed(summary, "paper", tmp_path)
+    res = compare_with_committed(moved, "quick", tmp_path)
+    # no headline comparison in either: the values differ, nothing the README quotes moved
+    assert res.verdict == "within" and "5.05 -> 4.9" in res.line and "abc123" in res.line
+    assert compare_with_committed(summary, "paper", tmp_path).verdict == "missing"
+
+
+def _headline(mean, ci):
+    return {"mean_difference": mean, "ci": ci}
+
+
+def test_reproduction_verdict_reads_the_headline_comparisons(tmp_path):
+    from flows.provenance import compare_with_committed
+
+    committed = {
+        "primary": {"seen": {"proposed_vs_rte": _headline(-0.4, [-0.8, -0.1])}},
+        "controls": {
+            "seen": {"oracle_vs_rte": {"actions_per_target": _headline(-1.2, [-1.7, -0.8])}}
+        },
+        "provenance": {
+            "commit": "abc123",
+            "machine": {"cpu": "Some CPU", "simd_level": "x86-64-v4"},
+        },
+    }
+    (tmp_path / "quick-summary.json").write_text(json.dumps(committed))
+
+    def run(primary, control):
+        return compare_with_committed(
+            {
+                "primary": {
+                    "seen": {"proposed_vs_rte": _headline(primary, [primary - 0.3, primary + 0.3])}
+                },
+                "controls": {
+                    "seen": {"oracle_vs_rte": {"actions_per_target": _headline(control, [0, 0])}}
+                },
+            },
+            "quick",
+            tmp_path,
+        )
+
+    inside = run(-0.3, -1.0)
+    assert inside.verdict == "within" and "all 2 headline" in inside.line
+    assert "Some CPU" in inside.line
+    outside = run(-0.05, -1.0)  # same sign, outside the committed interval
+    assert outside.verdict == "beyond" and outside.headline_off == ("seen/proposed_vs_rte",)
+    flipped = run(0.2, 0.1)  # both change sign
+    assert flipped.verdict == "beyond" and len(flipped.headline_off) == 2
+    assert "DIFFERS" in flipped.line and "2 of 2" in flipped.line
