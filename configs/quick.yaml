@@ -1,4 +1,4 @@
-# README default: the whole pipeline in under 20 minutes on 2 cores.
+# README default: the whole pipeline in about 12 minutes on our 2 cores (25 on a machine half as fast).
 name: quick
 seed: 0
 workers: 2
@@ -32,17 +32,20 @@ fleet: {world: conditions/world.yaml, n_robots: 42, batch_size: 7, agent: rte}
 # The seed's §5 extensions (issue #16): proposed_sub and proposed_ft here, and both together in
 # the study config.
 clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}
-# Two planner seeds per case (paired spread and power: README "Positive control"); 16 seen cases
-# (the world has no slope: all 16 are primary), one seed per novel condition and no no_adapt, to
-# stay within 20 minutes (2 novel seeds and no_adapt took 23 min; each deployed robot's oracle
-# table is its own under the reality's per-robot jitter).
-# oracle_rf (2 x 213 reset-free rollouts per test condition) is left to paper.yaml.
+# The default run a newcomer waits for (issue #29: make run <= 25 min on a 2-core machine whose
+# rollouts are half as fast as ours): the positive control (oracle - rte) and the three declared
+# primary comparisons on 12 seen cases, one planner seed each, the six methods they need and the
+# collaborative-learning curve's two ends. Measured at 46 min on such a machine with 16 cases x
+# 2 seeds, 4 novel cases, aprol, proposed_ft and a 0.5 archive fraction: the evaluation was 27
+# of the 46 (the oracle tables 10), the random-search baseline 4. What only the study
+# (`make study`) shows: aprol, proposed_ft, the novel conditions, the attribution rows and
+# the power to separate the fleet methods (48 cases x 2 seeds). Each deployed robot's oracle
+# table is its own under the reality's per-robot jitter; oracle_rf is left to paper.yaml.
 evaluation:
-  n_seen: 16
-  novel: conditions/novel.yaml
-  novel_seeds: 1
-  collab_fractions: [0.0, 0.5, 1.0]
-  planner_seeds: 2
+  n_seen: 12
+  novel: null
+  collab_fractions: [0.0, 1.0]
+  planner_seeds: 1
   # fleet_pooled (issue #22): one prior fitted to all fleet experiences, no clustering.
-  methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, oracle, fleet_pooled]
+  methods: [rte, sim_mixture, proposed, proposed_sub, oracle, fleet_pooled]
   primary: ["proposed:rte", "proposed:fleet_pooled", "proposed_sub:sim_mixture"]

@@ -262,6 +262,17 @@ def test_summary_records_its_provenance(first_run, smoke_config):
     cfg = load_config(smoke_config)
     assert prov["config"] == "smoke" and len(prov["commit"]) >= 7
     assert prov["config_hash"] == cfg.section_hash(*type(cfg).model_fields.keys() - {"source"})
+    machine = prov["machine"]
+    assert machine["numerics"] == "portable" and machine["packages"]["numpy"] == np.__version__
+    assert {"cpu", "simd_level", "numpy_dispatch_active", "blas", "python", "lock"} <= set(machine)
+
+
+def test_smoke_reproduces_the_committed_summary_on_this_machine(first_run):
+    """The cross-machine check (issue #29): CI runs smoke on whatever machine it gets, and the
+    portable numerics must give the committed docs/results/smoke-summary.json bit for bit.
+    After a change that moves smoke's numbers: `clusterte run configs/smoke.yaml --publish`."""
+    ev = first_run[0].evaluation
+    assert ev.reproduction == "identical", ev.reproduction_line
 
 
 def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, smoke_config):
