@@ -83,10 +83,18 @@ def test_spawned_workers_run_the_sessions_numerics():
     """The rollout pool's workers (spawned) inherit the mode this session applied."""
     from clusterte.sim.evaluator import process_pool
 
+    def openblas(m):  # other pools (libgomp via scikit-learn) depend on what was imported
+        return {
+            (b["version"], b["architecture"], b["num_threads"])
+            for b in m["blas"]
+            if b["internal_api"] == "openblas"
+        }
+
     ours = numerics.machine()
     theirs = process_pool(2).submit(numerics.machine).result(timeout=120)
-    for key in ("numerics", "numpy_dispatch_active", "blas"):
+    for key in ("numerics", "numpy_dispatch_active"):
         assert theirs[key] == ours[key], key
+    assert openblas(theirs) == openblas(ours) and openblas(ours)
     assert ours["numerics"] == numerics.requested_mode()
 
 
