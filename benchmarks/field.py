@@ -100,7 +100,7 @@ def main() -> None:
     url = f"http://127.0.0.1:{port}"
     rows = []
     try:
-        with FieldClient(url, retries=1, timeout=30) as client:
+        with FieldClient(url, retry_window=0, timeout=30) as client:
             for _ in range(240):
                 try:
                     client.health()

@@ -108,9 +108,17 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def cmd_field_sim(args) -> int:
     _check_config(args.config)
     import os
+    from concurrent.futures import ThreadPoolExecutor, as_completed
 
     import pandas as pd
 
@@ -120,26 +128,42 @@ def cmd_field_sim(args) -> int:
 
     jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, args.first)
     model = args.model if args.model == "current" else int(args.model)
-    rows = []
-    with FieldClient(args.url, token=os.environ.get(TOKEN_ENV)) as client:
+    token = os.environ.get(TOKEN_ENV)
+    with FieldClient(args.url, token=token, retry_window=args.retry_window) as client:
         try:
             health = client.health()
         except FieldRequestError as err:
             raise SystemExit(f"{args.url}: {err}") from None
-        print(f"{args.url}: {health}")
-        for i, job in enumerate(jobs):
+    print(f"{args.url}: {health}")
+
+    def robot(job):
+        with FieldClient(args.url, token=token, retry_window=args.retry_window) as client:
+            return run_field_robot(
+                job, client, repertoire_id, model, action_seconds=args.action_seconds
+            )
+
+    rows: list = [None] * len(jobs)
+    done = 0
+    with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
+        futures = {pool.submit(robot, job): i for i, job in enumerate(jobs)}
+        for fut in as_completed(futures):
+            i, job = futures[fut], jobs[futures[fut]]
             try:
-                steps, record = run_field_robot(job, client, repertoire_id, model)
+                steps, record = fut.result()
             except FieldRequestError as err:
                 print(f"{job.robot_id}: refused by the service: {err}", file=sys.stderr)
+                for f in futures:
+                    f.cancel()
                 return 2
+            done += 1
             print(
-                f"[{i + 1}/{len(jobs)}] {job.robot_id} ({args.method}, model "
+                f"[{done}/{len(jobs)}] {job.robot_id} ({args.method}, model "
                 f"{record['model_version']}): {len(steps)} actions, "
                 f"{int(steps['reached'].sum())} targets reached; archived: "
                 f"{record['closed']['archived']}"
             )
-            rows.append(steps)
+            rows[i] = steps
+    rows = [r for r in rows if r is not None]
     if args.out and rows:
         pd.concat(rows, ignore_index=True).to_parquet(args.out, index=False)
         print(f"steps: {args.out}")
@@ -431,7 +455,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fs.add_argument("config")
     fs.add_argument("--url", default="http://127.0.0.1:8765")
-    fs.add_argument("--robots", type=int, default=4, help="how many robots (one after another)")
+    fs.add_argument("--robots", type=int, default=4, help="how many robots")
+    fs.add_argument(
+        "--concurrency", type=_positive_int, default=1, help="robots at once (default 1)"
+    )
+    fs.add_argument(
+        "--action-seconds",
+        type=float,
+        default=0.0,
+        help="pause after each action, as a real robot's action takes (default 0)",
+    )
+    fs.add_argument(
+        "--retry-window",
+        type=float,
+        default=90.0,
+        help="seconds a robot keeps retrying an unreachable service (default 90: a restart)",
+    )
     fs.add_argument("--method", default="proposed", help="the robots' method (default proposed)")
     fs.add_argument("--model", default="current", help="model version or 'current'")
     fs.add_argument(

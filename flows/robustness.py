@@ -20,7 +20,7 @@ import pandas as pd
 import yaml
 from prefect import flow
 
-from clusterte import report
+from clusterte import numerics, report
 from clusterte.config import load_config, load_robustness_config
 from clusterte.robustness import draw_config, draw_deployment, gap_closure, pool_draws
 from clusterte.sim.conditions import read_yaml
@@ -238,7 +238,12 @@ def robustness(
         summary = {
             "draws": entries,
             "pooled": pooled,
-            "provenance": {"commit": git_commit(), "config": rcfg.name, "config_key": out.name},
+            "provenance": {
+                "commit": git_commit(),
+                "config": rcfg.name,
+                "config_key": out.name,
+                "machine": numerics.machine(),
+            },
         }
         diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
         write_json(summary, out / "summary.json")

@@ -63,7 +63,7 @@ class Server:
             self.proc = subprocess.Popen(
                 cmd, cwd=self.repo, env=env, stdout=log, stderr=subprocess.STDOUT
             )
-        with FieldClient(self.url, retries=1, timeout=5) as client:
+        with FieldClient(self.url, retry_window=0, timeout=5) as client:
             for _ in range(240):
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"serve exited: {self.log.read_text()[-2000:]}")
@@ -172,7 +172,7 @@ def test_a_killed_service_continues_open_sessions_from_their_journal(server, fie
             server.start()
             killed.append(row["step"])
 
-    with FieldClient(server.url, retries=5) as client:
+    with FieldClient(server.url, retry_window=90) as client:
         session = client.open(job.robot_id, job.method, rep, seed=job.seed)
         with deployed_robot(job) as (world, task, measure):
             steps = drive_episode(world, session, task, on_step=kill_and_restart, measure=measure)
@@ -353,3 +353,28 @@ class _WatchedLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def test_field_sim_runs_robots_concurrently_and_each_equals_its_in_process_episode(
+    server, field_config, repo, tmp_path
+):
+    """`clusterte field-sim --concurrency 3` (issue #32): three robots at once, paced, over
+    HTTP; each episode bit for bit its in-process twin, each close archived."""
+    from clusterte.model_store import ModelStore
+    from flows.field import field_jobs, field_settings
+
+    out = tmp_path / "steps.parquet"
+    cmd = [sys.executable, "-c", SERVE, "field-sim", field_config, "--url", server.url]
+    cmd += ["--robots", "3", "--concurrency", "3", "--action-seconds", "0.01", "--first", "300000"]
+    cmd += ["--out", str(out)]
+    env = {k: v for k, v in os.environ.items() if k != "CLUSTERTE_TOKEN"}
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert proc.stdout.count("archived: True") == 3
+    steps = pd.read_parquet(out)
+    settings = field_settings(field_config)
+    store = ModelStore(settings.models_root)
+    jobs, _ = field_jobs(field_config, 3, "proposed", first=300_000)
+    for job in jobs:
+        remote = steps[steps["robot_id"] == job.robot_id]
+        same_episode(remote, in_process(job, store.path(store.latest_version())))

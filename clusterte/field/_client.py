@@ -29,6 +29,12 @@ def _floats(values) -> list[float]:
 class FieldClient:
     """HTTP client of ``clusterte serve``.
 
+    A robot rides through a restart of the service: a request that cannot reach it (connection
+    refused or reset, a timeout, or a 502 / 503 / 504 from a proxy in front of it) is retried
+    with exponential backoff until ``retry_window`` seconds have passed since its first
+    attempt. Every request is safe to retry: the service answers a repeated act or observe as
+    it answered the first.
+
     Parameters
     ----------
     url : str
@@ -36,16 +42,37 @@ class FieldClient:
     token : str, optional
         The service's bearer token (``CLUSTERTE_TOKEN``).
     timeout : float, default=60
-    retries : int, default=3
-        Attempts on a connection error (every request is safe to retry: see the service).
+        Seconds per attempt.
+    retry_window : float, default=90
+        Seconds over which an unreachable service is retried (0: one attempt). The service
+        takes about 20 s to start on a 2-core machine.
+    max_backoff : float, default=5
+        Longest pause between two attempts (the pauses go 0.2, 0.4, 0.8, ... s up to it).
     """
 
+    RETRY_STATUS = (502, 503, 504)
+
     def __init__(
-        self, url: str, token: str | None = None, timeout: float = 60.0, retries: int = 3
+        self,
+        url: str,
+        token: str | None = None,
+        timeout: float = 60.0,
+        retry_window: float = 90.0,
+        max_backoff: float = 5.0,
+        *,
+        transport: httpx.BaseTransport | None = None,
+        sleep=time.sleep,
+        clock=time.monotonic,
     ) -> None:
+        if retry_window < 0 or max_backoff <= 0:
+            raise ValueError("retry_window must be >= 0 and max_backoff > 0 seconds")
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.http = httpx.Client(base_url=url, headers=headers, timeout=timeout)
-        self.retries = retries
+        self.http = httpx.Client(
+            base_url=url, headers=headers, timeout=timeout, transport=transport
+        )
+        self.retry_window, self.max_backoff = float(retry_window), float(max_backoff)
+        self._sleep, self._clock = sleep, clock
+        self.attempts = 0  # every attempt this client made (retries included)
 
     def close(self) -> None:
         self.http.close()
@@ -56,15 +83,26 @@ class FieldClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def request(self, method: str, path: str, json: dict | None = None) -> dict:
-        for attempt in range(self.retries):
+    def _send(self, method: str, path: str, json: dict | None) -> httpx.Response:
+        start, pause = self._clock(), 0.2
+        while True:
+            self.attempts += 1
             try:
                 r = self.http.request(method, path, json=json)
-                break
-            except httpx.TransportError:
-                if attempt == self.retries - 1:
-                    raise
-                time.sleep(0.2 * 2**attempt)
+                if r.status_code not in self.RETRY_STATUS:
+                    return r
+                failure: Exception | httpx.Response = r
+            except httpx.TransportError as err:
+                failure = err
+            if self._clock() + pause - start > self.retry_window:
+                if isinstance(failure, httpx.Response):
+                    return failure
+                raise failure
+            self._sleep(pause)
+            pause = min(2 * pause, self.max_backoff)
+
+    def request(self, method: str, path: str, json: dict | None = None) -> dict:
+        r = self._send(method, path, json)
         if r.status_code >= 400:
             try:
                 detail = r.json().get("detail")

@@ -9,6 +9,8 @@ This module imports the simulator; :mod:`clusterte.field` does not.
 
 from __future__ import annotations
 
+import time
+
 import pandas as pd
 
 from clusterte.adapt.episode import drive_episode
@@ -24,8 +26,12 @@ def run_field_robot(
     repertoire_id: str,
     model: int | str = "current",
     close: bool = True,
+    action_seconds: float = 0.0,
 ) -> tuple[pd.DataFrame, dict]:
     """Run ``job``'s robot over the service: open a session, drive the episode, close it.
+
+    ``action_seconds`` paces the robot like a real one: after each observed action it waits
+    that long (a real action takes seconds, the simulated one milliseconds).
 
     Returns
     -------
@@ -39,7 +45,8 @@ def run_field_robot(
         job.robot_id, job.method, repertoire_id, model=model, seed=job.seed, replicate=job.replicate
     )
     with deployed_robot(job) as (world, task, measure):
-        steps = drive_episode(world, session, task, measure=measure)
+        pace = (lambda row: time.sleep(action_seconds)) if action_seconds > 0 else None
+        steps = drive_episode(world, session, task, on_step=pace, measure=measure)
     record = dict(session.record)
     if close:
         record["closed"] = session.close()
