@@ -245,6 +245,18 @@ def test_bad_requests_get_a_4xx_that_says_what_to_fix_and_change_nothing(field_c
     )
     assert r.status_code == 404 and "available" in r.json()["detail"]
     assert post("/sessions/nope/act", {"pose": [0, 0, 0], "target": [0.5, 0]}).status_code == 404
+    # A huge bad value is named, not echoed (issue #32: a 5 MB robot_id wrote 5 MB of log).
+    huge = "x" * 1_000_000
+    for body in (
+        {"robot_id": huge, "method": "proposed", "repertoire_id": rep},
+        {"robot_id": "r1", "method": huge, "repertoire_id": rep},
+        {"robot_id": "r1", "repertoire_id": rep, huge: 1},
+    ):
+        r = post("/sessions", body)
+        assert r.status_code == 422 and len(r.text) < 2000, r.text[:200]
+        assert "characters)" in r.text
+    r = post(f"/sessions/{huge[:8000]}/act", {"pose": [0, 0, 0], "target": [0.5, 0]})
+    assert r.status_code == 404 and len(r.text) < 2000
 
     sid = post("/sessions", {"robot_id": "r1", "method": "proposed", "repertoire_id": rep}).json()[
         "session_id"

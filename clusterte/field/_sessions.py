@@ -70,6 +70,18 @@ def _holding(lock: threading.Lock, wait: bool):
         lock.release()
 
 
+QUOTE_LIMIT = 48
+
+
+def quote(value) -> str:
+    """``repr(value)``, cut to :data:`QUOTE_LIMIT` characters: an error names a bad value
+    without echoing a multi-megabyte one into the answer and the log."""
+    text = repr(value)
+    if len(text) <= QUOTE_LIMIT:
+        return text
+    return f"{text[:QUOTE_LIMIT]}... ({len(text)} characters)"
+
+
 class FieldError(Exception):
     """A request the service refuses; nothing changed. ``status`` is the HTTP status."""
 
@@ -141,7 +153,7 @@ def _write_atomic(path: Path, text: str) -> None:
 def _finite(name: str, values, n: int) -> list[float]:
     v = list(values)
     if len(v) != n or not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
-        raise FieldError(422, f"{name} must be {n} finite numbers, got {values!r}")
+        raise FieldError(422, f"{name} must be {n} finite numbers, got {quote(values)}")
     return [float(x) for x in v]
 
 
@@ -189,7 +201,9 @@ class FieldSessions:
                 )
             return v
         if isinstance(model, bool) or not isinstance(model, int):
-            raise FieldError(422, f"model must be a version number or 'current', got {model!r}")
+            raise FieldError(
+                422, f"model must be a version number or 'current', got {quote(model)}"
+            )
         if model not in self.store.versions():
             raise FieldError(
                 404, f"model version {model} not found; available: {self.store.versions()}"
@@ -211,20 +225,22 @@ class FieldSessions:
         if not isinstance(robot_id, str) or not _ROBOT_ID.match(robot_id):
             raise FieldError(
                 422,
-                f"robot_id {robot_id!r}: 1-64 letters, digits, '_', '.', '-', starting with a "
+                f"robot_id {quote(robot_id)}: 1-64 letters, digits, '_', '.', '-', starting with a "
                 "letter or digit",
             )
         if method not in FIELD_METHODS:
-            raise FieldError(422, f"unknown field method {method!r}; one of {list(FIELD_METHODS)}")
+            raise FieldError(
+                422, f"unknown field method {quote(method)}; one of {list(FIELD_METHODS)}"
+            )
         if repertoire_id != self.settings.repertoire_id:
             raise FieldError(
                 409,
-                f"the robot runs repertoire {repertoire_id!r}, this service "
+                f"the robot runs repertoire {quote(repertoire_id)}, this service "
                 f"{self.settings.repertoire_id!r}: load this service's repertoire on the robot",
             )
         for name, value in (("seed", seed), ("replicate", replicate)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise FieldError(422, f"{name} must be a non-negative integer, got {value!r}")
+                raise FieldError(422, f"{name} must be a non-negative integer, got {quote(value)}")
         version = self._resolve(model) if method in FLEET_METHODS else None
         record = {
             "session_id": f"{robot_id}-s{uuid.uuid4().hex[:12]}",
@@ -269,10 +285,12 @@ class FieldSessions:
             return live
         folder = self.root / str(session_id)
         if (
-            not re.fullmatch(r"[A-Za-z0-9_.-]+", str(session_id))
+            # a session id is "<robot_id>-s<12 hex>" (at most 78 characters): anything else,
+            # a path or a name too long for the file system, is unknown before it is a path
+            not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}", str(session_id))
             or not (folder / "open.json").is_file()
         ):
-            raise FieldError(404, f"unknown session {session_id!r}")
+            raise FieldError(404, f"unknown session {quote(session_id)}")
         live = self._recover(folder)
         with self._lock:
             return self._live.setdefault(session_id, live)
