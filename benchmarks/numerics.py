@@ -26,7 +26,10 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-V3_CAP = "X86_V4 AVX512_ICL AVX512_SPR"
+sys.path.insert(0, str(ROOT))
+from clusterte import numerics  # noqa: E402  (imports no numpy: the children pin their own)
+
+V3_CAP = numerics.PORTABLE_ENVIRONMENT["NPY_DISABLE_CPU_FEATURES"]
 MODES = {
     "native": {"CLUSTERTE_NUMERICS": "native"},
     "avx2-machine": {
@@ -43,14 +46,7 @@ MODES = {
         "OPENBLAS_NUM_THREADS": "1",
     },
 }
-PINNED = (
-    "NPY_DISABLE_CPU_FEATURES",
-    "OPENBLAS_CORETYPE",
-    "OPENBLAS_NUM_THREADS",
-    "OMP_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "CLUSTERTE_NUMERICS",
-)
+PINNED = (*numerics.PORTABLE_ENVIRONMENT, numerics.MODE_VARIABLE)
 
 
 def _digest(*arrays) -> str:
@@ -66,7 +62,6 @@ def _digest(*arrays) -> str:
 
 def measure(n_rollouts: int) -> dict:
     """The child process: digests and seconds under whatever mode its environment sets."""
-    sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "benchmarks"))
     # isort: off
     import flows  # noqa: F401  (applies the numeric mode before numpy loads)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from prefect import flow
 
@@ -57,8 +57,6 @@ class PipelineResult:
     fleet: FleetArtifact | None = None
     clusters: ClusterArtifact | None = None
     evaluation: EvaluationArtifact | None = None
-    # Wall-clock seconds per stage of this call (a cached stage counts its cache look-up).
-    seconds: dict[str, float] = field(default_factory=dict, compare=False)
 
 
 class StageClock:
@@ -103,7 +101,7 @@ def pipeline(
     def done(*artifacts) -> PipelineResult:
         run.metrics({f"stage_seconds.{k}": v for k, v in clock.seconds.items()})
         print("seconds per stage (this run):\n" + clock.table())
-        return PipelineResult(*artifacts, seconds=dict(clock.seconds))
+        return PipelineResult(*artifacts)
 
     with mlflow_run(cfg, "pipeline", sections=("seed", "workers")) as run:
         run.tags({"until": until, "runner": "dask" if dask_address else "local"})

@@ -13,13 +13,9 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
-from clusterte.field._sessions import QUOTE_LIMIT, FieldError, FieldSessions, SessionBusy
+from clusterte.field._sessions import FieldError, FieldSessions, SessionBusy, cut
 
 __all__ = ["create_app"]
-
-
-def _cut(text: str, limit: int = QUOTE_LIMIT) -> str:
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 log = logging.getLogger("clusterte.field")
@@ -94,7 +90,7 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
         # One readable message (the offending value may be NaN, which JSON cannot carry).
         # Never the value itself, and a location (an unknown field's name) cut short.
         errors = [
-            {"loc": [_cut(str(x)) for x in e["loc"]], "msg": _cut(e["msg"]), "type": e["type"]}
+            {"loc": [cut(str(x)) for x in e["loc"]], "msg": cut(e["msg"]), "type": e["type"]}
             for e in err.errors()[:10]
         ]
         message = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors)

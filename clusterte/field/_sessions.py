@@ -73,13 +73,17 @@ def _holding(lock: threading.Lock, wait: bool):
 QUOTE_LIMIT = 48
 
 
-def quote(value) -> str:
-    """``repr(value)``, cut to :data:`QUOTE_LIMIT` characters: an error names a bad value
-    without echoing a multi-megabyte one into the answer and the log."""
-    text = repr(value)
+def cut(text: str) -> str:
+    """``text`` cut to :data:`QUOTE_LIMIT` characters, saying how long it was: an error names a
+    bad value without echoing a multi-megabyte one into the answer and the log."""
     if len(text) <= QUOTE_LIMIT:
         return text
     return f"{text[:QUOTE_LIMIT]}... ({len(text)} characters)"
+
+
+def quote(value) -> str:
+    """``repr(value)``, :func:`cut` short."""
+    return cut(repr(value))
 
 
 class FieldError(Exception):
