@@ -104,7 +104,20 @@ def cmd_serve(args) -> int:
     _check_config(args.config)
     from flows.field import serve
 
-    serve(args.config, args.host, args.port, args.state_dir)
+    serve(
+        args.config,
+        args.host,
+        args.port,
+        args.state_dir,
+        workers=args.workers,
+        address=args.address,
+        ssl_keyfile=args.ssl_keyfile,
+        ssl_certfile=args.ssl_certfile,
+        archive_root=args.archive_root,
+        max_live=args.max_live,
+        evict_after=args.evict_after,
+        expire_after=args.expire_after,
+    )
     return 0
 
 
@@ -129,7 +142,10 @@ def cmd_field_sim(args) -> int:
     jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, args.first)
     model = args.model if args.model == "current" else int(args.model)
     token = os.environ.get(TOKEN_ENV)
-    with FieldClient(args.url, token=token, retry_window=args.retry_window) as client:
+    if args.cafile and not Path(args.cafile).is_file():
+        raise SystemExit(f"--cafile {args.cafile} not found")
+    connect = {"token": token, "retry_window": args.retry_window, "verify": args.cafile or True}
+    with FieldClient(args.url, **connect) as client:
         try:
             health = client.health()
         except FieldRequestError as err:
@@ -137,7 +153,7 @@ def cmd_field_sim(args) -> int:
     print(f"{args.url}: {health}")
 
     def robot(job):
-        with FieldClient(args.url, token=token, retry_window=args.retry_window) as client:
+        with FieldClient(args.url, **connect) as client:
             return run_field_robot(
                 job, client, repertoire_id, model, action_seconds=args.action_seconds
             )
@@ -444,6 +460,42 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8765)
     sv.add_argument("--state-dir", help="session journals (default: <output_dir>/field)")
+    sv.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="plan on a local Dask cluster of N single-threaded worker processes, one core "
+        "each (default 0: in the service's process)",
+    )
+    sv.add_argument(
+        "--address",
+        help="plan on the workers of this Dask scheduler (e.g. tcp://10.0.0.5:8786); they "
+        "need the config's outputs and state directory at the same paths",
+    )
+    sv.add_argument(
+        "--max-live",
+        type=_positive_int,
+        help="sessions kept in memory per process (default 64); older ones are evicted and "
+        "rebuilt from their journals",
+    )
+    sv.add_argument(
+        "--evict-after",
+        type=float,
+        help="seconds without a request before a session leaves memory (default 300)",
+    )
+    sv.add_argument(
+        "--expire-after",
+        type=float,
+        help="seconds without a request before the service closes a session: its observed "
+        "actions archived, an unobserved one dropped (default 3600; 'inf': never)",
+    )
+    sv.add_argument(
+        "--archive-root",
+        help="ingest closed sessions into this archive instead of the config's (e.g. a copy, "
+        "for a load test that must not add fake robots to the fleet's archive)",
+    )
+    sv.add_argument("--ssl-keyfile", help="serve HTTPS with this private key (PEM)")
+    sv.add_argument("--ssl-certfile", help="and this certificate (PEM)")
     sv.set_defaults(func=cmd_serve)
 
     fs = sub.add_parser(
@@ -470,6 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=90.0,
         help="seconds a robot keeps retrying an unreachable service (default 90: a restart)",
+    )
+    fs.add_argument(
+        "--cafile", help="CA certificate (PEM) to trust for an https --url with its own CA"
     )
     fs.add_argument("--method", default="proposed", help="the robots' method (default proposed)")
     fs.add_argument("--model", default="current", help="model version or 'current'")

@@ -15,7 +15,7 @@ from pathlib import Path
 from clusterte.adapt import MCTSConfig
 from clusterte.archive import OutcomeBounds
 from clusterte.config import ExperimentConfig, load_config
-from clusterte.field import FieldSessions, FieldSettings
+from clusterte.field import FieldSessions, FieldSettings, open_session_ids
 from clusterte.fleet import RobotJob, TaskSettings, draw_situations, fleet_jobs
 from flows.recluster import model_store_root, pointer_path
 from tasks.artifacts import FleetArtifact, load_pointer
@@ -36,15 +36,19 @@ def current_fleet(cfg: ExperimentConfig, config_path: str) -> FleetArtifact:
     return load_pointer(pointer)
 
 
-def field_settings(config_path: str, state_dir: str | None = None) -> FieldSettings:
-    """What ``clusterte serve`` serves for a config."""
+def field_settings(
+    config_path: str, state_dir: str | None = None, archive_root: str | None = None, **limits
+) -> FieldSettings:
+    """What ``clusterte serve`` serves for a config; ``archive_root`` replaces the config's
+    archive (e.g. a copy for a load test); ``limits``: ``max_live``, ``evict_after``,
+    ``expire_after`` (:class:`FieldSettings`)."""
     cfg = load_config(config_path)
     fleet = current_fleet(cfg, config_path)
     rep = fleet.repertoire
     sim = cfg.sim.settings()
     return FieldSettings(
         context_path=Path(fleet.context.path),
-        archive_root=Path(fleet.archive_root),
+        archive_root=Path(archive_root) if archive_root else Path(fleet.archive_root),
         models_root=model_store_root(cfg, fleet),
         repertoire_id=rep.repertoire_id,
         arena=TaskSettings.from_config(cfg.arena).arena(),
@@ -52,15 +56,31 @@ def field_settings(config_path: str, state_dir: str | None = None) -> FieldSetti
         action_duration=sim.policy_duration + sim.settle_duration,
         state_dir=Path(state_dir) if state_dir else Path(cfg.output_dir) / "field",
         bounds=OutcomeBounds.from_repertoire(rep.load(), rep.repertoire_id),
+        **{k: v for k, v in limits.items() if v is not None},
     )
 
 
-def serve(config_path: str, host: str, port: int, state_dir: str | None = None) -> None:
-    """Run the service until interrupted. Off the loopback address it needs a token."""
+def serve(
+    config_path: str,
+    host: str,
+    port: int,
+    state_dir: str | None = None,
+    workers: int = 0,
+    address: str | None = None,
+    ssl_keyfile: str | None = None,
+    ssl_certfile: str | None = None,
+    archive_root: str | None = None,
+    **limits,
+) -> None:
+    """Run the service until interrupted. Off the loopback address it needs a token.
+
+    ``workers`` > 0 plans on a local Dask cluster of that many processes, ``address`` on the
+    workers of an existing scheduler; otherwise in this process. ``ssl_keyfile`` and
+    ``ssl_certfile``: serve HTTPS (the token then never travels in clear)."""
     import filelock
     import uvicorn
 
-    from clusterte.field import create_app
+    from clusterte.field import DaskPool, LocalPool, create_app
 
     token = os.environ.get(TOKEN_ENV) or None
     loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
@@ -69,7 +89,19 @@ def serve(config_path: str, host: str, port: int, state_dir: str | None = None) 
             f"binding {host} exposes the service beyond this machine: set {TOKEN_ENV} to a "
             "secret token (robots send it as 'Authorization: Bearer <token>')"
         )
-    settings = field_settings(config_path, state_dir)
+    if (ssl_keyfile is None) != (ssl_certfile is None):
+        raise SystemExit("HTTPS needs both --ssl-keyfile and --ssl-certfile")
+    for path in (ssl_keyfile, ssl_certfile):
+        if path is not None and not Path(path).is_file():
+            raise SystemExit(f"{path} not found (--ssl-keyfile / --ssl-certfile)")
+    if workers < 0:
+        raise SystemExit(f"--workers must be >= 0, got {workers}")
+    if workers and address:
+        raise SystemExit("--workers starts a local cluster, --address joins one: give one")
+    try:
+        settings = field_settings(config_path, state_dir, archive_root, **limits)
+    except ValueError as err:
+        raise SystemExit(f"bad service limits: {err}") from None
     settings.state_dir.mkdir(parents=True, exist_ok=True)
     lock = filelock.FileLock(str(settings.state_dir / "service.lock"))
     try:
@@ -86,17 +118,37 @@ def serve(config_path: str, host: str, port: int, state_dir: str | None = None) 
     log.addHandler(handler)
     log.setLevel(logging.INFO)
     log.propagate = False
-    sessions = FieldSessions(settings)
-    reopened = sessions.open_sessions()
-    models = sessions.models()
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    if workers or address:
+        pool = DaskPool(settings, workers=workers or None, address=address)
+        where = f"{workers} local worker processes" if workers else f"the workers of {address}"
+    else:
+        pool = LocalPool(FieldSessions(settings))
+        where = "this process"
+    reopened = open_session_ids(settings.state_dir)
+    scheme = "https" if ssl_certfile else "http"
+    if token and scheme == "http" and not loopback:
+        log.warning(
+            "the bearer token travels in clear over http: serve HTTPS (--ssl-keyfile, "
+            "--ssl-certfile) or put a TLS reverse proxy in front (README, 'Field service')"
+        )
     print(
-        f"serving {config_path} on http://{host}:{port} (OpenAPI: /docs): repertoire "
-        f"{settings.repertoire_id[:12]}, model store {settings.models_root}, current model "
-        f"{models['current']}, {len(reopened)} open sessions journaled in {settings.state_dir}"
+        f"serving {config_path} on {scheme}://{host}:{port} (OpenAPI: /docs, metrics: "
+        f"/metrics), planning in {where}: repertoire {settings.repertoire_id[:12]}, model "
+        f"store {settings.models_root}, {len(reopened)} open sessions journaled in "
+        f"{settings.state_dir} (in memory: at most {settings.max_live} per process, evicted "
+        f"after {settings.evict_after:g} s idle, expired after {settings.expire_after:g} s)"
         + (", bearer token required" if token else "")
     )
     try:
-        uvicorn.run(create_app(sessions, token), host=host, port=port, log_level="warning")
+        uvicorn.run(
+            create_app(pool, token),
+            host=host,
+            port=port,
+            log_level="warning",
+            ssl_keyfile=ssl_keyfile,
+            ssl_certfile=ssl_certfile,
+        )
     finally:
         lock.release()
 

@@ -4,6 +4,7 @@ robots over HTTP, the archive, the re-clustering and the model pinning."""
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -45,10 +46,19 @@ def free_port() -> int:
 class Server:
     """``clusterte serve`` in a subprocess."""
 
-    def __init__(self, config: str, state_dir: Path, repo: Path) -> None:
-        self.config, self.state_dir, self.repo = config, state_dir, repo
+    def __init__(
+        self,
+        config: str,
+        state_dir: Path,
+        repo: Path,
+        *extra: str,
+        scheme: str = "http",
+        verify: bool | str = True,
+    ) -> None:
+        self.config, self.state_dir, self.repo, self.extra = config, state_dir, repo, extra
         self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.url = f"{scheme}://127.0.0.1:{self.port}"
+        self.verify = verify
         self.log = state_dir.parent / f"serve-{self.port}.log"
         self.proc: subprocess.Popen | None = None
 
@@ -57,13 +67,13 @@ class Server:
 
         self.state_dir.parent.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-c", SERVE, "serve", self.config, "--port", str(self.port)]
-        cmd += ["--state-dir", str(self.state_dir)]
+        cmd += ["--state-dir", str(self.state_dir), *self.extra]
         env = {k: v for k, v in os.environ.items() if k != "CLUSTERTE_TOKEN"}
         with open(self.log, "a") as log:
             self.proc = subprocess.Popen(
                 cmd, cwd=self.repo, env=env, stdout=log, stderr=subprocess.STDOUT
             )
-        with FieldClient(self.url, retry_window=0, timeout=5) as client:
+        with FieldClient(self.url, retry_window=0, timeout=5, verify=self.verify) as client:
             for _ in range(240):
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"serve exited: {self.log.read_text()[-2000:]}")
@@ -390,3 +400,247 @@ def test_field_sim_runs_robots_concurrently_and_each_equals_its_in_process_episo
     for job in jobs:
         remote = steps[steps["robot_id"] == job.robot_id]
         same_episode(remote, in_process(job, store.path(store.latest_version())))
+
+
+# -- at fleet scale (issue #32) -------------------------------------------------------------
+
+
+def _drive(sessions, sid: str, k: int, pose: list[float]) -> list[float]:
+    """One act and its observe (the robot moves by the predicted outcome); the end pose."""
+    d = sessions.act(sid, pose, [0.5, 0.5])
+    m = d["prediction"]["mean"]
+    row = sessions.observe(sid, d["policy_id"], m, pose, 3.0 * (k + 1), step=d["step"])
+    return [row["end_x"], row["end_y"], row["end_yaw"]]
+
+
+def _steps(sessions, sid: str) -> pd.DataFrame:
+    return sessions.steps(sid).drop(columns=["plan_seconds"])
+
+
+def test_evicted_and_shared_sessions_replay_to_the_same_episodes(field_config, tmp_path):
+    """Beyond max_live the least recently used session leaves memory and comes back from its
+    journal; two FieldSessions on one state directory (two workers) take turns on one session:
+    every episode equals the one a single unbounded process plans."""
+    from clusterte.field import FieldSessions
+    from flows.field import field_settings
+
+    base = field_settings(field_config)
+    ref = FieldSessions(replace(base, state_dir=tmp_path / "ref"))
+    tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live=2))
+    other = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live=2))
+    rep = base.repertoire_id
+    pairs = []
+    for i in range(4):
+        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        b = tight.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    for k in range(3):
+        for n, (a, b, pa, pb) in enumerate(pairs):
+            # the last session alternates between the two processes, step by step
+            owner = other if n == 3 and k % 2 else tight
+            pairs[n] = (a, b, _drive(ref, a, k, pa), _drive(owner, b, k, pb))
+    for a, b, _, _ in pairs:
+        pd.testing.assert_frame_equal(_steps(ref, a), _steps(tight, b), check_exact=True)
+    stats = tight.stats()
+    assert stats["live"] <= 2 and stats["evicted"] >= 6 and stats["rebuilt"] >= 6
+    assert stats["rebuild_seconds"] > 0
+    assert other.stats()["rebuilt"] == 1  # it replayed the journal for its one turn
+
+
+def test_idle_sessions_expire_archived_or_dropped_and_none_is_lost(field_config, tmp_path):
+    """A robot that never closes: after expire_after its observed actions are archived (an
+    unobserved one dropped), a session that observed nothing is dropped, a busy one is kept."""
+    from clusterte.archive import ExperienceArchive
+    from clusterte.field import FieldError, FieldSessions, open_session_ids
+    from flows.field import field_settings
+
+    archive_root = tmp_path / "archive"
+    base = field_settings(field_config)
+    shutil.copytree(base.archive_root, archive_root)
+    now = [time.time()]
+    settings = replace(
+        base, state_dir=tmp_path / "state", archive_root=archive_root, expire_after=600.0
+    )
+    sessions = FieldSessions(settings, wall=lambda: now[0])
+    rep = settings.repertoire_id
+    archive = ExperienceArchive(archive_root, rep, sessions.context.K)
+    n_before = archive.n_experiences
+    walked = sessions.open("walked", "proposed", rep)["session_id"]
+    pose = [0.0, 0.0, 0.0]
+    for k in range(2):
+        pose = _drive(sessions, walked, k, pose)
+    sessions.act(walked, pose, [0.5, 0.5])  # never observed
+    idle = sessions.open("idle", "rte", rep)["session_id"]
+    sessions.act(idle, [0.0, 0.0, 0.0], [0.5, 0.5])
+    fresh = sessions.open("fresh", "rte", rep)["session_id"]
+    now[0] += 3600.0  # an hour later; the fresh robot was heard from ten seconds ago
+    os.utime(settings.state_dir / "sessions" / fresh / "journal.jsonl", (now[0] - 10,) * 2)
+    reports = {r["session_id"]: r for r in sessions.expire_idle()}
+    assert set(reports) == {walked, idle}
+    assert reports[walked]["archived"] and reports[walked]["n_steps"] == 2
+    assert reports[walked]["pending_dropped"] == 2 and reports[walked]["expired"]
+    assert not reports[idle]["archived"] and reports[idle]["pending_dropped"] == 0
+    assert archive.n_experiences == n_before + 1
+    assert walked in set(archive.experience_ids())
+    assert open_session_ids(settings.state_dir) == [fresh]
+    with pytest.raises(FieldError) as err:
+        sessions.act(walked, pose, [0.5, 0.5])
+    assert err.value.status == 410
+    assert sessions.close(walked) == reports[walked]  # the report, as a close answers it
+    assert sessions.expire_idle() == []  # idempotent
+
+
+def test_field_errors_cross_processes_and_bad_limits_are_refused(field_config):
+    import pickle
+
+    from clusterte.field import FieldError
+    from flows.field import field_settings
+
+    err = pickle.loads(pickle.dumps(FieldError(410, "closed")))
+    assert (err.status, err.message) == (410, "closed")
+    base = field_settings(field_config)
+    for bad in ({"max_live": 0}, {"evict_after": 0}, {"expire_after": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            replace(base, **bad)
+
+
+def test_metrics_and_workers_say_what_the_service_did(field_config, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from clusterte.field import FieldSessions, create_app
+    from flows.field import field_settings
+
+    settings = replace(field_settings(field_config), state_dir=tmp_path / "state")
+    with TestClient(create_app(FieldSessions(settings))) as app:
+        rep = settings.repertoire_id
+        sid = app.post(
+            "/sessions", json={"robot_id": "m1", "method": "rte", "repertoire_id": rep}
+        ).json()["session_id"]
+        assert app.post(
+            f"/sessions/{sid}/act", json={"pose": [0, 0, 0], "target": [0.5, 0]}
+        ).is_success
+        assert (
+            app.post("/sessions/nope/act", json={"pose": [0, 0, 0], "target": [0.5, 0]}).status_code
+            == 404
+        )
+        text = app.get("/metrics").text
+        workers = app.get("/workers").json()
+    assert (
+        'clusterte_field_requests_total{route="/sessions/{session_id}/act",status="200"} 1.0'
+        in text
+    )
+    assert 'clusterte_field_errors_total{status="404"} 1.0' in text
+    assert "clusterte_field_open_sessions 1.0" in text
+    assert "clusterte_field_live_sessions 1.0" in text
+    assert "clusterte_field_plan_seconds_count 1.0" in text
+    assert len(workers) == 1 and workers[0]["plans"] == 1 and workers[0]["pid"] == os.getpid()
+
+
+def _self_signed(folder: Path) -> tuple[str, str]:
+    """A key and certificate for 127.0.0.1 (PEM files)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")])
+    now = datetime.datetime.now(datetime.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False,
+        )
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    key_path, cert_path = folder / "key.pem", folder / "cert.pem"
+    key_path.write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+    )
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return str(key_path), str(cert_path)
+
+
+def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, repo, tmp_path):
+    """`clusterte serve --workers 2` over HTTPS: four robots at once, one worker SIGKILLed
+    mid-episode; its sessions continue on the other worker from their journals, every episode
+    equals its in-process twin, every close is archived."""
+    import signal
+
+    from clusterte.archive import ExperienceArchive
+    from clusterte.field import FieldClient
+    from clusterte.field.robots import run_field_robot
+    from clusterte.model_store import ModelStore
+    from flows.field import field_jobs, field_settings
+
+    key, cert = _self_signed(tmp_path / "tls")
+    tls = ("--ssl-keyfile", key, "--ssl-certfile", cert)
+    server = Server(
+        field_config, tmp_path / "state", repo, "--workers", "2", *tls, scheme="https",
+        verify=cert,
+    ).start()  # fmt: skip
+    try:
+        with FieldClient(server.url, verify=cert) as client:
+            health = client.health()
+            assert health["workers"] == 2
+            workers = client.request("GET", "/workers")
+        with pytest.raises(Exception):  # noqa: B017  (the certificate is not trusted by default)
+            FieldClient(server.url, retry_window=0).health()
+        pids = {w["pid"] for w in workers}
+        assert len(pids) == 2 and os.getpid() not in pids
+        settings = field_settings(field_config)
+        rep = settings.repertoire_id
+        archive = ExperienceArchive(settings.archive_root, rep, health["n_policies"])
+        n_before = archive.n_experiences
+        jobs, _ = field_jobs(field_config, 4, "proposed", first=400_000)
+        killed, results, errors = [], {}, []
+
+        def kill_a_worker(row: dict) -> None:
+            if row["step"] == 2 and not killed:
+                killed.append(sorted(pids)[0])
+                os.kill(killed[0], signal.SIGKILL)
+
+        def robot(job, on_step) -> None:
+            try:
+                with FieldClient(server.url, verify=cert) as c:
+                    results[job.robot_id] = run_field_robot(job, c, rep, on_step=on_step)
+            except Exception as err:  # reported below
+                errors.append(repr(err))
+
+        threads = [
+            threading.Thread(target=robot, args=(job, kill_a_worker if i == 0 else None))
+            for i, job in enumerate(jobs)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert errors == [] and len(killed) == 1
+        store = ModelStore(settings.models_root)
+        for job in jobs:
+            steps, record = results[job.robot_id]
+            assert record["closed"]["archived"]
+            same_episode(steps, in_process(job, store.path(record["model_version"])))
+        assert archive.n_experiences == n_before + 4
+        with FieldClient(server.url, verify=cert) as client:
+            after = client.request("GET", "/workers")
+        assert killed[0] not in {w["pid"] for w in after}
+        assert sum(w["rebuilt"] for w in after) >= 1  # someone replayed the lost sessions
+    finally:
+        server.kill()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hmac
 import logging
 import time
@@ -9,11 +11,12 @@ from typing import Annotated, Literal
 
 from fastapi import Depends, FastAPI, Header, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
-from starlette.concurrency import run_in_threadpool
 
-from clusterte.field._sessions import FieldError, FieldSessions, SessionBusy, cut
+from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics
+from clusterte.field._pool import DaskPool, LocalPool
+from clusterte.field._sessions import FieldError, FieldSessions, cut, open_session_ids
 
 __all__ = ["create_app"]
 
@@ -62,14 +65,82 @@ class ObserveRequest(_Body):
     step: int | None = Field(None, ge=0, description="the decision's step (makes retries safe)")
 
 
-def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
-    """The service around ``sessions``; with ``token``, every request needs ``Authorization:
-    Bearer <token>`` (401 otherwise)."""
+class _Measure:
+    """ASGI middleware: every answer's route template, status and seconds into the metrics."""
+
+    def __init__(self, app, metrics: FieldMetrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0, status = time.perf_counter(), 500
+
+        async def send_status(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.observe_request(route, status, time.perf_counter() - t0)
+
+
+def create_app(
+    pool: FieldSessions | LocalPool | DaskPool,
+    token: str | None = None,
+    sweep_every: float | None = None,
+) -> FastAPI:
+    """The service around ``pool`` (a :class:`FieldSessions` plans in this process); with
+    ``token``, every request needs ``Authorization: Bearer <token>`` (401 otherwise).
+
+    ``sweep_every`` seconds (default: a quarter of the settings' eviction time, at most 60),
+    idle sessions are evicted from memory and abandoned ones expired (:meth:`FieldSessions.sweep`).
+    The pool starts and stops with the app (its lifespan)."""
+    if isinstance(pool, FieldSessions):
+        pool = LocalPool(pool)
+    settings = pool.settings
+    every = sweep_every if sweep_every is not None else min(60.0, settings.evict_after / 4)
+    metrics = FieldMetrics()
+
+    async def sweeper() -> None:
+        while True:
+            await asyncio.sleep(every)
+            try:
+                done = await pool.sweep()
+                if done["evicted"] or done["expired"]:
+                    log.info(
+                        "sweep: %d evicted from memory, %d expired %s",
+                        done["evicted"],
+                        len(done["expired"]),
+                        done["expired"][:5],
+                    )
+            except Exception:
+                log.exception("sweep failed (the next one retries)")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await pool.start()
+        task = asyncio.create_task(sweeper())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            await pool.stop()
+
     app = FastAPI(
         title="clusterte field service",
         description="Robots adapt with the fleet's model and upload what they experienced.",
         version="1",
+        lifespan=lifespan,
     )
+    app.add_middleware(_Measure, metrics=metrics)
+    app.state.pool, app.state.metrics = pool, metrics
 
     # async: a sync dependency would cost every request a hop to the thread pool.
     async def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
@@ -100,46 +171,49 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
     auth = [Depends(authorize)]
 
     @app.get("/health", dependencies=auth)
-    def health() -> dict:
-        models = sessions.models()
+    async def health() -> dict:
+        info, models = await pool.info(), await pool.models()
         return {
             "status": "ok",
-            "repertoire_id": sessions.settings.repertoire_id,
-            "n_policies": sessions.context.K,
+            "repertoire_id": info["repertoire_id"],
+            "n_policies": info["n_policies"],
             "current_model": models["current"],
-            "open_sessions": len(sessions.open_sessions()),
+            "open_sessions": len(open_session_ids(settings.state_dir)),
+            "workers": pool.workers,
         }
 
+    @app.get("/metrics", dependencies=auth)
+    async def prometheus() -> Response:
+        workers = await pool.stats()
+        body = metrics.render(len(open_session_ids(settings.state_dir)), workers)
+        return Response(body, media_type=CONTENT_TYPE)
+
+    @app.get("/workers", dependencies=auth)
+    async def workers() -> list[dict]:
+        """Each planning process: its pid, sessions in memory and counters."""
+        return await pool.stats()
+
     @app.get("/models", dependencies=auth)
-    def models() -> dict:
-        return sessions.models()
+    async def models() -> dict:
+        return await pool.models()
 
     @app.post("/sessions", status_code=201, dependencies=auth)
-    def open_session(body: OpenRequest) -> dict:
-        record = sessions.open(**body.model_dump())
+    async def open_session(body: OpenRequest) -> dict:
+        record = await pool.open(**body.model_dump())
         log.info(
             "open %s: %s on model %s", record["session_id"], body.method, record["model_version"]
         )
         return record
 
     @app.get("/sessions/{session_id}", dependencies=auth)
-    def get_session(session_id: str) -> dict:
-        return sessions.describe(session_id)
-
-    async def on_loop(call, *args, **kwargs):
-        """Act and observe run on the event loop: planning is Python holding the GIL, so a
-        worker thread would add two thread switches to every act (up to several ms at p95 on
-        a busy machine) and no parallelism. A session busy in a worker thread (its close)
-        is waited for there, not on the loop."""
-        try:
-            return call(*args, **kwargs, wait=False)
-        except SessionBusy:
-            return await run_in_threadpool(call, *args, **kwargs)
+    async def get_session(session_id: str) -> dict:
+        return await pool.describe(session_id)
 
     @app.post("/sessions/{session_id}/act", dependencies=auth)
     async def act(session_id: str, body: ActRequest) -> dict:
         t0 = time.perf_counter()
-        d = await on_loop(sessions.act, session_id, body.pose, body.target, body.target_index)
+        d = await pool.act(session_id, body.pose, body.target, body.target_index)
+        metrics.plan.observe(d["plan_seconds"])
         log.info(
             "act %s step %d: policy %d (plan %.1f ms, request %.1f ms)",
             session_id,
@@ -152,15 +226,15 @@ def create_app(sessions: FieldSessions, token: str | None = None) -> FastAPI:
 
     @app.post("/sessions/{session_id}/observe", dependencies=auth)
     async def observe(session_id: str, body: ObserveRequest) -> dict:
-        row = await on_loop(sessions.observe, session_id, **body.model_dump())
+        row = await pool.observe(session_id, **body.model_dump())
         log.info(
             "observe %s step %d: %s", session_id, row["step"], "reached" if row["reached"] else "-"
         )
         return row
 
     @app.post("/sessions/{session_id}/close", dependencies=auth)
-    def close(session_id: str) -> dict:
-        report = sessions.close(session_id)
+    async def close(session_id: str) -> dict:
+        report = await pool.close(session_id)
         log.info("close %s: %s", session_id, report)
         return report
 

@@ -48,6 +48,10 @@ class FieldClient:
         takes about 20 s to start on a 2-core machine.
     max_backoff : float, default=5
         Longest pause between two attempts (the pauses go 0.2, 0.4, 0.8, ... s up to it).
+    verify : bool or str, default=True
+        For an ``https`` url: check the service's certificate against the system's CAs
+        (True), a CA bundle (a PEM file's path, e.g. a self-signed service certificate), or
+        not at all (False: only for a test).
     """
 
     RETRY_STATUS = (502, 503, 504)
@@ -59,6 +63,7 @@ class FieldClient:
         timeout: float = 60.0,
         retry_window: float = 90.0,
         max_backoff: float = 5.0,
+        verify: bool | str = True,
         *,
         transport: httpx.BaseTransport | None = None,
         sleep=time.sleep,
@@ -67,8 +72,12 @@ class FieldClient:
         if retry_window < 0 or max_backoff <= 0:
             raise ValueError("retry_window must be >= 0 and max_backoff > 0 seconds")
         headers = {"Authorization": f"Bearer {token}"} if token else {}
+        if isinstance(verify, str):
+            import ssl
+
+            verify = ssl.create_default_context(cafile=verify)
         self.http = httpx.Client(
-            base_url=url, headers=headers, timeout=timeout, transport=transport
+            base_url=url, headers=headers, timeout=timeout, transport=transport, verify=verify
         )
         self.retry_window, self.max_backoff = float(retry_window), float(max_backoff)
         self._sleep, self._clock = sleep, clock

@@ -9,21 +9,37 @@ Layout of ``state_dir/sessions/<session_id>/``
   fsynced before the request is answered.
 * ``closed.json``: the archive's ingest report (written after the experience is in the
   archive; its presence makes a close a no-op that answers the same report).
+* ``lock``: held (``flock``) by whichever process is changing the session, so that two
+  processes serving one state directory (the workers of ``clusterte serve --workers N``, one
+  taking over from another) never interleave a session's requests.
 
 A session is rebuilt after a restart by replaying its journal through a fresh
 :class:`~clusterte.adapt.AdaptationSession`: planning is deterministic given the session's
 seed, so the replay ends in the state the killed service had, pending action included. A torn
 last line (the service died while writing it, so that request was never answered) is dropped.
+The same replay brings back a session evicted from memory (idle for ``evict_after`` seconds,
+or the least recently used beyond ``max_live``), and catches up a session another process
+changed since this one last held it (its journal grew).
+
+A session nobody touched for ``expire_after`` seconds (a robot that died, or forgot to close)
+is closed by the service (:meth:`FieldSessions.expire_idle`): the actions it observed are
+archived as a partial experience, an action it chose but never observed is dropped (it did
+not happen as far as the archive knows), and a session that observed nothing archives
+nothing. Its ``closed.json`` says ``"expired": true`` and what was dropped, so nothing is lost
+silently; a later request on it answers 410.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
 import re
 import threading
+import time
 import uuid
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,13 +63,25 @@ from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
 from clusterte.seeding import episode_rng
 
-__all__ = ["FIELD_METHODS", "FieldError", "FieldSessions", "FieldSettings", "SessionBusy"]
+__all__ = [
+    "FIELD_METHODS",
+    "FieldError",
+    "FieldSessions",
+    "FieldSettings",
+    "SessionBusy",
+    "open_session_ids",
+]
 
 #: Methods a field robot can adapt with: the simulated priors and the fleet's cluster model
 #: (the oracles need the robot's own outcome table, the attribution baselines models of the
 #: evaluation).
 FIELD_METHODS: tuple[str, ...] = ("rte", "aprol", "sim_mixture", *FLEET_METHODS)
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+# A session id is "<robot_id>-s<12 hex>" (at most 78 characters): anything else, a path or a
+# name too long for the file system, is unknown before it is a path.
+_SESSION_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+#: Model versions kept loaded (sessions hold their own agents; an older one reloads).
+_MODEL_CACHE = 4
 
 
 class SessionBusy(Exception):
@@ -68,6 +96,20 @@ def _holding(lock: threading.Lock, wait: bool):
         yield
     finally:
         lock.release()
+
+
+@contextmanager
+def _flocked(path: Path, wait: bool):
+    """An exclusive ``flock`` on ``path`` (created if missing), across processes."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SessionBusy from None
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 QUOTE_LIMIT = 48
@@ -93,6 +135,9 @@ class FieldError(Exception):
         super().__init__(message)
         self.status, self.message = status, message
 
+    def __reduce__(self):  # crosses process boundaries (a Dask worker's answer)
+        return type(self), (self.status, self.message)
+
 
 @dataclass(frozen=True)
 class FieldSettings:
@@ -116,6 +161,15 @@ class FieldSettings:
         Where sessions are journaled.
     bounds : OutcomeBounds, optional
         The archive's plausibility bounds (checked at each observe, as the archive would).
+    max_live : int, default=64
+        Sessions kept in memory by one process (about 3 MB each on quick's repertoire); the
+        least recently used beyond it is evicted and rebuilt from its journal when needed.
+    evict_after : float, default=300
+        Seconds without a request after which a session is evicted from memory (by
+        :meth:`FieldSessions.sweep`).
+    expire_after : float, default=3600
+        Seconds without a request after which a session is closed by the service
+        (:meth:`FieldSessions.expire_idle`); ``math.inf``: never.
     """
 
     context_path: Path
@@ -127,6 +181,19 @@ class FieldSettings:
     action_duration: float
     state_dir: Path
     bounds: OutcomeBounds | None = None
+    max_live: int = 64
+    evict_after: float = 300.0
+    expire_after: float = 3600.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_live, bool) or not isinstance(self.max_live, int):
+            raise ValueError(f"max_live must be an integer, got {self.max_live!r}")
+        if self.max_live < 1:
+            raise ValueError(f"max_live must be >= 1 session, got {self.max_live}")
+        for name in ("evict_after", "expire_after"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or math.isnan(value) or value <= 0:
+                raise ValueError(f"{name} must be > 0 seconds (inf: never), got {value!r}")
 
 
 @dataclass
@@ -138,6 +205,17 @@ class _Live:
     closed: dict[str, Any] | None = None
     pending_inputs: tuple[list[float], list[float]] | None = None
     last_time: float = -math.inf  # of the last observed action (time must not go backwards)
+    journal_size: int = 0  # bytes of journal this state reflects (another process may append)
+    last_used: float = 0.0  # monotonic seconds of the last request
+
+    @property
+    def folder(self) -> Path:
+        return self.journal.parent
+
+    def take(self, other: _Live) -> None:
+        """Become ``other`` (a fresher rebuild of the same session), keeping this lock."""
+        for name in ("session", "closed", "pending_inputs", "last_time", "journal_size"):
+            setattr(self, name, getattr(other, name))
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -154,6 +232,27 @@ def _write_atomic(path: Path, text: str) -> None:
         os.close(fd)
 
 
+def open_session_ids(state_dir: Path) -> list[str]:
+    """Ids of the sessions journaled in ``state_dir`` and not closed."""
+    root = Path(state_dir) / "sessions"
+    if not root.is_dir():
+        return []
+    return sorted(
+        e.name
+        for e in os.scandir(root)
+        if os.path.isfile(os.path.join(e.path, "open.json"))
+        and not os.path.isfile(os.path.join(e.path, "closed.json"))
+    )
+
+
+def last_activity(folder: Path) -> float:
+    """Wall-clock seconds of a session's last accepted request (its journal's mtime)."""
+    times = [
+        p.stat().st_mtime for p in (folder / "journal.jsonl", folder / "open.json") if p.exists()
+    ]
+    return max(times) if times else 0.0
+
+
 def _finite(name: str, values, n: int) -> list[float]:
     v = list(values)
     if len(v) != n or not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
@@ -162,22 +261,41 @@ def _finite(name: str, values, n: int) -> list[float]:
 
 
 class FieldSessions:
-    """Open, drive and close field robots' sessions (thread-safe; one service per state_dir).
+    """Open, drive and close field robots' sessions.
+
+    Thread-safe, and safe with other processes on the same ``state_dir`` (each request holds
+    its session's file lock and first catches up with what another process journaled); at most
+    ``settings.max_live`` sessions stay in memory.
 
     Parameters
     ----------
     settings : FieldSettings
+    clock : callable, default=time.monotonic
+        Seconds for eviction (tests pass a fake).
+    wall : callable, default=time.time
+        Wall-clock seconds for expiry (compared with the journals' modification times).
     """
 
-    def __init__(self, settings: FieldSettings) -> None:
+    def __init__(self, settings: FieldSettings, clock=time.monotonic, wall=time.time) -> None:
         self.settings = settings
         self.context = AdaptationContext.load(settings.context_path)
         self.store = ModelStore(settings.models_root)
         self.root = Path(settings.state_dir) / "sessions"
         self.root.mkdir(parents=True, exist_ok=True)
+        self._clock, self._wall = clock, wall
         self._lock = threading.Lock()
-        self._live: dict[str, _Live] = {}
-        self._models: dict[int, ClusterModel] = {}
+        self._live: OrderedDict[str, _Live] = OrderedDict()
+        self._models: OrderedDict[int, ClusterModel] = OrderedDict()
+        self.counts = {
+            "opened": 0,
+            "evicted": 0,
+            "rebuilt": 0,
+            "expired": 0,
+            "archived": 0,
+            "plans": 0,
+        }
+        self.rebuild_seconds = 0.0
+        self.plan_seconds = 0.0
 
     # -- models -----------------------------------------------------------------------------
 
@@ -194,6 +312,9 @@ class FieldSessions:
         with self._lock:
             if version not in self._models:
                 self._models[version] = ClusterModel.load(self.store.path(version))
+                while len(self._models) > _MODEL_CACHE:
+                    self._models.popitem(last=False)
+            self._models.move_to_end(version)
             return self._models[version]
 
     def _resolve(self, model: str | int) -> int:
@@ -265,8 +386,8 @@ class FieldSessions:
         folder.mkdir()
         live.journal.touch()
         _write_atomic(folder / "open.json", json.dumps(record))
-        with self._lock:
-            self._live[record["session_id"]] = live
+        self.counts["opened"] += 1
+        self._remember(live)
         return record
 
     def _build(self, record: dict[str, Any]) -> _Live:
@@ -282,25 +403,59 @@ class FieldSessions:
         )
         return _Live(record, session, self.root / record["session_id"] / "journal.jsonl")
 
+    def _remember(self, live: _Live) -> _Live:
+        """Keep ``live`` in memory (or the copy another thread kept first), evicting the least
+        recently used idle sessions beyond ``max_live``."""
+        sid = live.record["session_id"]
+        live.last_used = self._clock()
+        with self._lock:
+            live = self._live.setdefault(sid, live)
+            self._live.move_to_end(sid)
+            excess = len(self._live) - self.settings.max_live
+            if excess > 0:
+                for other in list(self._live)[:-1]:
+                    if excess <= 0:
+                        break
+                    if not self._live[other].lock.locked():
+                        del self._live[other]
+                        self.counts["evicted"] += 1
+                        excess -= 1
+            return live
+
     def _get(self, session_id: str) -> _Live:
         with self._lock:
             live = self._live.get(session_id)
+            if live is not None:
+                self._live.move_to_end(session_id)
         if live is not None:
             return live
         folder = self.root / str(session_id)
-        if (
-            # a session id is "<robot_id>-s<12 hex>" (at most 78 characters): anything else,
-            # a path or a name too long for the file system, is unknown before it is a path
-            not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}", str(session_id))
-            or not (folder / "open.json").is_file()
-        ):
+        if not _SESSION_ID.fullmatch(str(session_id)) or not (folder / "open.json").is_file():
             raise FieldError(404, f"unknown session {quote(session_id)}")
-        live = self._recover(folder)
-        with self._lock:
-            return self._live.setdefault(session_id, live)
+        with _flocked(folder / "lock", wait=True):
+            live = self._recover(folder)
+        return self._remember(live)
+
+    @contextmanager
+    def _session(self, session_id: str, wait: bool = True):
+        """The session, held by this thread and process, and caught up with its journal."""
+        live = self._get(session_id)
+        with _holding(live.lock, wait), _flocked(live.folder / "lock", wait):
+            self._catch_up(live)
+            live.last_used = self._clock()
+            yield live
+
+    def _catch_up(self, live: _Live) -> None:
+        """Rebuild ``live`` if another process changed its session since this one held it."""
+        size = live.journal.stat().st_size if live.journal.exists() else 0
+        closed_elsewhere = live.closed is None and (live.folder / "closed.json").is_file()
+        if size != live.journal_size or closed_elsewhere:
+            live.take(self._recover(live.folder))
 
     def _recover(self, folder: Path) -> _Live:
-        """Replay a session's journal (after a restart)."""
+        """Replay a session's journal (after a restart, an eviction, or another process's
+        requests). The caller holds the session's file lock."""
+        t0 = time.perf_counter()
         live = self._build(json.loads((folder / "open.json").read_text()))
         closed = folder / "closed.json"
         if closed.is_file():
@@ -322,6 +477,9 @@ class FieldSessions:
             else:
                 self._apply_observe(live, entry)
                 live.pending_inputs = None
+        live.journal_size = kept
+        self.counts["rebuilt"] += 1
+        self.rebuild_seconds += time.perf_counter() - t0
         return live
 
     def _append(self, live: _Live, entry: dict[str, Any]) -> None:
@@ -332,6 +490,7 @@ class FieldSessions:
                 f.write(json.dumps(entry) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
+                live.journal_size = f.tell()
         except OSError as err:
             with self._lock:
                 self._live.pop(live.record["session_id"], None)
@@ -351,9 +510,8 @@ class FieldSessions:
         same decision (a retry after a lost answer). ``wait=False``: raise
         :class:`SessionBusy` instead of waiting for another request on this session.
         """
-        live = self._get(session_id)
         p, g = _finite("pose", pose, 3), _finite("target", target, 2)
-        with _holding(live.lock, wait):
+        with self._session(session_id, wait) as live:
             self._check_open(live)
             pending = live.session.pending
             if pending is not None and live.pending_inputs == (p, g):
@@ -362,6 +520,8 @@ class FieldSessions:
                 d = live.session.act(p, g, target_index)
             except SessionError as err:
                 raise FieldError(409 if "not observed yet" in str(err) else 422, str(err)) from None
+            self.counts["plans"] += 1
+            self.plan_seconds += d.plan_seconds
             self._append(live, {"op": "act", "pose": p, "target": g, "index": target_index})
             live.pending_inputs = (p, g)
             return self._decision(live, d)
@@ -396,8 +556,7 @@ class FieldSessions:
         With ``step`` of an action already observed, answers its recorded row (a retry).
         ``wait``: as :meth:`act`.
         """
-        live = self._get(session_id)
-        with _holding(live.lock, wait):
+        with self._session(session_id, wait) as live:
             self._check_open(live)
             if step is not None and 0 <= step < live.session.n_steps:
                 return self._row(live, live.session.steps().iloc[step].to_dict())
@@ -482,8 +641,7 @@ class FieldSessions:
 
     def describe(self, session_id: str) -> dict[str, Any]:
         """The session's record, its step count, pending action and close report."""
-        live = self._get(session_id)
-        with live.lock:
+        with self._session(session_id) as live:
             pending = live.session.pending
             return {
                 **live.record,
@@ -494,12 +652,12 @@ class FieldSessions:
 
     def steps(self, session_id: str):
         """The session's log (a DataFrame, :meth:`AdaptationSession.steps`)."""
-        return self._get(session_id).session.steps()
+        with self._session(session_id) as live:
+            return live.session.steps()
 
     def close(self, session_id: str) -> dict[str, Any]:
         """Validate the session's experience and ingest it into the archive; idempotent."""
-        live = self._get(session_id)
-        with live.lock:
+        with self._session(session_id) as live:
             if live.closed is not None:
                 return live.closed
             if live.session.pending is not None:
@@ -508,39 +666,165 @@ class FieldSessions:
                     f"action {live.session.pending.step} is not observed yet: observe it (or "
                     "report it lost with outcome null) before closing",
                 )
-            s, r = self.settings, live.record
-            frame = episode_experience(
-                live.session.steps(),
-                r["robot_id"],
-                r["session_id"],
-                f"field-{r['session_id']}",
-                s.repertoire_id,
-                s.action_duration,
+            return self._archive(live, {})
+
+    def _archive(self, live: _Live, extra: dict[str, Any]) -> dict[str, Any]:
+        """Ingest ``live``'s observed steps and write its ``closed.json`` (``extra`` added)."""
+        s, r = self.settings, live.record
+        frame = episode_experience(
+            live.session.steps(),
+            r["robot_id"],
+            r["session_id"],
+            f"field-{r['session_id']}",
+            s.repertoire_id,
+            s.action_duration,
+        )
+        report = {"session_id": r["session_id"], "n_steps": live.session.n_steps}
+        if len(frame):
+            archive = ExperienceArchive(
+                s.archive_root, s.repertoire_id, self.context.K, bounds=s.bounds
             )
-            report = {"session_id": r["session_id"], "n_steps": live.session.n_steps}
-            if len(frame):
-                archive = ExperienceArchive(
-                    s.archive_root, s.repertoire_id, self.context.K, bounds=s.bounds
-                )
-                try:
-                    ingest = archive.append(frame, f"field-{r['session_id']}")
-                except ArchiveValidationError as err:
-                    raise FieldError(422, f"the archive rejected the experience: {err}") from None
-                report |= {
-                    "experience_id": r["session_id"],
-                    "archived": ingest.n_added == 1 or ingest.n_skipped == 1,
-                    "rows_written": ingest.n_rows_written,
-                }
-            else:
-                report |= {"experience_id": None, "archived": False, "rows_written": 0}
-            _write_atomic(self.root / r["session_id"] / "closed.json", json.dumps(report))
-            live.closed = report
-            return report
+            try:
+                ingest = archive.append(frame, f"field-{r['session_id']}")
+            except ArchiveValidationError as err:
+                raise FieldError(422, f"the archive rejected the experience: {err}") from None
+            report |= {
+                "experience_id": r["session_id"],
+                "archived": ingest.n_added == 1 or ingest.n_skipped == 1,
+                "rows_written": ingest.n_rows_written,
+            }
+        else:
+            report |= {"experience_id": None, "archived": False, "rows_written": 0}
+        report |= extra
+        _write_atomic(live.folder / "closed.json", json.dumps(report))
+        live.closed = report
+        self.counts["archived"] += bool(report["archived"])
+        with self._lock:  # the first to leave memory (a retried close can rebuild it)
+            if r["session_id"] in self._live:
+                self._live.move_to_end(r["session_id"], last=False)
+        return report
 
     def open_sessions(self) -> list[str]:
         """Ids of sessions not closed (in memory or journaled)."""
-        ids = []
-        for folder in sorted(self.root.iterdir()):
-            if (folder / "open.json").is_file() and not (folder / "closed.json").is_file():
-                ids.append(folder.name)
-        return ids
+        return open_session_ids(self.settings.state_dir)
+
+    # -- memory and expiry ------------------------------------------------------------------
+
+    def evict_idle(self) -> int:
+        """Drop from memory the sessions idle for ``evict_after`` seconds; how many."""
+        cutoff = self._clock() - self.settings.evict_after
+        with self._lock:
+            idle = [
+                sid
+                for sid, live in self._live.items()
+                if live.last_used <= cutoff and not live.lock.locked()
+            ]
+            for sid in idle:
+                del self._live[sid]
+            self.counts["evicted"] += len(idle)
+        return len(idle)
+
+    def expire_idle(self) -> list[dict[str, Any]]:
+        """Close every open session without a request for ``expire_after`` seconds (the rule
+        in the module's docstring); their close reports."""
+        limit = self.settings.expire_after
+        if math.isinf(limit):
+            return []
+        reports = []
+        for sid in self.open_sessions():
+            folder = self.root / sid
+            if self._wall() - last_activity(folder) < limit:
+                continue
+            try:
+                report = self._drop_unobserved(sid, limit)
+                if report is not None:
+                    self.counts["expired"] += 1
+                    reports.append(report)
+                    continue
+                with self._session(sid, wait=False) as live:
+                    idle = self._wall() - last_activity(folder)
+                    if live.closed is not None or idle < limit:
+                        continue  # closed or used meanwhile
+                    pending = live.session.pending
+                    extra = {
+                        "expired": True,
+                        "idle_seconds": round(idle, 3),
+                        "pending_dropped": None if pending is None else pending.step,
+                    }
+                    try:
+                        report = self._archive(live, extra)
+                    except FieldError as err:  # the archive refused it: say so, keep the journal
+                        report = {
+                            "session_id": sid,
+                            "n_steps": live.session.n_steps,
+                            "experience_id": None,
+                            "archived": False,
+                            "rows_written": 0,
+                            "refused": err.message,
+                            **extra,
+                        }
+                        _write_atomic(folder / "closed.json", json.dumps(report))
+                        live.closed = report
+            except (SessionBusy, FieldError):
+                continue  # in use right now, or gone: not idle
+            self.counts["expired"] += 1
+            reports.append(report)
+            with self._lock:
+                self._live.pop(sid, None)
+        return reports
+
+    def _drop_unobserved(self, sid: str, limit: float) -> dict[str, Any] | None:
+        """Expire a session that is not in memory and never observed an action without
+        replaying it (nothing to archive); None if it has to be replayed."""
+        with self._lock:
+            if sid in self._live:
+                return None
+        folder = self.root / sid
+        journal = folder / "journal.jsonl"
+        if journal.exists() and b'"op": "observe"' in journal.read_bytes():
+            return None
+        with _flocked(folder / "lock", wait=False):
+            idle = self._wall() - last_activity(folder)
+            if (folder / "closed.json").is_file() or idle < limit:
+                return None
+            if journal.exists() and b'"op": "observe"' in journal.read_bytes():
+                return None
+            acts = journal.read_bytes().count(b'"op": "act"') if journal.exists() else 0
+            report = {
+                "session_id": sid,
+                "n_steps": 0,
+                "experience_id": None,
+                "archived": False,
+                "rows_written": 0,
+                "expired": True,
+                "idle_seconds": round(idle, 3),
+                "pending_dropped": 0 if acts else None,
+            }
+            _write_atomic(folder / "closed.json", json.dumps(report))
+            return report
+
+    def sweep(self, expire: bool = True) -> dict[str, Any]:
+        """:meth:`evict_idle`, then (with ``expire``) :meth:`expire_idle`."""
+        evicted = self.evict_idle()
+        expired = self.expire_idle() if expire else []
+        return {"evicted": evicted, "expired": [r["session_id"] for r in expired]}
+
+    def stats(self) -> dict[str, Any]:
+        """This process's counters: sessions in memory, opened, evicted, rebuilt (and the
+        seconds their replays took), expired, archived, plans (and their seconds), RSS."""
+        import psutil
+
+        with self._lock:
+            live = len(self._live)
+        return {
+            "pid": os.getpid(),
+            "live": live,
+            **self.counts,
+            "rebuild_seconds": self.rebuild_seconds,
+            "plan_seconds": self.plan_seconds,
+            "rss_bytes": psutil.Process().memory_info().rss,
+        }
+
+    def info(self) -> dict[str, Any]:
+        """What the service says about itself: repertoire and its size."""
+        return {"repertoire_id": self.settings.repertoire_id, "n_policies": self.context.K}

@@ -10,6 +10,7 @@ This module imports the simulator; :mod:`clusterte.field` does not.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import pandas as pd
 
@@ -27,11 +28,13 @@ def run_field_robot(
     model: int | str = "current",
     close: bool = True,
     action_seconds: float = 0.0,
+    on_step: Callable[[dict], None] | None = None,
 ) -> tuple[pd.DataFrame, dict]:
     """Run ``job``'s robot over the service: open a session, drive the episode, close it.
 
     ``action_seconds`` paces the robot like a real one: after each observed action it waits
-    that long (a real action takes seconds, the simulated one milliseconds).
+    that long (a real action takes seconds, the simulated one milliseconds). ``on_step(row)``
+    is called after each observed action (before the pause).
 
     Returns
     -------
@@ -45,8 +48,14 @@ def run_field_robot(
         job.robot_id, job.method, repertoire_id, model=model, seed=job.seed, replicate=job.replicate
     )
     with deployed_robot(job) as (world, task, measure):
-        pace = (lambda row: time.sleep(action_seconds)) if action_seconds > 0 else None
-        steps = drive_episode(world, session, task, on_step=pace, measure=measure)
+
+        def after(row: dict) -> None:
+            if on_step is not None:
+                on_step(row)
+            if action_seconds > 0:
+                time.sleep(action_seconds)
+
+        steps = drive_episode(world, session, task, on_step=after, measure=measure)
     record = dict(session.record)
     if close:
         record["closed"] = session.close()
