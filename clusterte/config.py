@@ -170,11 +170,30 @@ class FleetConfig(_Section):
     # `wave_agent` (a fleet method) on the model re-clustered after the wave before.
     waves: int = Field(1, ge=1, le=100)
     wave_agent: FleetMethod = "proposed"
+    # Exactly this many fleet robots in each situation of the world (name -> count, summing to
+    # n_robots; a situation left out gets none), in a seeded order
+    # (clusterte.fleet_counts.assign_situations). None: each robot's situation is drawn from
+    # the world's weights (clusterte.fleet.draw_situations).
+    robots_per_situation: dict[str, int] | None = None
 
     @model_validator(mode="after")
     def _waves(self) -> FleetConfig:
         if self.waves > self.n_robots:
             raise ValueError(f"fleet.waves ({self.waves}) exceeds fleet.n_robots ({self.n_robots})")
+        return self
+
+    @model_validator(mode="after")
+    def _counts(self) -> FleetConfig:
+        counts = self.robots_per_situation
+        if counts is None:
+            return self
+        if any(n < 0 for n in counts.values()):
+            raise ValueError(f"fleet.robots_per_situation: a count is negative ({counts})")
+        if sum(counts.values()) != self.n_robots:
+            raise ValueError(
+                f"fleet.robots_per_situation sums to {sum(counts.values())}, "
+                f"fleet.n_robots is {self.n_robots}"
+            )
         return self
 
 
@@ -280,9 +299,19 @@ class EvaluationConfig(_Section):
         return tuple(tuple(p.split(":", 1)) for p in self.primary)  # type: ignore[misc]
 
 
+#: Optional keys added after results were keyed on their configs: hashed only when set
+#: (:meth:`ExperimentConfig.section_hash`), so a config without them keeps every stage key.
+KEYED_WHEN_SET = (("deployment_seed",), ("fleet", "robots_per_situation"))
+
+
 class ExperimentConfig(_Section):
     name: str
+    # The design-time stages (repertoire, simulated conditions, basis) draw from `seed`; the
+    # deployment stages (fleet, re-clustering, evaluation) from `deployment_seed`, or `seed`
+    # when it is not set (deployment_stage_seed). A robustness draw shares its base config's
+    # design-time stages and has a deployment seed of its own.
     seed: int = 0
+    deployment_seed: int | None = Field(None, ge=0)
     workers: int = Field(2, ge=1, le=256)
     sim: SimConfig = SimConfig()
     reality: RealityConfig = RealityConfig()
@@ -311,6 +340,13 @@ class ExperimentConfig(_Section):
                 raise ValueError(f"{where} {method}: set clustering.subclusters.enabled")
         return self
 
+    @property
+    def deployment_stage_seed(self) -> int:
+        """The seed of the deployment stages: the fleet's situations and robots (targets,
+        planners, physics), the re-clustering, and the evaluation's test cases, targets, planner
+        seeds, test robots and bootstrap. ``deployment_seed``, or ``seed`` when unset."""
+        return self.seed if self.deployment_seed is None else self.deployment_seed
+
     def stage_dir(self, stage: str, *parts: str) -> Path:
         """``<output_dir>/<stage>/<parts...>``: where a stage writes its artifacts."""
         return Path(self.output_dir).joinpath(stage, *parts)
@@ -330,8 +366,19 @@ class ExperimentConfig(_Section):
         return load_condition_list(self.resolve(self.evaluation.novel))
 
     def section_hash(self, *sections: str) -> str:
-        """Content hash of some sections (and the condition files they point to)."""
+        """Content hash of some sections (and the condition files they point to).
+
+        A key of :data:`KEYED_WHEN_SET` left at None is hashed as absent: a config that does not
+        set it hashes as it did before the key existed.
+        """
         data = {s: self.model_dump(mode="json")[s] for s in sections}
+        for section, *key in KEYED_WHEN_SET:
+            if section not in data:
+                continue
+            if not key and data[section] is None:
+                del data[section]
+            elif key and isinstance(data[section], dict) and data[section].get(key[0]) is None:
+                data[section].pop(key[0], None)
         for s, key in (("conditions", "distribution"), ("fleet", "world"), ("evaluation", "novel")):
             if s in sections and data[s].get(key):
                 path = self.resolve(data[s][key])
@@ -349,8 +396,14 @@ def load_config(path: str | Path) -> ExperimentConfig:
     except ValidationError as err:
         raise ConfigFileError(format_validation_error(path, err)) from None
     cfg.evaluation_distribution()
-    cfg.world_distribution()
+    world = cfg.world_distribution()
     cfg.novel_conditions()
+    unknown = sorted(set(cfg.fleet.robots_per_situation or {}) - set(world.names))
+    if unknown:
+        raise ConfigFileError(
+            f"{path}: fleet.robots_per_situation names {', '.join(unknown)}, not situations of "
+            f"the fleet's world ({', '.join(world.names)})"
+        )
     return cfg
 
 
@@ -379,10 +432,12 @@ class RobustnessConfig(_Section):
 
     ``base`` is an experiment config (relative to this file): its design-time stages
     (repertoire, simulated conditions, basis) are shared by every draw, and every section the
-    draws do not change. Each draw replaces the fleet's world, ``reality.systematic`` and
-    ``fleet.n_robots`` (:func:`clusterte.robustness.draw_deployment`, seeded by ``seed`` and
-    the draw's index); ``fleet`` and ``evaluation`` here override the base's keys for every
-    draw. ``comparisons`` ("a:b") are each draw's primary family and what is pooled.
+    draws do not change. Each draw replaces the fleet's world, ``reality.systematic``,
+    ``fleet.n_robots`` and ``fleet.robots_per_situation`` (each situation's count) and sets a
+    ``deployment_seed`` of its own (:func:`clusterte.robustness.draw_deployment`, seeded by
+    ``seed`` and the draw's index; the base's ``seed`` stays, for the design-time stages);
+    ``fleet`` and ``evaluation`` here override the base's keys for every draw. ``comparisons``
+    ("a:b") are each draw's primary family and what is pooled (Holm over them).
     """
 
     name: str

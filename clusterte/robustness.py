@@ -4,10 +4,16 @@ the random-effects pooling of per-draw comparisons.
 A *draw* is one deployment: a fleet world of situations composed at random from the damage,
 terrain and load families of :class:`~clusterte.sim.conditions.ConditionSpec` (singles and
 compounds, with jitter), a systematic reality gap (each factor's offset from the design a drawn
-multiple of a reference gap's), and a number of robots per situation. Every draw shares the
-design-time stages (repertoire, simulated conditions, basis); each runs its own fleet,
-re-clustering and evaluation. Pooling: DerSimonian-Laird random effects over the draws' paired
-mean differences (:func:`random_effects`).
+multiple of a reference gap's), a number of robots in each situation (drawn per situation, so
+fleet density varies within a world) and a deployment seed of its own (issue #30). Every draw
+shares the design-time stages (repertoire, simulated conditions, basis, all seeded by the base
+config's ``seed``); each runs its own fleet, re-clustering and evaluation, seeded by its
+deployment seed: no two draws share test cases, targets, planner seeds or robots.
+
+Pooling: DerSimonian-Laird random effects over the draws' paired mean differences
+(:func:`random_effects`), Holm over the declared family; gap closure ``(rte - method) /
+(rte - oracle)`` with Fieller intervals, per draw (:func:`draw_gap_closure`) and pooled
+(:func:`pooled_gap_closure`).
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+import pandas as pd
+from scipy import optimize, stats
 
+from clusterte.report import holm, main_fraction
 from clusterte.sim.conditions import ConditionDistribution, Jitter, Payload, WeightedCondition
 from clusterte.sim.conditions import ConditionSpec as Spec
 from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
@@ -26,12 +34,19 @@ from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
 __all__ = [
     "stable_gap",
     "DAMAGES",
+    "ClosureData",
     "Deployment",
     "DrawRanges",
+    "GapClosure",
     "PooledEffect",
+    "closure_data",
+    "deployment_seed",
     "draw_deployment",
+    "draw_gap_closure",
     "draw_reality",
     "draw_world",
+    "fieller_interval",
+    "pooled_gap_closure",
     "random_effects",
 ]
 
@@ -40,6 +55,8 @@ DAMAGES = ("missing", "blocked", "shortened", "weak_motors")
 #: The environment families a compound adds to a damage.
 ENVIRONMENTS = ("ice", "payload")
 N_LEGS = 6
+#: The spawn key of the draws' deployment seeds (:func:`deployment_seed`).
+DEPLOYMENT_SEEDS = 30
 
 
 @dataclass(frozen=True)
@@ -58,7 +75,7 @@ class DrawRanges:
     factor_spread : float
         ``u`` is uniform in ``[1 - factor_spread, 1 + factor_spread]``, one per factor.
     robots_per_situation : tuple of int
-        The fleet sizes a draw chooses from (robots per situation).
+        The robot counts a situation of a draw chooses from (each situation its own).
     """
 
     n_situations: int = 8
@@ -89,32 +106,59 @@ class Deployment:
     ----------
     index : int
     world : ConditionDistribution
-        The fleet's hidden situations (equal weights).
+        The fleet's hidden situations (equal weights: the test cases' distribution).
     systematic : dict
         The reality gap's systematic factors (``reality.systematic`` of a config).
     gap_scale : float
         Its severity ``g``.
-    robots_per_situation : int
+    robots_by_situation : tuple of int, one per situation of ``world`` (in its order)
+        Fleet robots in each situation (``fleet.robots_per_situation`` of the draw's config).
+    seed : int
+        The draw's deployment seed (``deployment_seed`` of its config, :func:`deployment_seed`).
     """
 
     index: int
     world: ConditionDistribution
     systematic: dict[str, float]
     gap_scale: float
-    robots_per_situation: int
+    robots_by_situation: tuple[int, ...]
+    seed: int
+
+    def __post_init__(self):
+        if len(self.robots_by_situation) != len(self.world.conditions):
+            raise ValueError(
+                f"{len(self.robots_by_situation)} robot counts for "
+                f"{len(self.world.conditions)} situations"
+            )
 
     @property
     def n_robots(self) -> int:
-        return self.robots_per_situation * len(self.world.conditions)
+        return int(sum(self.robots_by_situation))
+
+    @property
+    def robots_per_situation(self) -> float:
+        """The mean over the world's situations."""
+        return self.n_robots / len(self.world.conditions)
+
+    def situation_counts(self) -> dict[str, int]:
+        """Situation name -> its fleet robots."""
+        return {
+            c.spec.name: int(n)
+            for c, n in zip(self.world.conditions, self.robots_by_situation, strict=True)
+        }
 
     def to_json(self) -> dict:
+        """The draw's spec; ``robots_per_situation`` is the mean (a number, as the plots read
+        it), ``robots_by_situation`` each situation's count (the order of ``situations``)."""
         return {
             "index": self.index,
+            "seed": self.seed,
             "situations": [c.spec.name for c in self.world.conditions],
             "world": self.world.model_dump(mode="json", exclude_defaults=True),
             "systematic": dict(self.systematic),
             "gap_scale": self.gap_scale,
-            "robots_per_situation": self.robots_per_situation,
+            "robots_per_situation": round(self.robots_per_situation, 3),
+            "robots_by_situation": [int(n) for n in self.robots_by_situation],
             "n_robots": self.n_robots,
         }
 
@@ -260,6 +304,18 @@ def stable_gap(systematic: Mapping[str, float], design: SimSettings) -> dict[str
     return out
 
 
+def deployment_seed(seed: int, index: int) -> int:
+    """The deployment seed of draw ``index`` of the family seeded by ``seed``.
+
+    ``numpy.random.SeedSequence(seed, spawn_key=(DEPLOYMENT_SEEDS, index))``'s first 31 bits:
+    distinct from the generator that draws the deployment itself (``[seed, 23, index]``),
+    independent between draws, and small enough for every derived seed
+    (:mod:`clusterte.seeding`) to stay an int64.
+    """
+    sequence = np.random.SeedSequence(int(seed), spawn_key=(DEPLOYMENT_SEEDS, int(index)))
+    return int(sequence.generate_state(1, dtype=np.uint32)[0] >> 1)
+
+
 def draw_deployment(
     seed: int,
     index: int,
@@ -267,16 +323,19 @@ def draw_deployment(
     reference_gap: Mapping[str, float],
     design: SimSettings,
 ) -> Deployment:
-    """Draw ``index`` of the family seeded by ``seed`` (independent of every other draw); its
-    gap is capped where the ``design`` simulator is stable (:func:`stable_gap`)."""
+    """Draw ``index`` of the family seeded by ``seed`` (independent of every other draw): its
+    world, gap (capped where the ``design`` simulator is stable, :func:`stable_gap`), each
+    situation's robot count (from ``ranges.robots_per_situation``, one per situation) and
+    deployment seed (:func:`deployment_seed`)."""
     rng = np.random.default_rng([seed, 23, index])
     world = draw_world(rng, ranges)
     lo, hi = ranges.gap_scale
     g = round(float(rng.uniform(lo, hi)), 3)
     systematic = draw_reality(rng, reference_gap, g, ranges.factor_spread)
     systematic = stable_gap(systematic, design)
-    rps = int(ranges.robots_per_situation[int(rng.integers(len(ranges.robots_per_situation)))])
-    return Deployment(index, world, systematic, g, rps)
+    sizes = np.asarray(ranges.robots_per_situation, int)
+    counts = tuple(int(n) for n in rng.choice(sizes, size=len(world.conditions)))
+    return Deployment(index, world, systematic, g, counts, deployment_seed(seed, index))
 
 
 @dataclass(frozen=True)
@@ -382,7 +441,9 @@ def draw_config(
     base: Mapping, deployment: Deployment, name: str, fleet: Mapping, evaluation: Mapping
 ) -> dict:
     """The experiment config (YAML data) of one draw: ``base`` with the draw's world file
-    (``conditions/world.yaml`` beside it), systematic gap and fleet size, and the overrides.
+    (``conditions/world.yaml`` beside it), systematic gap, fleet (each situation's robots),
+    deployment seed, and the overrides. ``seed`` stays the base's: the design-time stages
+    are the base config's.
 
     Parameters
     ----------
@@ -400,6 +461,7 @@ def draw_config(
     """
     data = {k: v for k, v in dict(base).items() if k != "source"}
     data["name"] = name
+    data["deployment_seed"] = deployment.seed
     reality = dict(data.get("reality") or {})
     reality["systematic"] = dict(deployment.systematic)
     data["reality"] = reality
@@ -408,6 +470,7 @@ def draw_config(
         **dict(fleet),
         "world": "conditions/world.yaml",
         "n_robots": deployment.n_robots,
+        "robots_per_situation": deployment.situation_counts(),
     }
     data["evaluation"] = {**dict(data.get("evaluation") or {}), **dict(evaluation)}
     return data
@@ -423,10 +486,291 @@ def _paired(test: Mapping | None) -> tuple[float, float] | None:
     return float(test["mean_difference"]), max(float(sd) ** 2 / n, 1e-12)
 
 
+@dataclass(frozen=True)
+class ClosureData:
+    """One draw's paired evidence on a method's gap closure: the mean differences of the method
+    and of the oracle from rte over the cases where all three ran, and their (co)variances.
+
+    The two means share rte's per-case values, so they are correlated: their covariance enters
+    every interval of a closure (:func:`fieller_interval`).
+
+    Attributes
+    ----------
+    method_difference : float
+        Mean over the cases of ``method - rte`` (actions per target).
+    oracle_difference : float
+        Mean over the same cases of ``oracle - rte``.
+    var_method, var_oracle, covariance : float
+        Sampling variances of the two means and their covariance (the cases' sample
+        covariance, ddof 1, divided by ``n_cases``).
+    n_cases : int
+        Paired cases (>= 2).
+    """
+
+    method_difference: float
+    oracle_difference: float
+    var_method: float
+    var_oracle: float
+    covariance: float
+    n_cases: int
+
+    @classmethod
+    def from_differences(cls, method: np.ndarray, oracle: np.ndarray) -> ClosureData:
+        """From per-case differences.
+
+        Parameters
+        ----------
+        method, oracle : array of shape (n,)
+            ``method - rte`` and ``oracle - rte`` per case (same cases, n >= 2, finite).
+        """
+        d = np.column_stack([np.asarray(method, float), np.asarray(oracle, float)])
+        n = d.shape[0]
+        if n < 2 or not np.all(np.isfinite(d)):
+            raise ValueError("need at least 2 cases with finite differences")
+        cov = np.cov(d, rowvar=False, ddof=1) / n
+        m, o = d.mean(axis=0)
+        return cls(float(m), float(o), float(cov[0, 0]), float(cov[1, 1]), float(cov[0, 1]), n)
+
+    def combination(self, theta: float) -> tuple[float, float]:
+        """``L(theta) = method_difference - theta * oracle_difference`` and its sampling
+        variance ``var_method - 2 theta covariance + theta**2 var_oracle``: zero in expectation
+        exactly when ``theta`` is the true gap closure."""
+        value = self.method_difference - theta * self.oracle_difference
+        var = self.var_method - 2.0 * theta * self.covariance + theta**2 * self.var_oracle
+        return float(value), float(max(var, 0.0))
+
+
+def closure_data(
+    cases: pd.DataFrame,
+    method: str,
+    reference: str = "rte",
+    oracle: str = "oracle",
+    test_set: str = "seen",
+) -> ClosureData | None:
+    """One draw's :class:`ClosureData` of ``method`` from its case rows.
+
+    Parameters
+    ----------
+    cases : DataFrame
+        The draw's ``cases_metrics.parquet`` (:func:`clusterte.report.case_metrics`: one row
+        per test set, method, case and fleet fraction, planner replicates averaged): ``method,
+        case, test_set, fleet_fraction, actions_per_target``. The largest fleet fraction only.
+    method, reference, oracle : str
+    test_set : str, default="seen"
+
+    Returns
+    -------
+    ClosureData or None
+        None if a method is missing or fewer than 2 cases have all three values.
+    """
+    rows = main_fraction(cases[cases["test_set"] == test_set])
+    if rows.empty:
+        return None
+    wide = rows.pivot(index="case", columns="method", values="actions_per_target")
+    if any(m not in wide.columns for m in (method, reference, oracle)):
+        return None
+    paired = wide[[method, reference, oracle]].astype(float).dropna()
+    if len(paired) < 2:
+        return None
+    return ClosureData.from_differences(
+        (paired[method] - paired[reference]).to_numpy(),
+        (paired[oracle] - paired[reference]).to_numpy(),
+    )
+
+
+def fieller_interval(
+    numerator: float,
+    denominator: float,
+    var_numerator: float,
+    var_denominator: float,
+    covariance: float,
+    quantile: float,
+) -> tuple[float, float] | None:
+    """Fieller's interval of a ratio of two correlated means, ``theta = E[a] / E[b]``.
+
+    The set of ``theta`` that a t test of ``a - theta b`` does not reject: ``(a - theta b)**2
+    <= q**2 (v_aa - 2 theta v_ab + theta**2 v_bb)``, a quadratic in ``theta``. It is an interval
+    exactly when the denominator differs from 0 at that level (``b**2 > q**2 v_bb``); else it
+    is unbounded (the whole line, or the line without an interval).
+
+    Parameters
+    ----------
+    numerator, denominator : float
+        The estimates ``a`` and ``b``.
+    var_numerator, var_denominator, covariance : float
+        Their sampling variances and covariance.
+    quantile : float
+        ``q``: e.g. Student's t at 0.975 with the cases' degrees of freedom.
+
+    Returns
+    -------
+    (float, float) or None
+        None when the set is unbounded.
+    """
+    q2 = quantile**2
+    a2 = denominator**2 - q2 * var_denominator
+    if a2 <= 0:
+        return None
+    b = numerator * denominator - q2 * covariance
+    c = numerator**2 - q2 * var_numerator
+    root = math.sqrt(max(b * b - a2 * c, 0.0))
+    return ((b - root) / a2, (b + root) / a2)
+
+
+@dataclass(frozen=True)
+class GapClosure:
+    """A gap closure ``(rte - method) / (rte - oracle)`` and its 95 % Fieller interval.
+
+    Attributes
+    ----------
+    estimate : float or None
+        None without a positive control (the oracle not below rte).
+    ci : (float, float) or None
+        None when the interval is unbounded (the control does not differ from 0 at the
+        level) or there is no estimate.
+    n : int
+        Cases (one draw) or draws (pooled).
+    """
+
+    estimate: float | None
+    ci: tuple[float, float] | None
+    n: int
+
+    def to_json(self) -> dict:
+        return {
+            "gap_closure": self.estimate,
+            "gap_closure_ci": None if self.ci is None else [float(v) for v in self.ci],
+        }
+
+
+def draw_gap_closure(data: ClosureData | None, level: float = 0.95) -> GapClosure:
+    """One draw's gap closure ``(method - rte) / (oracle - rte)`` over its paired cases and its
+    Fieller interval (:func:`fieller_interval`; Student's t with ``n_cases - 1`` df, the
+    numerator's and denominator's covariance from the per-case differences).
+
+    Returns
+    -------
+    GapClosure
+        No estimate without data or a positive control (``oracle_difference >= 0``); no
+        interval when the control is not significant at ``level`` (the set is unbounded).
+    """
+    if data is None:
+        return GapClosure(None, None, 0)
+    if data.oracle_difference >= 0:
+        return GapClosure(None, None, data.n_cases)
+    quantile = float(stats.t.ppf(0.5 + level / 2, data.n_cases - 1))
+    ci = fieller_interval(
+        data.method_difference,
+        data.oracle_difference,
+        data.var_method,
+        data.var_oracle,
+        data.covariance,
+        quantile,
+    )
+    return GapClosure(data.method_difference / data.oracle_difference, ci, data.n_cases)
+
+
+def _pooled_combination(draws: Sequence[ClosureData], theta: float) -> PooledEffect:
+    """Random effects (Hartung-Knapp) over the draws' ``L_k(theta)``."""
+    values, variances = zip(*(d.combination(theta) for d in draws), strict=True)
+    return random_effects(values, [max(v, 1e-12) for v in variances])
+
+
+def _bracket_root(f, x0: float, step: float = 1.0, doublings: int = 60) -> float | None:
+    """A root of ``f`` near ``x0``: widen ``[x0 - s, x0 + s]`` until ``f`` changes sign."""
+    f0 = f(x0)
+    if f0 == 0:
+        return x0
+    for _ in range(doublings):
+        for x in (x0 - step, x0 + step):
+            if f(x) * f0 < 0:
+                lo, hi = sorted((x0, x))
+                return float(optimize.brentq(f, lo, hi, xtol=1e-12))
+        step *= 2.0
+    return None
+
+
+def _set_edge(
+    f, inside: float, direction: float, grid: int = 64, doublings: int = 60
+) -> float | None:
+    """The edge of ``{x : f(x) <= 0}`` from ``inside`` (``f(inside) < 0``) towards
+    ``direction``: the first sign change on a grid up to a point outside, refined by Brent."""
+    step = max(1.0, abs(inside))
+    for _ in range(doublings):
+        far = inside + direction * step
+        if f(far) > 0:
+            xs = np.linspace(inside, far, grid + 1)
+            for a, b in zip(xs[:-1], xs[1:], strict=True):
+                if f(b) > 0:
+                    return float(optimize.brentq(f, min(a, b), max(a, b), xtol=1e-12))
+        step *= 2.0
+    return None
+
+
+def pooled_gap_closure(draws: Sequence[ClosureData | None], level: float = 0.95) -> GapClosure:
+    """The gap closure pooled over draws, by Fieller's method on random effects.
+
+    For a closure ``theta`` each draw's linear combination ``L_k(theta) = dm_k - theta do_k``
+    (``dm``: method - rte, ``do``: oracle - rte; variance from the draw's covariance,
+    :meth:`ClosureData.combination`) is zero in expectation at the true closure. Pooling
+    ``L_k(theta)`` by random effects (:func:`random_effects`, DerSimonian-Laird tau², Hartung-
+    Knapp standard error) gives ``L(theta)`` and ``se(theta)``; the estimate is the root of
+    ``L``, the interval the Fieller set ``{theta : |L(theta)| / se(theta) <= q}`` (``q``:
+    Student's t at ``level`` with ``k - 1`` df, the normal quantile for one draw): the piece
+    that holds the estimate, found by bracketing outward from it. As ``theta`` grows the
+    statistic tends to the pooled control's ``|do| / se``, so the set is bounded only when the
+    pooled control (oracle - rte) is significant at ``level``; otherwise no interval (None:
+    unbounded).
+
+    Parameters
+    ----------
+    draws : sequence of ClosureData or None
+        One per draw (None: the draw has no paired cases; left out).
+    level : float, default=0.95
+
+    Returns
+    -------
+    GapClosure
+        ``n``: draws pooled. No estimate without a pooled positive control (oracle not below
+        rte).
+    """
+    data = [d for d in draws if d is not None]
+    k = len(data)
+    if k == 0:
+        return GapClosure(None, None, 0)
+    control = random_effects(
+        [d.oracle_difference for d in data], [max(d.var_oracle, 1e-12) for d in data]
+    )
+    if control.estimate >= 0:
+        return GapClosure(None, None, k)
+    method = random_effects(
+        [d.method_difference for d in data], [max(d.var_method, 1e-12) for d in data]
+    )
+    estimate = _bracket_root(
+        lambda t: _pooled_combination(data, t).estimate, method.estimate / control.estimate
+    )
+    if estimate is None:
+        return GapClosure(None, None, k)
+    q = float(stats.t.ppf(0.5 + level / 2, k - 1) if k > 1 else stats.norm.ppf(0.5 + level / 2))
+    if abs(control.estimate) / control.se <= q:
+        return GapClosure(estimate, None, k)
+
+    def outside(theta: float) -> float:
+        pooled = _pooled_combination(data, theta)
+        return abs(pooled.estimate) / pooled.se - q
+
+    lo, hi = _set_edge(outside, estimate, -1.0), _set_edge(outside, estimate, 1.0)
+    return GapClosure(estimate, None if lo is None or hi is None else (lo, hi), k)
+
+
 def pool_draws(
-    draws: Sequence[Mapping], pairs: Sequence[tuple[str, str]], test_set: str = "seen"
+    draws: Sequence[Mapping],
+    pairs: Sequence[tuple[str, str]],
+    test_set: str = "seen",
+    closures: Sequence[Mapping[str, ClosureData | None]] | None = None,
 ) -> dict:
-    """Per comparison ``a_vs_b``: the random-effects estimate over the draws and the gap closure.
+    """Per comparison ``a_vs_b``: the random-effects estimate over the draws, its Holm-adjusted
+    p over the family ``pairs``, and for ``a_vs_rte`` the gap closure with its interval.
 
     Parameters
     ----------
@@ -434,14 +778,23 @@ def pool_draws(
         Each draw's evaluation summary (``summary.json``), whose ``primary[test_set]`` holds
         the paired tests of ``pairs`` (actions per target, ``a - b``).
     pairs : sequence of (str, str)
-        Must include ``("oracle", "rte")``.
+        The declared family (the robustness config's ``comparisons``); must include
+        ``("oracle", "rte")``.
     test_set : str, default="seen"
+    closures : sequence of mapping method -> ClosureData or None, optional
+        Per draw (the order of ``draws``), each method's paired cases (:func:`closure_data`).
+        Given: the gap closures are Fieller's, per draw (:func:`draw_gap_closure`) and pooled
+        (:func:`pooled_gap_closure`). Not given: the pooled closure is the ratio of the two
+        pooled estimates, without an interval.
 
     Returns
     -------
     dict
         ``{"a_vs_b": {**PooledEffect.to_json(), "per_draw": [estimate or None, ...],
-        "gap_closure": pooled (rte - a) / (rte - oracle) for "a_vs_rte", else None}}``.
+        "p_holm": Holm over the comparisons with an estimate, "gap_closure": float or None,
+        "gap_closure_ci": [lo, hi] or None (unbounded, or no closure)}}``; with ``closures``
+        each ``a_vs_rte`` also has ``per_draw_gap_closure`` and ``per_draw_gap_closure_ci``.
+        ``oracle_vs_rte`` closes its own gap: 1 (interval [1, 1]) with a positive control.
     """
     out: dict = {}
     for a, b in pairs:
@@ -452,11 +805,27 @@ def pool_draws(
         if ok:
             entry |= random_effects([p[0] for p in ok], [p[1] for p in ok]).to_json()
         out[name] = entry
+    names = [f"{a}_vs_{b}" for a, b in pairs]
+    for name, p in zip(names, holm([out[n].get("p_value") for n in names]), strict=True):
+        out[name]["p_holm"] = p
     control = out.get("oracle_vs_rte", {}).get("estimate")
-    for name, entry in out.items():
-        a, _, b = name.partition("_vs_")
-        closes = b == "rte" and control is not None and control < 0 and "estimate" in entry
-        entry["gap_closure"] = entry["estimate"] / control if closes else None
+    has_control = control is not None and control < 0
+    for a, b in pairs:
+        entry = out[f"{a}_vs_{b}"]
+        if b != "rte" or "estimate" not in entry:
+            entry |= GapClosure(None, None, 0).to_json()
+        elif a == "oracle":
+            closes = GapClosure(1.0, (1.0, 1.0), 0) if has_control else GapClosure(None, None, 0)
+            entry |= closes.to_json()
+        elif closures is None:
+            ratio = entry["estimate"] / control if has_control else None
+            entry |= GapClosure(ratio, None, 0).to_json()
+        else:
+            data = [c.get(a) for c in closures]
+            entry |= pooled_gap_closure(data).to_json()
+            per_draw = [draw_gap_closure(d).to_json() for d in data]
+            entry["per_draw_gap_closure"] = [g["gap_closure"] for g in per_draw]
+            entry["per_draw_gap_closure_ci"] = [g["gap_closure_ci"] for g in per_draw]
     return out
 
 

@@ -3,19 +3,22 @@
 # deployments. Each draw: a fleet world of 8 situations (the intact robot and 7 composed at
 # random from the damage, terrain and load families, singles and compounds, with jitter), a
 # systematic reality gap (every factor's offset from the design g * u times quick's, g uniform
-# in [0.4, 1.6], u in [0.5, 1.5] per factor: milder and harsher than quick's) and a fleet size
-# (robots per situation from 3 to 8), then its own fleet, re-clustering and evaluation. The
-# draws' seeds are fixed here; their specs are saved with the results
-# (outputs/robustness/<key>/draw-<k>/, summary.json "draws").
+# in [0.4, 1.6], u in [0.5, 1.5] per factor: milder and harsher than quick's), a fleet robot
+# count for each situation (3, 4, 6 or 8, drawn per situation: fleet density varies within a
+# world, and the fleet has exactly these counts) and a deployment seed of its own (issue #30:
+# its fleet robots, test cases, targets, planner seeds and jitter; the design-time stages keep
+# quick's seed), then its own fleet, re-clustering and evaluation. The draws' seeds follow
+# from `seed` here; their specs are saved with the results (outputs/robustness/<key>/draw-<k>/,
+# summary.json "draws", each with its deployment seed).
 #
 # Seen cases per draw from a power analysis of the pooled effect (not per draw): quick's paired
-# sd of proposed_sub - rte is about 1.2 actions per target, so 6 draws x 16 cases = 96 pairs
-# detect a pooled 0.35 with 80 % power without heterogeneity (paired t, alpha 0.05); each draw
+# sd of proposed_sub - rte is about 1.2 actions per target, so 12 draws x 16 cases = 192 pairs
+# detect a pooled 0.25 with 80 % power without heterogeneity (paired t, alpha 0.05); each draw
 # alone detects about 0.9, its positive control included (quick's oracle - rte: about 1).
 name: robustness
 base: quick.yaml
 seed: 2300
-draws: 6
+draws: 12
 ranges:
   n_situations: 8
   compound_fraction: 0.5

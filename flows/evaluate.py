@@ -103,7 +103,7 @@ def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: Clust
     models: dict[float, str | None] = {1.0: str(clusters.model_dir)}
     for f in cfg.evaluation.collab_fractions:
         if f < 1.0:
-            inputs = (fleet, cfg.clustering, cfg.seed, f)
+            inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, f)
             out = cfg.stage_dir("models", "fractions", task_key(fraction_model, *inputs))
             path = fraction_model(*inputs, out)
             models[f] = str(path) if path else None
@@ -123,7 +123,7 @@ def fleet_baselines(
         clusters.model_dir,
         cfg.clustering,
         tuple(cfg.rte.lengthscale_bounds),
-        cfg.seed,
+        cfg.deployment_stage_seed,
         needed,
     )
     out = cfg.stage_dir("models", "baselines", task_key(fleet_baseline_priors, *inputs))
@@ -136,7 +136,7 @@ def left_out_models(
     """Per situation of the seen cases, the cluster model fitted without its experiences."""
     out = {}
     for situation in sorted(set(cases.loc[cases["test_set"] == "seen", "condition"])):
-        inputs = (fleet, cfg.clustering, cfg.seed, situation)
+        inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, situation)
         path = left_out_model(
             *inputs, cfg.stage_dir("models", "left_out", task_key(left_out_model, *inputs))
         )
@@ -188,7 +188,9 @@ def evaluate(
     positive controls, plots and ``summary.json`` / ``results.md`` in the output directory."""
     ev = cfg.evaluation
     novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
-    cases = sample_test_cases(cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.seed)
+    cases = sample_test_cases(
+        cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.deployment_stage_seed
+    )
     methods = list(ev.methods)
     settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
     reality = cfg.reality.model()
@@ -199,7 +201,16 @@ def evaluate(
         clusters,
         cases,
         methods,
-        cfg.section_hash("seed", "sim", "conditions", "reality", "arena", "mcts", "evaluation"),
+        cfg.section_hash(
+            "seed",
+            "deployment_seed",
+            "sim",
+            "conditions",
+            "reality",
+            "arena",
+            "mcts",
+            "evaluation",
+        ),
     )
     base = Path(out_dir) if out_dir else cfg.stage_dir("evaluation", key)
     with mlflow_run(
@@ -207,7 +218,10 @@ def evaluate(
     ) as run:
         # Each case's test robot: its condition and its physics (its reality, if any).
         robot = {
-            c.case: (c.spec, robot_reality(reality, settings, cfg.seed, int(c.seed))[0])
+            c.case: (
+                c.spec,
+                robot_reality(reality, settings, cfg.deployment_stage_seed, int(c.seed))[0],
+            )
             for c in cases.itertuples()
         }
         oracles = oracle_priors(
@@ -233,7 +247,7 @@ def evaluate(
                 ev.collab_fractions,
                 ev.planner_seeds,
                 reality,
-                cfg.seed,
+                cfg.deployment_stage_seed,
                 baseline_paths,
                 left_out,
                 probes.get(robot[case.case]),
@@ -253,7 +267,7 @@ def evaluate(
             cfg.arena,
             baselines,
             ev.bootstrap,
-            cfg.seed,
+            cfg.deployment_stage_seed,
             base,
             variants,
             attribution,

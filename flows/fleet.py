@@ -13,6 +13,7 @@ from clusterte.adapt.episode import episode_summary
 from clusterte.archive import ExperienceArchive, OutcomeBounds, upload_fleet_steps
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, draw_situations, fleet_jobs
+from clusterte.fleet_counts import assign_situations
 from clusterte.methods import FLEET_METHODS
 from flows.tracking import mlflow_run
 from tasks.adapt import build_context, run_robot_batch
@@ -24,7 +25,7 @@ from tasks.artifacts import (
     FleetArtifact,
     Repertoire,
 )
-from tasks.caching import task_key
+from tasks.caching import code_hash, content_key, task_key
 from tasks.common import save_figure, write_parquet
 
 
@@ -47,6 +48,34 @@ def adaptation_context(
     )
     out = cfg.stage_dir("context", task_key(build_context, *inputs)) / "context.npz"
     return build_context(*inputs, out)
+
+
+def fleet_experiment(cfg: ExperimentConfig) -> str:
+    """The hash naming one fleet experiment (its archive): the config sections that decide its
+    robots, and, with ``fleet.robots_per_situation``, the code that assigns their situations
+    (:mod:`clusterte.fleet_counts` is in no task's code)."""
+    experiment = cfg.section_hash(
+        "seed", "deployment_seed", "sim", "reality", "arena", "mcts", "fleet"
+    )
+    if cfg.fleet.robots_per_situation is None:
+        return experiment
+    return content_key(experiment, code_hash(assign_situations.__module__))
+
+
+def fleet_situations(cfg: ExperimentConfig, n: int) -> pd.DataFrame:
+    """The hidden situations of the fleet's first ``n`` robots (ground truth, scoring only):
+    drawn from the world's weights, or exactly ``fleet.robots_per_situation`` over the whole
+    fleet; seeded by the deployment seed.
+
+    Returns
+    -------
+    DataFrame of n rows: robot_id, situation, spec (:func:`clusterte.fleet.draw_situations`).
+    """
+    world, seed = cfg.world_distribution(), cfg.deployment_stage_seed
+    counts = cfg.fleet.robots_per_situation
+    if counts is None:
+        return draw_situations(world, n, seed)
+    return assign_situations(world, counts, n, seed)
 
 
 def wave_actions_per_target(fleet: FleetArtifact) -> float:
@@ -90,7 +119,6 @@ def deploy_fleet(
     ``reality:`` section (if any).
     """
     context = adaptation_context(cfg, repertoire, conditions, basis)
-    world = cfg.world_distribution()
     fc = cfg.fleet
     if not 0 <= wave < fc.waves:
         raise ValueError(f"wave {wave} outside the fleet's {fc.waves} waves")
@@ -103,7 +131,7 @@ def deploy_fleet(
             f"wave {wave} adapts with {agent!r} but no cluster model was given: re-cluster "
             "first, or use fleet.agent 'rte' / 'auto'"
         )
-    experiment = cfg.section_hash("seed", "sim", "reality", "arena", "mcts", "fleet")
+    experiment = fleet_experiment(cfg)
     # One archive per fleet experiment; later waves (with a newer model) add to it under new
     # experience ids.
     archive_root = cfg.stage_dir("archive", task_key(run_robot_batch, context, experiment))
@@ -112,7 +140,7 @@ def deploy_fleet(
     per_wave = math.ceil(fc.n_robots / fc.waves)
     start, stop = wave * per_wave, min((wave + 1) * per_wave, fc.n_robots)
     # The ground truth of every robot deployed so far (scoring only); this wave's robots.
-    truth_so_far = draw_situations(world, stop, cfg.seed)
+    truth_so_far = fleet_situations(cfg, stop)
     truth = truth_so_far.iloc[start:stop].reset_index(drop=True)
     reality = cfg.reality.model()
     reality = None if reality.is_identity else reality
@@ -133,7 +161,7 @@ def deploy_fleet(
                 settings,
                 task,
                 cfg.mcts.model_dump(),
-                cfg.seed,
+                cfg.deployment_stage_seed,
                 fleet_key[:8],
                 str(model.model_dir) if model else None,
                 reality,

@@ -36,7 +36,11 @@ def pointer_path(cfg: ExperimentConfig) -> Path:
 def model_store_root(cfg: ExperimentConfig, fleet: FleetArtifact) -> Path:
     """One model store per archive and clustering setting (and the code that clusters)."""
     return fleet.models_root / task_key(
-        recluster_task, fleet.archive_root.name, fleet.context, cfg.clustering, cfg.seed
+        recluster_task,
+        fleet.archive_root.name,
+        fleet.context,
+        cfg.clustering,
+        cfg.deployment_stage_seed,
     )
 
 
@@ -123,7 +127,7 @@ def recluster(
         fleet = load_pointer(pointer)
     with mlflow_run(cfg, "recluster", parent_run_id, sections=("clustering",)) as run:
         model, trace, seconds = recluster_task(
-            fleet, cfg.clustering, cfg.seed, model_store_root(cfg, fleet), init
+            fleet, cfg.clustering, cfg.deployment_stage_seed, model_store_root(cfg, fleet), init
         )
         run.metrics(
             {
