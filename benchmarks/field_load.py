@@ -115,7 +115,10 @@ class Load:
 
     def __init__(self, url: str, repertoire_id: str, method: str, concurrency: int) -> None:
         limits = httpx.Limits(max_connections=concurrency + 4, max_keepalive_connections=None)
-        self.http = httpx.AsyncClient(base_url=url, timeout=120, limits=limits)
+        self.http = httpx.AsyncClient(
+            base_url=url, timeout=120, limits=limits, follow_redirects=True
+        )
+        self.urls: dict[str, str] = {}  # session -> the worker that plans it (behind a front)
         self.rep, self.method = repertoire_id, method
         self.act_seconds: list[float] = []
         self.errors: list[str] = []
@@ -135,11 +138,17 @@ class Load:
     async def open(self, name: str, seed: int) -> str | None:
         body = {"robot_id": name, "method": self.method, "repertoire_id": self.rep, "seed": seed}
         record = await self.post("/sessions", body)
-        return None if record is None else record["session_id"]
+        if record is None:
+            return None
+        self.urls[record["session_id"]] = record.get("url", "")
+        return record["session_id"]
+
+    def at(self, sid: str, suffix: str) -> str:
+        return f"{self.urls.get(sid, '')}/sessions/{sid}{suffix}"
 
     async def act(self, sid: str, pose, target) -> dict | None:
         t0 = time.perf_counter()
-        d = await self.post(f"/sessions/{sid}/act", {"pose": pose, "target": target})
+        d = await self.post(self.at(sid, "/act"), {"pose": pose, "target": target})
         if d is not None:
             self.act_seconds.append(time.perf_counter() - t0)
         return d
@@ -167,13 +176,13 @@ class Load:
                 "end_pose": end,
                 "step": d["step"],
             }
-            if await self.post(f"/sessions/{sid}/observe", body) is None:
+            if await self.post(self.at(sid, "/observe"), body) is None:
                 return
             pose = end
             if pause:
                 await asyncio.sleep(pause)
         if close:
-            report = await self.post(f"/sessions/{sid}/close")
+            report = await self.post(self.at(sid, "/close"))
             if report is not None:
                 self.closed.append(report)
 
@@ -272,7 +281,7 @@ async def _abandon(svc: Service, args) -> dict:
         d = await load.act(sid, pose, TARGETS[0])
         body = {"policy_id": d["policy_id"], "outcome": d["prediction"]["mean"]}
         body |= {"start_pose": pose, "time": 3.0 * (k + 1), "step": d["step"]}
-        row = await load.post(f"/sessions/{sid}/observe", body)
+        row = await load.post(load.at(sid, "/observe"), body)
         pose = [row["end_x"], row["end_y"], row["end_yaw"]]
     t0 = time.perf_counter()
     opened = await _open_many(svc, args.abandon, 30_000, args.method)
@@ -284,7 +293,7 @@ async def _abandon(svc: Service, args) -> dict:
     await load.act(sid, pose, TARGETS[1])
     rebuild_ms = 1e3 * (time.perf_counter() - t0)
     t0 = time.perf_counter()
-    r = await load.http.get(f"/sessions/{sid}")
+    r = await load.http.get(load.at(sid, ""))
     warm_ms = 1e3 * (time.perf_counter() - t0)
     assert r.status_code == 200
     deadline = time.monotonic() + args.expire_after * 4 + 600
@@ -361,7 +370,9 @@ def main() -> None:
     ap.add_argument("--saturate", type=int, default=16, help="unpaced robots at once")
     ap.add_argument("--live", type=int, default=48, help="sessions opened for MB/session")
     ap.add_argument("--abandon", type=int, default=1000, help="0: skip the abandonment phase")
-    ap.add_argument("--abandon-workers", type=int, help="default: the largest --workers")
+    ap.add_argument(
+        "--abandon-workers", type=int, nargs="+", help="worker counts (default: the largest)"
+    )
     ap.add_argument("--evict-after", type=float, default=10.0)
     ap.add_argument("--expire-after", type=float, default=30.0)
     ap.add_argument("--out", default="benchmarks/results/field_load.json")
@@ -378,11 +389,11 @@ def main() -> None:
             r["saturated_ratio_to_1_worker"] = (
                 r["saturated"]["acts_per_second"] / ref["saturated"]["acts_per_second"]
             )
-    abandon = None
+    abandon = []
     if args.abandon:
-        w = args.abandon_workers if args.abandon_workers is not None else max(args.workers)
-        print(f"abandonment: {args.abandon} sessions on {w} workers ...", flush=True)
-        abandon = run_abandon(args, w)
+        for w in args.abandon_workers or [max(args.workers)]:
+            print(f"abandonment: {args.abandon} sessions on {w} workers ...", flush=True)
+            abandon.append(run_abandon(args, w))
     result = {
         "benchmark": "field_load",
         "config": args.config,
@@ -393,14 +404,13 @@ def main() -> None:
     }
     write_json_atomic(args.out, jsonable(result))
     print(table(rows, ref))
-    if abandon:
+    for a in abandon:
         print(
-            f"\nabandoned {abandon['sessions']} sessions on {abandon['workers']} workers: peak "
-            f"RSS {abandon['rss_peak_mb']:.0f} MB; after the expiry {abandon['left_open']} left "
-            f"open, {abandon['expired_archived']} archived, {abandon['expired_dropped']} dropped "
-            f"({abandon['seconds_to_expire_all']:.0f} s); rebuild of a {abandon['rebuild_steps']}"
-            f"-action session {abandon['rebuild_ms']:.0f} ms (warm request "
-            f"{abandon['warm_request_ms']:.0f} ms)"
+            f"\nabandoned {a['sessions']} sessions on {a['workers']} workers: peak RSS "
+            f"{a['rss_peak_mb']:.0f} MB; after the expiry {a['left_open']} left open, "
+            f"{a['expired_archived']} archived, {a['expired_dropped']} dropped "
+            f"({a['seconds_to_expire_all']:.0f} s); rebuild of a {a['rebuild_steps']}-action "
+            f"session {a['rebuild_ms']:.0f} ms (warm request {a['warm_request_ms']:.0f} ms)"
         )
     print(f"wrote {args.out}")
 

@@ -69,7 +69,7 @@ def cmd_robustness(args) -> int:
     load_robustness_config(args.config)
     from flows.robustness import robustness
 
-    res = robustness(args.config, args.address, draws=args.draws)
+    res = robustness(args.config, args.address, draws=args.draws, publish_results=args.publish)
     print(f"\nresults: {res.out_dir / 'results.md'}")
     return 0
 
@@ -445,6 +445,12 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("config", help="robustness config, e.g. configs/robustness.yaml")
     rb.add_argument("--draws", type=int, help="run only the first N draws")
     rb.add_argument("--address", help="dask scheduler address (optional)")
+    rb.add_argument(
+        "--publish",
+        action="store_true",
+        help="copy the study's summary, results, plots and diagnostics to docs/results/"
+        "robustness-* (what the README quotes; commit them with the code that made them)",
+    )
     rb.set_defaults(func=cmd_robustness)
 
     sv = sub.add_parser(
@@ -464,13 +470,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers",
         type=int,
         default=0,
-        help="plan on a local Dask cluster of N single-threaded worker processes, one core "
-        "each (default 0: in the service's process)",
+        help="plan in N worker processes, one core each, behind this address: each session "
+        "is redirected to the worker that owns it; a worker that dies is restarted and its "
+        "sessions continue on another (default 0: plan in the service's process)",
     )
     sv.add_argument(
         "--address",
-        help="plan on the workers of this Dask scheduler (e.g. tcp://10.0.0.5:8786); they "
-        "need the config's outputs and state directory at the same paths",
+        help="plan on the workers of this Dask scheduler, e.g. on other machines "
+        "(tcp://10.0.0.5:8786): one session actor per worker; they need the config's outputs "
+        "and the state directory at the same paths (a shared file system)",
     )
     sv.add_argument(
         "--max-live",

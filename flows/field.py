@@ -10,6 +10,8 @@ from __future__ import annotations
 import ipaddress
 import logging
 import os
+import pickle
+import sys
 from pathlib import Path
 
 from clusterte.adapt import MCTSConfig
@@ -74,8 +76,9 @@ def serve(
 ) -> None:
     """Run the service until interrupted. Off the loopback address it needs a token.
 
-    ``workers`` > 0 plans on a local Dask cluster of that many processes, ``address`` on the
-    workers of an existing scheduler; otherwise in this process. ``ssl_keyfile`` and
+    ``workers`` > 0 plans in that many worker processes behind this one (each a whole
+    service on its own port; robots are redirected to their session's worker), ``address`` on
+    the workers of an existing Dask scheduler (other machines); otherwise in this process. ``ssl_keyfile`` and
     ``ssl_certfile``: serve HTTPS (the token then never travels in clear)."""
     import filelock
     import uvicorn
@@ -97,7 +100,9 @@ def serve(
     if workers < 0:
         raise SystemExit(f"--workers must be >= 0, got {workers}")
     if workers and address:
-        raise SystemExit("--workers starts a local cluster, --address joins one: give one")
+        raise SystemExit(
+            "--workers starts local worker processes, --address uses a Dask cluster: give one"
+        )
     try:
         settings = field_settings(config_path, state_dir, archive_root, **limits)
     except ValueError as err:
@@ -119,14 +124,46 @@ def serve(
     log.setLevel(logging.INFO)
     log.propagate = False
     logging.getLogger("distributed").setLevel(logging.WARNING)
-    if workers or address:
-        pool = DaskPool(settings, workers=workers or None, address=address)
-        where = f"{workers} local worker processes" if workers else f"the workers of {address}"
-    else:
-        pool = LocalPool(FieldSessions(settings))
-        where = "this process"
-    reopened = open_session_ids(settings.state_dir)
     scheme = "https" if ssl_certfile else "http"
+    tls = ["--ssl-keyfile", ssl_keyfile, "--ssl-certfile", ssl_certfile] if ssl_certfile else []
+    if workers:
+        # The workers load these settings instead of the pipeline's flows (smaller processes).
+        frozen = settings.state_dir / "service-settings.pkl"
+        tmp = frozen.with_name(f".{frozen.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(pickle.dumps(settings))
+        os.replace(tmp, frozen)
+        front = [sys.executable, "-m", "flows.field_front", "--settings", str(frozen)]
+        front += [
+            "--state-dir",
+            str(settings.state_dir),
+            "--models-root",
+            str(settings.models_root),
+        ]
+        front += ["--workers", str(workers), "--host", host, "--port", str(port), *tls]
+        print(
+            f"serving {config_path} on {scheme}://{host}:{port} (OpenAPI: /docs of each worker, "
+            f"metrics: /metrics): a front redirecting robots to {workers} worker processes "
+            f"(logs: {settings.state_dir / 'logs'}): repertoire {settings.repertoire_id[:12]}, "
+            f"model store {settings.models_root}, {len(open_session_ids(settings.state_dir))} "
+            f"open sessions journaled in {settings.state_dir} (in memory: at most "
+            f"{settings.max_live} per worker, evicted after {settings.evict_after:g} s idle, "
+            f"expired after {settings.expire_after:g} s)"
+            + (", bearer token required" if token else ""),
+            flush=True,
+        )
+        lock.release()  # the front takes it again
+        sys.stderr.flush()
+        # In this process's place: what the pipeline's modules hold leaves memory.
+        os.execv(sys.executable, front)
+    else:
+        if address:
+            pool = DaskPool(settings, address=address)
+            where = f"the workers of the Dask scheduler {address}"
+        else:
+            pool = LocalPool(FieldSessions(settings))
+            where = "this process"
+        app = create_app(pool, token)
+    reopened = open_session_ids(settings.state_dir)
     if token and scheme == "http" and not loopback:
         log.warning(
             "the bearer token travels in clear over http: serve HTTPS (--ssl-keyfile, "
@@ -142,7 +179,7 @@ def serve(
     )
     try:
         uvicorn.run(
-            create_app(pool, token),
+            app,
             host=host,
             port=port,
             log_level="warning",
@@ -160,7 +197,8 @@ def field_jobs(
     indices from ``first``), and the repertoire id they run."""
     cfg = load_config(config_path)
     fleet = current_fleet(cfg, config_path)
-    situations = draw_situations(cfg.world_distribution(), n_robots, cfg.seed, start=first)
+    seed = cfg.deployment_stage_seed
+    situations = draw_situations(cfg.world_distribution(), n_robots, seed, start=first)
     situations["robot_id"] = situations["robot_id"].str.replace("robot-", "field-", regex=False)
     reality = cfg.reality.model()
     jobs = fleet_jobs(
@@ -170,7 +208,7 @@ def field_jobs(
         cfg.sim.settings(),
         TaskSettings.from_config(cfg.arena),
         cfg.mcts.model_dump(),
-        cfg.seed,
+        seed,
         "field",
         reality=None if reality.is_identity else reality,
     )

@@ -578,9 +578,10 @@ def _self_signed(folder: Path) -> tuple[str, str]:
 
 
 def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, repo, tmp_path):
-    """`clusterte serve --workers 2` over HTTPS: four robots at once, one worker SIGKILLed
-    mid-episode; its sessions continue on the other worker from their journals, every episode
-    equals its in-process twin, every close is archived."""
+    """`clusterte serve --workers 2` over HTTPS: four robots at once, each redirected to its
+    session's worker; one worker SIGKILLed mid-episode: its sessions continue on the other
+    worker from their journals (and the front restarts it), every episode equals its in-process
+    twin, every close is archived."""
     import signal
 
     from clusterte.archive import ExperienceArchive
@@ -603,12 +604,13 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
         with pytest.raises(Exception):  # noqa: B017  (the certificate is not trusted by default)
             FieldClient(server.url, retry_window=0).health()
         pids = {w["pid"] for w in workers}
-        assert len(pids) == 2 and os.getpid() not in pids
+        assert len(pids) == 2 and os.getpid() not in pids and server.proc.pid not in pids
         settings = field_settings(field_config)
         rep = settings.repertoire_id
         archive = ExperienceArchive(settings.archive_root, rep, health["n_policies"])
         n_before = archive.n_experiences
         jobs, _ = field_jobs(field_config, 4, "proposed", first=400_000)
+        urls = set()
         killed, results, errors = [], {}, []
 
         def kill_a_worker(row: dict) -> None:
@@ -620,6 +622,7 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
             try:
                 with FieldClient(server.url, verify=cert) as c:
                     results[job.robot_id] = run_field_robot(job, c, rep, on_step=on_step)
+                    urls.add(results[job.robot_id][1]["url"])
             except Exception as err:  # reported below
                 errors.append(repr(err))
 
@@ -632,6 +635,7 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
         for t in threads:
             t.join()
         assert errors == [] and len(killed) == 1
+        assert len(urls) == 2 and server.url not in urls  # robots talked to both workers
         store = ModelStore(settings.models_root)
         for job in jobs:
             steps, record = results[job.robot_id]
@@ -644,3 +648,48 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
         assert sum(w["rebuilt"] for w in after) >= 1  # someone replayed the lost sessions
     finally:
         server.kill()
+
+
+def test_dask_workers_serve_sessions_through_the_same_app(field_config, tmp_path):
+    """`clusterte serve --address` (a Dask scheduler, e.g. on other machines): one session
+    actor per worker; a session planned there equals the one planned in process."""
+    from distributed import LocalCluster
+    from fastapi.testclient import TestClient
+
+    from clusterte.field import DaskPool, FieldSessions, create_app
+    from flows.field import field_settings
+
+    base = field_settings(field_config)
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None)
+    try:
+        pool = DaskPool(
+            replace(base, state_dir=tmp_path / "dask"), address=cluster.scheduler_address
+        )
+        local = FieldSessions(replace(base, state_dir=tmp_path / "local"))
+        rep = base.repertoire_id
+        with TestClient(create_app(pool)) as app:
+            assert app.get("/health").json()["workers"] == 1
+            body = {"robot_id": "d1", "method": "proposed", "repertoire_id": rep, "seed": 3}
+            sid = app.post("/sessions", json=body).json()["session_id"]
+            ref = local.open("d1", "proposed", rep, seed=3)["session_id"]
+            pose = [0.0, 0.0, 0.0]
+            for k in range(3):
+                d = app.post(f"/sessions/{sid}/act", json={"pose": pose, "target": [0.5, 0.5]})
+                d = d.json()
+                assert d["policy_id"] == local.act(ref, pose, [0.5, 0.5])["policy_id"]
+                obs = {"policy_id": d["policy_id"], "outcome": d["prediction"]["mean"]}
+                obs |= {"start_pose": pose, "time": 3.0 * (k + 1), "step": d["step"]}
+                row = app.post(f"/sessions/{sid}/observe", json=obs).json()
+                local.observe(ref, **obs)
+                pose = [row["end_x"], row["end_y"], row["end_yaw"]]
+            assert app.post(f"/sessions/{sid}/close").json()["archived"]
+            assert (
+                app.post(
+                    f"/sessions/{sid}/act", json={"pose": pose, "target": [0.5, 0.5]}
+                ).status_code
+                == 410
+            )
+            workers = app.get("/workers").json()
+        assert len(workers) == 1 and workers[0]["plans"] == 3 and workers[0]["pid"] != os.getpid()
+    finally:
+        cluster.close()

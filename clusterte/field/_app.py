@@ -14,9 +14,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics
+from clusterte.field._common import FieldError, cut, open_session_ids
+from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics, Measure
 from clusterte.field._pool import DaskPool, LocalPool
-from clusterte.field._sessions import FieldError, FieldSessions, cut, open_session_ids
+from clusterte.field._sessions import FieldSessions
 
 __all__ = ["create_app"]
 
@@ -65,37 +66,16 @@ class ObserveRequest(_Body):
     step: int | None = Field(None, ge=0, description="the decision's step (makes retries safe)")
 
 
-class _Measure:
-    """ASGI middleware: every answer's route template, status and seconds into the metrics."""
-
-    def __init__(self, app, metrics: FieldMetrics) -> None:
-        self.app, self.metrics = app, metrics
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        t0, status = time.perf_counter(), 500
-
-        async def send_status(message):
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_status)
-        finally:
-            route = getattr(scope.get("route"), "path", "unmatched")
-            self.metrics.observe_request(route, status, time.perf_counter() - t0)
-
-
 def create_app(
     pool: FieldSessions | LocalPool | DaskPool,
     token: str | None = None,
     sweep_every: float | None = None,
+    advertise_url: bool = False,
 ) -> FastAPI:
     """The service around ``pool`` (a :class:`FieldSessions` plans in this process); with
     ``token``, every request needs ``Authorization: Bearer <token>`` (401 otherwise).
+    ``advertise_url``: an open answers this service's own ``url`` (a worker behind a front:
+    the robot talks to it directly).
 
     ``sweep_every`` seconds (default: a quarter of the settings' eviction time, at most 60),
     idle sessions are evicted from memory and abandoned ones expired (:meth:`FieldSessions.sweep`).
@@ -139,7 +119,7 @@ def create_app(
         version="1",
         lifespan=lifespan,
     )
-    app.add_middleware(_Measure, metrics=metrics)
+    app.add_middleware(Measure, metrics=metrics)
     app.state.pool, app.state.metrics = pool, metrics
 
     # async: a sync dependency would cost every request a hop to the thread pool.
@@ -198,8 +178,12 @@ def create_app(
         return await pool.models()
 
     @app.post("/sessions", status_code=201, dependencies=auth)
-    async def open_session(body: OpenRequest) -> dict:
-        record = await pool.open(**body.model_dump())
+    async def open_session(
+        body: OpenRequest, request: Request, session_key: str | None = None
+    ) -> dict:
+        record = await pool.open(**body.model_dump(), session_key=session_key)
+        if advertise_url:
+            record = {**record, "url": str(request.base_url).rstrip("/")}
         log.info(
             "open %s: %s on model %s", record["session_id"], body.method, record["model_version"]
         )

@@ -76,8 +76,15 @@ class FieldClient:
             import ssl
 
             verify = ssl.create_default_context(cafile=verify)
+        # A front (`clusterte serve --workers N`) redirects (307) a session's requests to the
+        # worker that plans it.
         self.http = httpx.Client(
-            base_url=url, headers=headers, timeout=timeout, transport=transport, verify=verify
+            base_url=url,
+            headers=headers,
+            timeout=timeout,
+            transport=transport,
+            verify=verify,
+            follow_redirects=True,
         )
         self.retry_window, self.max_backoff = float(retry_window), float(max_backoff)
         self._sleep, self._clock = sleep, clock
@@ -92,7 +99,9 @@ class FieldClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _send(self, method: str, path: str, json: dict | None) -> httpx.Response:
+    def _send(
+        self, method: str, path: str, json: dict | None, fallback: str | None = None
+    ) -> httpx.Response:
         start, pause = self._clock(), 0.2
         while True:
             self.attempts += 1
@@ -103,6 +112,9 @@ class FieldClient:
                 failure: Exception | httpx.Response = r
             except httpx.TransportError as err:
                 failure = err
+            if fallback is not None and path != fallback:
+                path = fallback  # a worker is unreachable: the front knows who serves now
+                continue
             if self._clock() + pause - start > self.retry_window:
                 if isinstance(failure, httpx.Response):
                     return failure
@@ -110,8 +122,12 @@ class FieldClient:
             self._sleep(pause)
             pause = min(2 * pause, self.max_backoff)
 
-    def request(self, method: str, path: str, json: dict | None = None) -> dict:
-        r = self._send(method, path, json)
+    def request(
+        self, method: str, path: str, json: dict | None = None, fallback: str | None = None
+    ) -> dict:
+        """``path`` (relative to the service's url, or absolute); with ``fallback``, the path
+        tried when ``path`` cannot be reached."""
+        r = self._send(method, path, json, fallback)
         if r.status_code >= 400:
             try:
                 detail = r.json().get("detail")
@@ -158,10 +174,18 @@ class RemoteSession:
         self.client, self.record = client, record
         self.session_id: str = record["session_id"]
         self._last: Decision | None = None
+        # The worker that plans it (behind a front), asked directly; the front when it is down.
+        self._base = record.get("url") or ""
+
+    def _request(self, suffix: str, body: dict | None = None) -> dict:
+        path = f"/sessions/{self.session_id}{suffix}"
+        if not self._base:
+            return self.client.request("POST", path, body)
+        return self.client.request("POST", f"{self._base}{path}", body, fallback=path)
 
     def act(self, pose, target, target_index: int | None = None) -> Decision:
         body = {"pose": _floats(pose), "target": _floats(target), "target_index": target_index}
-        d = self.client.request("POST", f"/sessions/{self.session_id}/act", body)
+        d = self._request("/act", body)
         self._last = Decision(
             step=d["step"],
             target_index=d["target_index"],
@@ -197,9 +221,9 @@ class RemoteSession:
             "flipped": bool(flipped),
             "step": None if self._last is None else self._last.step,
         }
-        row = self.client.request("POST", f"/sessions/{self.session_id}/observe", body)
+        row = self._request("/observe", body)
         row.pop("session_id", None)
         return {k: (math.nan if v is None else v) for k, v in row.items()}
 
     def close(self) -> dict:
-        return self.client.request("POST", f"/sessions/{self.session_id}/close")
+        return self._request("/close")

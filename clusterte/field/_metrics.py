@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE
@@ -14,7 +15,7 @@ from prometheus_client import (
     generate_latest,
 )
 
-__all__ = ["CONTENT_TYPE", "FieldMetrics"]
+__all__ = ["CONTENT_TYPE", "FieldMetrics", "Measure", "relabel"]
 
 disable_created_metrics()  # no `_created` series beside every counter
 
@@ -31,63 +32,63 @@ class FieldMetrics:
     by a session id, so their number stays bounded.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, prefix: str = "clusterte_field") -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter(
-            "clusterte_field_requests", "Requests answered", ["route", "status"], registry=r
+            f"{prefix}_requests", "Requests answered", ["route", "status"], registry=r
         )
         self.latency = Histogram(
-            "clusterte_field_request_seconds",
+            f"{prefix}_request_seconds",
             "Seconds from request to answer",
             ["route"],
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
         self.errors = Counter(
-            "clusterte_field_errors", "Requests refused or failed, by status", ["status"],
+            f"{prefix}_errors", "Requests refused or failed, by status", ["status"],
             registry=r,
         )  # fmt: skip
         self.plan = Histogram(
-            "clusterte_field_plan_seconds",
+            f"{prefix}_plan_seconds",
             "Planning seconds of an act (MCTS)",
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
         self.archived = Gauge(
-            "clusterte_field_archived_sessions",
+            f"{prefix}_archived_sessions",
             "Sessions ingested into the archive since the workers started",
             registry=r,
         )
         self.expired = Gauge(
-            "clusterte_field_expired_sessions",
+            f"{prefix}_expired_sessions",
             "Sessions closed by the service (idle) since the workers started",
             registry=r,
         )
         self.open_sessions = Gauge(
-            "clusterte_field_open_sessions", "Sessions journaled and not closed", registry=r
+            f"{prefix}_open_sessions", "Sessions journaled and not closed", registry=r
         )
         self.live_sessions = Gauge(
-            "clusterte_field_live_sessions", "Sessions in workers' memory", registry=r
+            f"{prefix}_live_sessions", "Sessions in workers' memory", registry=r
         )
         self.evicted = Gauge(
-            "clusterte_field_evicted_sessions",
+            f"{prefix}_evicted_sessions",
             "Sessions evicted from memory since the workers started",
             registry=r,
         )
         self.rebuilt = Gauge(
-            "clusterte_field_rebuilt_sessions",
+            f"{prefix}_rebuilt_sessions",
             "Sessions rebuilt from their journals since the workers started",
             registry=r,
         )
         self.rebuild_seconds = Gauge(
-            "clusterte_field_rebuild_seconds",
+            f"{prefix}_rebuild_seconds",
             "Seconds spent replaying journals since the workers started",
             registry=r,
         )
-        self.workers = Gauge("clusterte_field_workers", "Processes planning", registry=r)
+        self.workers = Gauge(f"{prefix}_workers", "Processes planning", registry=r)
         self.rss = Gauge(
-            "clusterte_field_worker_rss_bytes", "Resident memory of the planning processes",
+            f"{prefix}_worker_rss_bytes", "Resident memory of the planning processes",
             registry=r,
         )  # fmt: skip
 
@@ -109,3 +110,45 @@ class FieldMetrics:
         self.workers.set(len(workers))
         self.rss.set(sum(w["rss_bytes"] for w in workers))
         return generate_latest(self.registry)
+
+
+def relabel(text: str, label: str, value: str, with_help: bool) -> list[str]:
+    """Lines of a text exposition with ``label="value"`` added to every sample (the metrics of
+    several workers in one answer); ``with_help``: keep the ``# HELP`` / ``# TYPE`` lines."""
+    out = []
+    for line in text.splitlines():
+        if not line or line.startswith("#"):
+            if with_help and line:
+                out.append(line)
+            continue
+        name, sep, rest = line.partition("{")
+        if sep:
+            out.append(f'{name}{{{label}="{value}",{rest}')
+        else:
+            name, _, number = line.partition(" ")
+            out.append(f'{name}{{{label}="{value}"}} {number}')
+    return out
+
+
+class Measure:
+    """ASGI middleware: every answer's route template, status and seconds into the metrics."""
+
+    def __init__(self, app, metrics: FieldMetrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0, status = time.perf_counter(), 500
+
+        async def send_status(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.observe_request(route, status, time.perf_counter() - t0)

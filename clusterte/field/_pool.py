@@ -63,9 +63,10 @@ class LocalPool:
 
     workers = 0
 
-    def __init__(self, sessions: FieldSessions) -> None:
+    def __init__(self, sessions: FieldSessions, expire: bool = True) -> None:
         self.sessions = sessions
         self.settings = sessions.settings
+        self.expire = expire  # one of several processes on a state dir expires, all evict
 
     async def start(self) -> None:
         return None
@@ -101,7 +102,7 @@ class LocalPool:
         return await run_in_threadpool(self.sessions.close, session_id)
 
     async def sweep(self) -> dict[str, Any]:
-        return await run_in_threadpool(self.sessions.sweep)
+        return await run_in_threadpool(self.sessions.sweep, self.expire)
 
     async def stats(self) -> list[dict[str, Any]]:
         return [self.sessions.stats()]
@@ -161,10 +162,14 @@ class DaskPool:
         return len(self._actors)
 
     async def start(self) -> None:
+        import dask
         from distributed import Client, LocalCluster
 
         self._heal_lock = asyncio.Lock()
         if self.address is None:
+            # A worker's statistical profiler takes the GIL every 10 ms to walk every thread's
+            # stack: planning is Python, so it paid for it (the local workers get this config).
+            dask.config.set({"distributed.worker.profile.enabled": False})
             self.cluster = await LocalCluster(
                 n_workers=self.n_workers,
                 threads_per_worker=1,

@@ -58,6 +58,13 @@ from clusterte.archive import (
     experience_frame,
     validate_frame,
 )
+from clusterte.field._common import (
+    FIELD_METHODS,
+    FieldError,
+    last_activity,
+    open_session_ids,
+    quote,
+)
 from clusterte.methods import FLEET_METHODS
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
@@ -72,10 +79,6 @@ __all__ = [
     "open_session_ids",
 ]
 
-#: Methods a field robot can adapt with: the simulated priors and the fleet's cluster model
-#: (the oracles need the robot's own outcome table, the attribution baselines models of the
-#: evaluation).
-FIELD_METHODS: tuple[str, ...] = ("rte", "aprol", "sim_mixture", *FLEET_METHODS)
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 # A session id is "<robot_id>-s<12 hex>" (at most 78 characters): anything else, a path or a
 # name too long for the file system, is unknown before it is a path.
@@ -110,33 +113,6 @@ def _flocked(path: Path, wait: bool):
         yield
     finally:
         os.close(fd)  # releases the lock
-
-
-QUOTE_LIMIT = 48
-
-
-def cut(text: str) -> str:
-    """``text`` cut to :data:`QUOTE_LIMIT` characters, saying how long it was: an error names a
-    bad value without echoing a multi-megabyte one into the answer and the log."""
-    if len(text) <= QUOTE_LIMIT:
-        return text
-    return f"{text[:QUOTE_LIMIT]}... ({len(text)} characters)"
-
-
-def quote(value) -> str:
-    """``repr(value)``, :func:`cut` short."""
-    return cut(repr(value))
-
-
-class FieldError(Exception):
-    """A request the service refuses; nothing changed. ``status`` is the HTTP status."""
-
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status, self.message = status, message
-
-    def __reduce__(self):  # crosses process boundaries (a Dask worker's answer)
-        return type(self), (self.status, self.message)
 
 
 @dataclass(frozen=True)
@@ -232,27 +208,6 @@ def _write_atomic(path: Path, text: str) -> None:
         os.close(fd)
 
 
-def open_session_ids(state_dir: Path) -> list[str]:
-    """Ids of the sessions journaled in ``state_dir`` and not closed."""
-    root = Path(state_dir) / "sessions"
-    if not root.is_dir():
-        return []
-    return sorted(
-        e.name
-        for e in os.scandir(root)
-        if os.path.isfile(os.path.join(e.path, "open.json"))
-        and not os.path.isfile(os.path.join(e.path, "closed.json"))
-    )
-
-
-def last_activity(folder: Path) -> float:
-    """Wall-clock seconds of a session's last accepted request (its journal's mtime)."""
-    times = [
-        p.stat().st_mtime for p in (folder / "journal.jsonl", folder / "open.json") if p.exists()
-    ]
-    return max(times) if times else 0.0
-
-
 def _finite(name: str, values, n: int) -> list[float]:
     v = list(values)
     if len(v) != n or not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
@@ -345,8 +300,12 @@ class FieldSessions:
         model: str | int = "current",
         seed: int = 0,
         replicate: int = 0,
+        session_key: str | None = None,
     ) -> dict[str, Any]:
-        """A new session; its model version is pinned for its life. Returns its record."""
+        """A new session; its model version is pinned for its life. Returns its record.
+
+        ``session_key``: the id's last 12 hex digits, chosen by a front that routes by them
+        (:mod:`clusterte.field._front`); default random."""
         if not isinstance(robot_id, str) or not _ROBOT_ID.match(robot_id):
             raise FieldError(
                 422,
@@ -366,9 +325,13 @@ class FieldSessions:
         for name, value in (("seed", seed), ("replicate", replicate)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise FieldError(422, f"{name} must be a non-negative integer, got {quote(value)}")
+        if session_key is None:
+            session_key = uuid.uuid4().hex[:12]
+        elif not isinstance(session_key, str) or not re.fullmatch(r"[0-9a-f]{12}", session_key):
+            raise FieldError(422, f"session_key must be 12 hex digits, got {quote(session_key)}")
         version = self._resolve(model) if method in FLEET_METHODS else None
         record = {
-            "session_id": f"{robot_id}-s{uuid.uuid4().hex[:12]}",
+            "session_id": f"{robot_id}-s{session_key}",
             "robot_id": robot_id,
             "method": method,
             "model_version": version,
@@ -383,7 +346,10 @@ class FieldSessions:
                 409, f"{method} cannot adapt with model version {version}: {err}"
             ) from None
         folder = self.root / record["session_id"]
-        folder.mkdir()
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            raise FieldError(409, f"session {record['session_id']} exists already") from None
         live.journal.touch()
         _write_atomic(folder / "open.json", json.dumps(record))
         self.counts["opened"] += 1
