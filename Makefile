@@ -47,8 +47,9 @@ ablation: setup  ## the reality-gap ablation of issue #22 (configs/ablation.yaml
 robustness: setup  ## the study over drawn deployments of issue #23 (configs/robustness.yaml)
 	$(BIN)/clusterte robustness configs/robustness.yaml
 
-serve: setup  ## the field service for robots on http://127.0.0.1:8765 (issue #24; CONFIG=...)
-	$(BIN)/clusterte serve $(CONFIG)
+WORKERS ?= 0
+serve: setup  ## the field service for robots on http://127.0.0.1:8765 (issue #24; CONFIG=..., WORKERS=N planning processes, #32)
+	$(BIN)/clusterte serve $(CONFIG) --workers $(WORKERS)
 
 test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
 	$(BIN)/ruff check .

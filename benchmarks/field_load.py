@@ -10,7 +10,9 @@ archive's count is checked).
 
 * ``paced``: ``--robots`` robots at once, each waiting ``--action-seconds`` per action like a
   real robot (starts staggered over one action): act latency at the client (request to
-  answer) p50 / p95 / p99, acts/s, errors.
+  answer) p50 / p95 / p99, and the service's own (request received to answer sent, from its
+  ``/metrics`` histogram, Prometheus' ``histogram_quantile``: without the time the fake
+  robots' process, on the same cores, took to send and read), acts/s, errors.
 * ``saturated``: ``--saturate`` robots back to back (no pause): the throughput the workers
   give (the ratio of each worker count's acts/s to one worker's, in the same run).
 * ``memory``: the service's resident memory (front and workers) before and after opening
@@ -202,10 +204,45 @@ def _percentiles(seconds: list[float]) -> dict:
     }
 
 
+ACT_ROUTE = "/sessions/{session_id}/act"
+
+
+def act_buckets(url: str) -> dict[float, float]:
+    """Cumulative counts of the service's own act latency histogram (every worker's summed):
+    upper bound (s) -> acts at most that long, from request received to answer sent."""
+    counts: dict[float, float] = {}
+    for line in httpx.get(f"{url}/metrics", timeout=30).text.splitlines():
+        if not line.startswith("clusterte_field_request_seconds_bucket{") or ACT_ROUTE not in line:
+            continue
+        labels, _, value = line.rpartition(" ")
+        le = labels.split('le="', 1)[1].split('"', 1)[0]
+        bound = float("inf") if le == "+Inf" else float(le)
+        counts[bound] = counts.get(bound, 0.0) + float(value)
+    return counts
+
+
+def histogram_quantile(q: float, before: dict, after: dict) -> float | None:
+    """Prometheus' histogram_quantile of the acts between two snapshots (linear within a
+    bucket), in ms."""
+    bounds = sorted(after)
+    cum = [after[b] - before.get(b, 0.0) for b in bounds]
+    if not cum or cum[-1] <= 0:
+        return None
+    rank, lower, prev = q * cum[-1], 0.0, 0.0
+    for bound, c in zip(bounds, cum, strict=True):
+        if c >= rank:
+            if bound == float("inf"):
+                return 1e3 * lower
+            return 1e3 * (lower + (bound - lower) * (rank - prev) / max(c - prev, 1e-12))
+        lower, prev = bound, c
+    return 1e3 * lower
+
+
 async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int, method: str):
     load = Load(svc.url, svc.health["repertoire_id"], method, robots)
     rng = random.Random(first)
     n_before = svc.archived()
+    served_before = act_buckets(svc.url)
     t0 = time.perf_counter()
     await asyncio.gather(
         *(
@@ -216,12 +253,16 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     wall = time.perf_counter() - t0
     await load.aclose()
     archived = svc.archived() - n_before
+    served = act_buckets(svc.url)
     return {
         "robots": robots,
         "acts": len(load.act_seconds),
         "wall_seconds": wall,
         "acts_per_second": len(load.act_seconds) / wall,
         **_percentiles(load.act_seconds),
+        "service_p50_ms": histogram_quantile(0.5, served_before, served),
+        "service_p95_ms": histogram_quantile(0.95, served_before, served),
+        "service_p99_ms": histogram_quantile(0.99, served_before, served),
         "errors": len(load.errors),
         "error_examples": load.errors[:5],
         "closed": len(load.closed),
@@ -342,16 +383,17 @@ def run_abandon(args, workers: int) -> dict:
 
 def table(rows: list[dict], ref: dict | None) -> str:
     head = (
-        "| workers | paced acts/s | p50 ms | p95 ms | p99 ms | errors | closes archived "
-        "| saturated acts/s | ratio to 1 worker | MB / open session |"
+        "| workers | paced acts/s | p50 ms | p95 ms | p99 ms | service p50 / p95 ms | errors "
+        "| closes archived | saturated acts/s | ratio to 1 worker | MB / open session |"
     )
-    out = [head, "|" + "---|" * 10]
+    out = [head, "|" + "---|" * 11]
     for r in rows:
         p, s, m = r["paced"], r["saturated"], r["memory"]
         ratio = s["acts_per_second"] / ref["saturated"]["acts_per_second"] if ref else None
         out.append(
             f"| {r['workers']} | {p['acts_per_second']:.1f} | {p['p50_ms']:.0f} | "
-            f"{p['p95_ms']:.0f} | {p['p99_ms']:.0f} | {p['errors'] + s['errors']} | "
+            f"{p['p95_ms']:.0f} | {p['p99_ms']:.0f} | {p['service_p50_ms']:.0f} / "
+            f"{p['service_p95_ms']:.0f} | {p['errors'] + s['errors']} | "
             f"{p['archive_added']}/{p['robots']} | {s['acts_per_second']:.1f} | "
             + (f"{ratio:.2f}" if ratio is not None else "-")
             + f" | {m['mb_per_session']:.2f} |"
