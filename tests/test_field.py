@@ -54,11 +54,12 @@ class Server:
         *extra: str,
         scheme: str = "http",
         verify: bool | str = True,
+        token: str | None = None,
     ) -> None:
         self.config, self.state_dir, self.repo, self.extra = config, state_dir, repo, extra
         self.port = free_port()
         self.url = f"{scheme}://127.0.0.1:{self.port}"
-        self.verify = verify
+        self.verify, self.token = verify, token
         self.log = state_dir.parent / f"serve-{self.port}.log"
         self.proc: subprocess.Popen | None = None
 
@@ -69,11 +70,15 @@ class Server:
         cmd = [sys.executable, "-c", SERVE, "serve", self.config, "--port", str(self.port)]
         cmd += ["--state-dir", str(self.state_dir), *self.extra]
         env = {k: v for k, v in os.environ.items() if k != "CLUSTERTE_TOKEN"}
+        if self.token:
+            env["CLUSTERTE_TOKEN"] = self.token
         with open(self.log, "a") as log:
             self.proc = subprocess.Popen(
                 cmd, cwd=self.repo, env=env, stdout=log, stderr=subprocess.STDOUT
             )
-        with FieldClient(self.url, retry_window=0, timeout=5, verify=self.verify) as client:
+        with FieldClient(
+            self.url, self.token, retry_window=0, timeout=5, verify=self.verify
+        ) as client:
             for _ in range(240):
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"serve exited: {self.log.read_text()[-2000:]}")
@@ -585,24 +590,28 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
     import signal
 
     from clusterte.archive import ExperienceArchive
-    from clusterte.field import FieldClient
+    from clusterte.field import FieldClient, FieldRequestError
     from clusterte.field.robots import run_field_robot
     from clusterte.model_store import ModelStore
     from flows.field import field_jobs, field_settings
 
     key, cert = _self_signed(tmp_path / "tls")
     tls = ("--ssl-keyfile", key, "--ssl-certfile", cert)
+    token = "fleet-secret"
     server = Server(
         field_config, tmp_path / "state", repo, "--workers", "2", *tls, scheme="https",
-        verify=cert,
+        verify=cert, token=token,
     ).start()  # fmt: skip
     try:
-        with FieldClient(server.url, verify=cert) as client:
+        with FieldClient(server.url, token, verify=cert) as client:
             health = client.health()
             assert health["workers"] == 2
             workers = client.request("GET", "/workers")
         with pytest.raises(Exception):  # noqa: B017  (the certificate is not trusted by default)
-            FieldClient(server.url, retry_window=0).health()
+            FieldClient(server.url, token, retry_window=0).health()
+        with pytest.raises(FieldRequestError) as refused:  # and no token, no service
+            FieldClient(server.url, verify=cert, retry_window=0).health()
+        assert refused.value.status == 401
         pids = {w["pid"] for w in workers}
         assert len(pids) == 2 and os.getpid() not in pids and server.proc.pid not in pids
         settings = field_settings(field_config)
@@ -620,7 +629,7 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
 
         def robot(job, on_step) -> None:
             try:
-                with FieldClient(server.url, verify=cert) as c:
+                with FieldClient(server.url, token, verify=cert) as c:
                     results[job.robot_id] = run_field_robot(job, c, rep, on_step=on_step)
                     urls.add(results[job.robot_id][1]["url"])
             except Exception as err:  # reported below
@@ -642,7 +651,7 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
             assert record["closed"]["archived"]
             same_episode(steps, in_process(job, store.path(record["model_version"])))
         assert archive.n_experiences == n_before + 4
-        with FieldClient(server.url, verify=cert) as client:
+        with FieldClient(server.url, token, verify=cert) as client:
             after = client.request("GET", "/workers")
         assert killed[0] not in {w["pid"] for w in after}
         assert sum(w["rebuilt"] for w in after) >= 1  # someone replayed the lost sessions

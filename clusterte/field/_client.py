@@ -71,7 +71,14 @@ class FieldClient:
     ) -> None:
         if retry_window < 0 or max_backoff <= 0:
             raise ValueError("retry_window must be >= 0 and max_backoff > 0 seconds")
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        service_host = httpx.URL(url).host
+
+        def authorize(request: httpx.Request) -> None:
+            # On every request, redirects included (httpx drops the header when a redirect
+            # changes the port, as the front's do), but only to the service's own host.
+            if token and request.url.host == service_host:
+                request.headers["Authorization"] = f"Bearer {token}"
+
         if isinstance(verify, str):
             import ssl
 
@@ -80,7 +87,7 @@ class FieldClient:
         # worker that plans it.
         self.http = httpx.Client(
             base_url=url,
-            headers=headers,
+            event_hooks={"request": [authorize]},
             timeout=timeout,
             transport=transport,
             verify=verify,
