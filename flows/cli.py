@@ -49,18 +49,10 @@ def cmd_run(args) -> int:
 
 def _publish(out_dir: Path, config: str) -> list[Path]:
     """Copy a run's summary.json and results.md to docs/results/<config name>-*."""
-    from clusterte._io import atomic_write_bytes
     from clusterte.config import load_config
-    from flows.provenance import COMMITTED
+    from flows.provenance import publish
 
-    name = load_config(config).name
-    written = []
-    for src, dst in (
-        ("summary.json", f"{name}-summary.json"),
-        ("results.md", f"{name}-results.md"),
-    ):
-        written.append(atomic_write_bytes(COMMITTED / dst, (Path(out_dir) / src).read_bytes()))
-    return written
+    return publish(out_dir, load_config(config).name)
 
 
 def cmd_robustness(args) -> int:
@@ -130,18 +122,18 @@ def _positive_int(text: str) -> int:
 
 def cmd_field_sim(args) -> int:
     _check_config(args.config)
-    import os
     from concurrent.futures import ThreadPoolExecutor, as_completed
 
     import pandas as pd
 
     from clusterte.field import FieldClient, FieldRequestError
     from clusterte.field.robots import run_field_robot
-    from flows.field import TOKEN_ENV, field_jobs
+    from flows.field import field_jobs
+    from flows.field_process import token as service_token
 
     jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, args.first)
     model = args.model if args.model == "current" else int(args.model)
-    token = os.environ.get(TOKEN_ENV)
+    token = service_token()
     if args.cafile and not Path(args.cafile).is_file():
         raise SystemExit(f"--cafile {args.cafile} not found")
     connect = {"token": token, "retry_window": args.retry_window, "verify": args.cafile or True}

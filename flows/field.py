@@ -19,10 +19,10 @@ from clusterte.archive import OutcomeBounds
 from clusterte.config import ExperimentConfig, load_config
 from clusterte.field import FieldSessions, FieldSettings, open_session_ids
 from clusterte.fleet import RobotJob, TaskSettings, draw_situations, fleet_jobs
+from flows.field_process import TOKEN_ENV, hold_state_dir, run_http, service_log, token
 from flows.recluster import model_store_root, pointer_path
 from tasks.artifacts import FleetArtifact, load_pointer
 
-TOKEN_ENV = "CLUSTERTE_TOKEN"
 DEFAULT_PORT = 8765
 #: Field robots' indices start here, so they never replay a fleet robot's situation draw.
 FIELD_ROBOT_START = 100_000
@@ -76,18 +76,16 @@ def serve(
 ) -> None:
     """Run the service until interrupted. Off the loopback address it needs a token.
 
-    ``workers`` > 0 plans in that many worker processes behind this one (each a whole
-    service on its own port; robots are redirected to their session's worker), ``address`` on
-    the workers of an existing Dask scheduler (other machines); otherwise in this process. ``ssl_keyfile`` and
-    ``ssl_certfile``: serve HTTPS (the token then never travels in clear)."""
-    import filelock
-    import uvicorn
-
+    ``workers`` > 0 plans in that many worker processes behind this one (each a whole service on
+    its own port; robots are redirected to their session's worker), ``address`` on the workers
+    of an existing Dask scheduler (other machines); otherwise in this process. ``ssl_keyfile``
+    and ``ssl_certfile``: serve HTTPS (the token then never travels in clear)."""
+    from clusterte._io import atomic_write_bytes
     from clusterte.field import DaskPool, LocalPool, create_app
 
-    token = os.environ.get(TOKEN_ENV) or None
+    secret = token()
     loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
-    if not loopback and token is None:
+    if not loopback and secret is None:
         raise SystemExit(
             f"binding {host} exposes the service beyond this machine: set {TOKEN_ENV} to a "
             "secret token (robots send it as 'Authorization: Bearer <token>')"
@@ -108,63 +106,16 @@ def serve(
     except ValueError as err:
         raise SystemExit(f"bad service limits: {err}") from None
     settings.state_dir.mkdir(parents=True, exist_ok=True)
-    lock = filelock.FileLock(str(settings.state_dir / "service.lock"))
-    try:
-        lock.acquire(timeout=0)
-    except filelock.Timeout:
-        raise SystemExit(
-            f"another service already serves {settings.state_dir}: stop it, or pass "
-            "--state-dir for a second one"
-        ) from None
-    # Its own handler: importing Prefect configures the root logger, so basicConfig is a no-op.
-    log = logging.getLogger("clusterte.field")
-    handler = logging.StreamHandler()
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    log.addHandler(handler)
-    log.setLevel(logging.INFO)
-    log.propagate = False
-    logging.getLogger("distributed").setLevel(logging.WARNING)
+    lock = hold_state_dir(settings.state_dir)
+    log = service_log()
     scheme = "https" if ssl_certfile else "http"
-    tls = ["--ssl-keyfile", ssl_keyfile, "--ssl-certfile", ssl_certfile] if ssl_certfile else []
     if workers:
-        # The workers load these settings instead of the pipeline's flows (smaller processes).
-        frozen = settings.state_dir / "service-settings.pkl"
-        tmp = frozen.with_name(f".{frozen.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(pickle.dumps(settings))
-        os.replace(tmp, frozen)
-        front = [sys.executable, "-m", "flows.field_front", "--settings", str(frozen)]
-        front += [
-            "--state-dir",
-            str(settings.state_dir),
-            "--models-root",
-            str(settings.models_root),
-        ]
-        front += ["--workers", str(workers), "--host", host, "--port", str(port), *tls]
-        print(
-            f"serving {config_path} on {scheme}://{host}:{port} (OpenAPI: /docs of each worker, "
-            f"metrics: /metrics): a front redirecting robots to {workers} worker processes "
-            f"(logs: {settings.state_dir / 'logs'}): repertoire {settings.repertoire_id[:12]}, "
-            f"model store {settings.models_root}, {len(open_session_ids(settings.state_dir))} "
-            f"open sessions journaled in {settings.state_dir} (in memory: at most "
-            f"{settings.max_live} per worker, evicted after {settings.evict_after:g} s idle, "
-            f"expired after {settings.expire_after:g} s)"
-            + (", bearer token required" if token else ""),
-            flush=True,
-        )
-        lock.release()  # the front takes it again
-        sys.stderr.flush()
-        # In this process's place: what the pipeline's modules hold leaves memory.
-        os.execv(sys.executable, front)
+        where = f"{workers} worker processes behind a front (logs: {settings.state_dir / 'logs'})"
+    elif address:
+        where = f"the workers of the Dask scheduler {address}"
     else:
-        if address:
-            pool = DaskPool(settings, address=address)
-            where = f"the workers of the Dask scheduler {address}"
-        else:
-            pool = LocalPool(FieldSessions(settings))
-            where = "this process"
-        app = create_app(pool, token)
-    reopened = open_session_ids(settings.state_dir)
-    if token and scheme == "http" and not loopback:
+        where = "this process"
+    if secret and scheme == "http" and not loopback:
         log.warning(
             "the bearer token travels in clear over http: serve HTTPS (--ssl-keyfile, "
             "--ssl-certfile) or put a TLS reverse proxy in front (README, 'Field service')"
@@ -172,20 +123,32 @@ def serve(
     print(
         f"serving {config_path} on {scheme}://{host}:{port} (OpenAPI: /docs, metrics: "
         f"/metrics), planning in {where}: repertoire {settings.repertoire_id[:12]}, model "
-        f"store {settings.models_root}, {len(reopened)} open sessions journaled in "
-        f"{settings.state_dir} (in memory: at most {settings.max_live} per process, evicted "
-        f"after {settings.evict_after:g} s idle, expired after {settings.expire_after:g} s)"
-        + (", bearer token required" if token else "")
+        f"store {settings.models_root}, {len(open_session_ids(settings.state_dir))} open "
+        f"sessions journaled in {settings.state_dir} (in memory: at most {settings.max_live} "
+        f"per process, evicted after {settings.evict_after:g} s idle, expired after "
+        f"{settings.expire_after:g} s)" + (", bearer token required" if secret else ""),
+        flush=True,
     )
+    if workers:
+        # The workers load these settings instead of the pipeline's flows (smaller processes).
+        frozen = settings.state_dir / "service-settings.pkl"
+        atomic_write_bytes(frozen, pickle.dumps(settings))
+        tls = ["--ssl-keyfile", ssl_keyfile, "--ssl-certfile", ssl_certfile] if ssl_certfile else []
+        front = [sys.executable, "-m", "flows.field_front", "--settings", str(frozen)]
+        front += ["--state-dir", str(settings.state_dir)]
+        front += ["--models-root", str(settings.models_root), "--workers", str(workers)]
+        front += ["--host", host, "--port", str(port), *tls]
+        lock.release()  # the front takes it again
+        sys.stderr.flush()
+        # In this process's place: what the pipeline's modules hold leaves memory.
+        os.execv(sys.executable, front)
+    if address:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+        pool = DaskPool(settings, address=address)
+    else:
+        pool = LocalPool(FieldSessions(settings))
     try:
-        uvicorn.run(
-            app,
-            host=host,
-            port=port,
-            log_level="warning",
-            ssl_keyfile=ssl_keyfile,
-            ssl_certfile=ssl_certfile,
-        )
+        run_http(create_app(pool, secret), host, port, ssl_keyfile, ssl_certfile)
     finally:
         lock.release()
 

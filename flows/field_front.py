@@ -6,8 +6,6 @@ Not started by hand."""
 from __future__ import annotations
 
 import argparse
-import logging
-import os
 import sys
 from pathlib import Path
 
@@ -24,39 +22,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ssl-certfile")
     args = ap.parse_args(argv)
 
-    import filelock
-    import uvicorn
-
     from clusterte.field._front import WorkerProcesses, create_front_app
+    from flows.field_process import hold_state_dir, run_http, service_log, token
 
     state_dir = Path(args.state_dir)
-    lock = filelock.FileLock(str(state_dir / "service.lock"))
-    try:
-        lock.acquire(timeout=0)
-    except filelock.Timeout:
-        raise SystemExit(f"another service already serves {state_dir}") from None
-    log = logging.getLogger("clusterte.field")
-    handler = logging.StreamHandler()
-    handler.setFormatter(logging.Formatter("%(asctime)s front %(levelname)s %(message)s"))
-    log.addHandler(handler)
-    log.setLevel(logging.INFO)
-    log.propagate = False
+    lock = hold_state_dir(state_dir)
+    service_log("front")
     tls = ["--ssl-keyfile", args.ssl_keyfile, "--ssl-certfile", args.ssl_certfile]
     tls = tls if args.ssl_certfile else []
     command = [sys.executable, "-m", "flows.field_worker", "--settings", args.settings, *tls]
     scheme = "https" if args.ssl_certfile else "http"
-    workers = WorkerProcesses(args.workers, command, args.host, scheme, state_dir / "logs")
-    token = os.environ.get("CLUSTERTE_TOKEN") or None
-    app = create_front_app(workers, state_dir, Path(args.models_root), token)
+    secret = token()
+    workers = WorkerProcesses(
+        args.workers, command, args.host, scheme, state_dir / "logs", token=secret
+    )
+    app = create_front_app(workers, Path(args.models_root), secret)
     try:
-        uvicorn.run(
-            app,
-            host=args.host,
-            port=args.port,
-            log_level="warning",
-            ssl_keyfile=args.ssl_keyfile,
-            ssl_certfile=args.ssl_certfile,
-        )
+        run_http(app, args.host, args.port, args.ssl_keyfile, args.ssl_certfile)
     finally:
         lock.release()
     return 0

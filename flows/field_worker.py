@@ -9,7 +9,6 @@ not the pipeline's flows, so it stays small.
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import pickle
 import sys
@@ -41,27 +40,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     _exit_with_parent()
 
-    import uvicorn
-
     from clusterte.field import FieldSessions, LocalPool, create_app
+    from flows.field_process import run_http, service_log, token
 
     settings = pickle.loads(Path(args.settings).read_bytes())
-    log = logging.getLogger("clusterte.field")
-    handler = logging.StreamHandler()
-    handler.setFormatter(logging.Formatter(f"%(asctime)s worker {args.slot} %(message)s"))
-    log.addHandler(handler)
-    log.setLevel(logging.INFO)
-    log.propagate = False
+    service_log(f"worker {args.slot}")
     pool = LocalPool(FieldSessions(settings), expire=args.slot == 0)
-    app = create_app(pool, os.environ.get("CLUSTERTE_TOKEN") or None, advertise_url=True)
-    uvicorn.run(
-        app,
-        host=args.host,
-        port=args.port,
-        log_level="warning",
-        ssl_keyfile=args.ssl_keyfile,
-        ssl_certfile=args.ssl_certfile,
-    )
+    app = create_app(pool, token(), advertise_url=True)
+    run_http(app, args.host, args.port, args.ssl_keyfile, args.ssl_certfile)
     return 0
 
 

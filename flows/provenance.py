@@ -13,6 +13,8 @@ from clusterte.config import ExperimentConfig
 
 REPO = Path(__file__).resolve().parents[1]
 COMMITTED = REPO / "docs" / "results"
+#: What ``clusterte run --publish`` copies to :data:`COMMITTED` (source, destination pattern).
+RUN_FILES = (("summary.json", "{name}-summary.json"), ("results.md", "{name}-results.md"))
 IGNORED = ("provenance",)
 
 
@@ -199,3 +201,20 @@ def compare_with_committed(
         tuple(diffs),
         off,
     )
+
+
+def publish(out_dir: Path, name: str, files=RUN_FILES, committed: Path = COMMITTED) -> list[Path]:
+    """Copy ``files`` ((source in ``out_dir``, destination with ``{name}``), ...) to
+    ``committed`` (atomically: what the README quotes, committed with the code that made it).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    from clusterte._io import atomic_write_bytes
+
+    return [
+        atomic_write_bytes(committed / dst.format(name=name), (Path(out_dir) / src).read_bytes())
+        for src, dst in files
+    ]

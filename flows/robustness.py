@@ -24,7 +24,6 @@ import yaml
 from prefect import flow
 
 from clusterte import numerics, report
-from clusterte._io import atomic_write_bytes
 from clusterte.config import load_config, load_robustness_config
 from clusterte.robustness import (
     ClosureData,
@@ -36,6 +35,7 @@ from clusterte.robustness import (
     pool_draws,
 )
 from clusterte.sim.conditions import read_yaml
+from flows import provenance
 from flows.pipeline import pipeline
 from flows.provenance import COMMITTED, git_commit
 from flows.tracking import mlflow_run
@@ -308,17 +308,9 @@ def markdown(summary: dict) -> str:
 
 def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]:
     """Copy a study's files (:data:`PUBLISHED`: summary, results, plots and the per-draw
-    diagnostics, one table with a ``draw`` column) from ``out_dir`` to ``committed``.
-
-    Returns
-    -------
-    list of Path
-        The files written.
-    """
-    return [
-        atomic_write_bytes(committed / dst.format(name=name), (Path(out_dir) / src).read_bytes())
-        for src, dst in PUBLISHED
-    ]
+    diagnostics, one table with a ``draw`` column) from ``out_dir`` to ``committed``
+    (:func:`flows.provenance.publish`)."""
+    return provenance.publish(out_dir, name, PUBLISHED, committed)
 
 
 @flow(name="robustness", log_prints=True)

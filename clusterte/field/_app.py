@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import logging
 import time
 from typing import Annotated, Literal
 
-from fastapi import Depends, FastAPI, Header, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from clusterte.field._common import FieldError, cut, open_session_ids
+from clusterte.field._common import cut, open_session_ids
+from clusterte.field._http import answer_field_errors, bearer_auth
 from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics, Measure
 from clusterte.field._pool import DaskPool, LocalPool
 from clusterte.field._sessions import FieldSessions
@@ -120,21 +120,8 @@ def create_app(
         lifespan=lifespan,
     )
     app.add_middleware(Measure, metrics=metrics)
-    app.state.pool, app.state.metrics = pool, metrics
 
-    # async: a sync dependency would cost every request a hop to the thread pool.
-    async def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
-        if token is None:
-            return
-        given = (authorization or "").removeprefix("Bearer ").strip()
-        if not authorization or not hmac.compare_digest(given.encode(), token.encode()):
-            raise FieldError(401, "missing or wrong bearer token (Authorization: Bearer ...)")
-
-    @app.exception_handler(FieldError)
-    def _field_error(request: Request, err: FieldError) -> JSONResponse:
-        log.info("%s %s -> %d %s", request.method, request.url.path, err.status, err.message)
-        headers = {"WWW-Authenticate": "Bearer"} if err.status == 401 else None
-        return JSONResponse({"detail": err.message}, status_code=err.status, headers=headers)
+    answer_field_errors(app)
 
     @app.exception_handler(RequestValidationError)
     def _invalid(request: Request, err: RequestValidationError) -> JSONResponse:
@@ -148,7 +135,7 @@ def create_app(
         log.info("%s %s -> 422 %s", request.method, request.url.path, message)
         return JSONResponse({"detail": message, "errors": errors}, status_code=422)
 
-    auth = [Depends(authorize)]
+    auth = [Depends(bearer_auth(token))]
 
     @app.get("/health", dependencies=auth)
     async def health() -> dict:

@@ -4,15 +4,20 @@ which plans nothing, stays small): errors, quoting, the methods served, the stat
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
+from typing import Any
 
 from clusterte.methods import FLEET_METHODS
+from clusterte.model_store import ModelStore
 
 __all__ = [
     "FIELD_METHODS",
+    "SESSION_KEY",
     "FieldError",
     "cut",
     "last_activity",
+    "model_listing",
     "open_session_ids",
     "quote",
 ]
@@ -21,6 +26,9 @@ __all__ = [
 #: (the oracles need the robot's own outcome table, the attribution baselines models of the
 #: evaluation).
 FIELD_METHODS: tuple[str, ...] = ("rte", "aprol", "sim_mixture", *FLEET_METHODS)
+
+#: A session id is ``<robot_id>-s<key>``; the key's form (a front routes by it).
+SESSION_KEY = re.compile(r"[0-9a-f]{12}")
 
 QUOTE_LIMIT = 48
 
@@ -68,3 +76,15 @@ def last_activity(folder: Path) -> float:
         p.stat().st_mtime for p in (folder / "journal.jsonl", folder / "open.json") if p.exists()
     ]
     return max(times) if times else 0.0
+
+
+def model_listing(models_root: Path) -> dict[str, Any]:
+    """``GET /models``: the model store's complete versions, the one ``current`` names, and the
+    methods served."""
+    store = ModelStore(models_root)
+    return {
+        "store": str(models_root),
+        "versions": store.versions(),
+        "current": store.latest_version(),
+        "methods": list(FIELD_METHODS),
+    }

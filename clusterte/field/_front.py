@@ -26,17 +26,17 @@ import socket
 import subprocess
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import httpx
-from fastapi import Depends, FastAPI, Header, Request
-from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi import Depends, FastAPI, Request
+from fastapi.responses import RedirectResponse, Response
 
-from clusterte.field._common import FIELD_METHODS, FieldError, open_session_ids
+from clusterte.field._common import SESSION_KEY, FieldError, model_listing, quote
+from clusterte.field._http import answer_field_errors, bearer_auth
 from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics, Measure, relabel
-from clusterte.model_store import ModelStore
 
 __all__ = ["WorkerProcesses", "create_front_app", "owner_of", "session_key"]
 
@@ -71,7 +71,6 @@ class _Slot:
     ready: bool = False
     restarts: int = 0
     log_path: Path | None = None
-    started: float = field(default_factory=time.monotonic)
 
     @property
     def alive(self) -> bool:
@@ -91,12 +90,23 @@ class WorkerProcesses:
     scheme : {"http", "https"}
     log_dir : Path
         One log file per worker (``worker-<k>.log``).
+    token : str, optional
+        The service's bearer token (the front's own requests to its workers send it).
     """
 
-    def __init__(self, n: int, command: list[str], host: str, scheme: str, log_dir: Path) -> None:
+    def __init__(
+        self,
+        n: int,
+        command: list[str],
+        host: str,
+        scheme: str,
+        log_dir: Path,
+        token: str | None = None,
+    ) -> None:
         if n < 1:
             raise ValueError(f"need at least one worker, got {n}")
         self.command, self.host, self.log_dir = list(command), host, Path(log_dir)
+        self.auth_headers = {"Authorization": f"Bearer {token}"} if token else {}
         connect = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         self.slots = []
         for k in range(n):
@@ -120,7 +130,7 @@ class WorkerProcesses:
         env = {"MALLOC_ARENA_MAX": "2", "MALLOC_TRIM_THRESHOLD_": "65536", **os.environ}
         with open(slot.log_path, "a") as out:
             slot.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
-        slot.ready, slot.started = False, time.monotonic()
+        slot.ready = False
 
     async def _wait_ready(self, slot: _Slot, timeout: float = 300.0) -> None:
         deadline = time.monotonic() + timeout
@@ -128,18 +138,13 @@ class WorkerProcesses:
             if slot.proc.poll() is not None:
                 return  # died while starting: the watcher restarts it
             with contextlib.suppress(httpx.HTTPError):
-                r = await self.http.get(f"{slot.url}/health", headers=self._auth())
+                r = await self.http.get(f"{slot.url}/health", headers=self.auth_headers)
                 if r.status_code == 200:
                     slot.ready = True
                     log.info("worker %d ready on %s (pid %d)", slot.index, slot.url, slot.proc.pid)
                     return
             await asyncio.sleep(0.25)
         raise RuntimeError(f"worker {slot.index} did not start: see {slot.log_path}")
-
-    @staticmethod
-    def _auth() -> dict[str, str]:
-        token = os.environ.get("CLUSTERTE_TOKEN")
-        return {"Authorization": f"Bearer {token}"} if token else {}
 
     async def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -195,7 +200,7 @@ class WorkerProcesses:
             if not slot.alive:
                 return []
             try:
-                r = await self.http.get(f"{slot.url}/workers", headers=self._auth())
+                r = await self.http.get(f"{slot.url}/workers", headers=self.auth_headers)
                 r.raise_for_status()
             except httpx.HTTPError:
                 return []
@@ -208,14 +213,11 @@ class WorkerProcesses:
 
 
 def create_front_app(
-    workers: WorkerProcesses,
-    state_dir: Path,
-    models_root: Path,
-    token: str | None = None,
+    workers: WorkerProcesses, models_root: Path, token: str | None = None
 ) -> FastAPI:
     """The front: health, models, metrics and workers; every session request redirected (307)
     to its owner."""
-    metrics = FieldMetrics("clusterte_field_front")
+    metrics = FieldMetrics("clusterte_field_front", sessions=False)
     turn = {"next": 0}
 
     @contextlib.asynccontextmanager
@@ -234,44 +236,22 @@ def create_front_app(
     )
     app.add_middleware(Measure, metrics=metrics)
 
-    async def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
-        import hmac
-
-        if token is None:
-            return
-        given = (authorization or "").removeprefix("Bearer ").strip()
-        if not authorization or not hmac.compare_digest(given.encode(), token.encode()):
-            raise FieldError(401, "missing or wrong bearer token (Authorization: Bearer ...)")
-
-    @app.exception_handler(FieldError)
-    def _field_error(request: Request, err: FieldError) -> JSONResponse:
-        headers = {"WWW-Authenticate": "Bearer"} if err.status == 401 else None
-        return JSONResponse({"detail": err.message}, status_code=err.status, headers=headers)
-
-    auth = [Depends(authorize)]
-
-    def _models() -> dict[str, Any]:
-        store = ModelStore(models_root)
-        return {
-            "store": str(models_root),
-            "versions": store.versions(),
-            "current": store.latest_version(),
-            "methods": list(FIELD_METHODS),
-        }
+    answer_field_errors(app)
+    auth = [Depends(bearer_auth(token))]
 
     @app.get("/health", dependencies=auth)
     async def health() -> dict:
         live = [s for s in workers.slots if s.alive]
         if not live:
             raise FieldError(503, "no worker is up (starting or restarting); retry")
-        r = await workers.http.get(f"{live[0].url}/health", headers=workers._auth())
+        r = await workers.http.get(f"{live[0].url}/health", headers=workers.auth_headers)
         answer = r.json()
         answer["workers"] = len(live)
         return answer
 
     @app.get("/models", dependencies=auth)
     async def models() -> dict:
-        return await asyncio.to_thread(_models)
+        return await asyncio.to_thread(model_listing, models_root)
 
     @app.get("/workers", dependencies=auth)
     async def worker_stats() -> list[dict]:
@@ -286,7 +266,7 @@ def create_front_app(
             if not slot.alive:
                 return ""
             with contextlib.suppress(httpx.HTTPError):
-                r = await workers.http.get(f"{slot.url}/metrics", headers=workers._auth())
+                r = await workers.http.get(f"{slot.url}/metrics", headers=workers.auth_headers)
                 if r.status_code == 200:
                     return r.text
             return ""
@@ -295,8 +275,7 @@ def create_front_app(
         lines = []
         for k, text in enumerate(texts):
             lines += relabel(text, "worker", str(k), with_help=not lines)
-        rows = await workers.stats()
-        own = metrics.render(len(open_session_ids(state_dir)), rows).decode()
+        own = metrics.render().decode()
         return Response("\n".join(lines) + "\n" + own, media_type=CONTENT_TYPE)
 
     @app.post("/sessions", dependencies=auth)
@@ -314,8 +293,8 @@ def create_front_app(
     @app.api_route("/sessions/{session_id}{rest:path}", methods=["GET", "POST"], dependencies=auth)
     async def to_owner(session_id: str, rest: str, request: Request) -> Response:
         key = session_id.rpartition("-s")[2]
-        if len(key) != 12 or not all(c in "0123456789abcdef" for c in key):
-            raise FieldError(404, f"unknown session {session_id[:48]!r}")
+        if not SESSION_KEY.fullmatch(key):
+            raise FieldError(404, f"unknown session {quote(session_id)}")
         slot = workers.route(key)
         return RedirectResponse(str(request.url.replace(port=slot.port)), 307)
 

@@ -25,14 +25,28 @@ _LATENCY_BUCKETS = (
 )  # fmt: skip
 
 
+#: Gauges summed over the planning processes' :meth:`FieldSessions.stats` at each scrape:
+#: (stat, metric name without the prefix, help).
+_SESSION_GAUGES = (
+    ("live", "live_sessions", "Sessions in workers' memory"),
+    ("evicted", "evicted_sessions", "Sessions evicted from memory since the workers started"),
+    ("rebuilt", "rebuilt_sessions", "Sessions rebuilt from their journals since the workers started"),
+    ("rebuild_seconds", "rebuild_seconds", "Seconds spent replaying journals since the workers started"),
+    ("archived", "archived_sessions", "Sessions ingested into the archive since the workers started"),
+    ("expired", "expired_sessions", "Sessions closed by the service (idle) since the workers started"),
+    ("rss_bytes", "worker_rss_bytes", "Resident memory of the planning processes"),
+)  # fmt: skip
+
+
 class FieldMetrics:
     """Counters and histograms of one service.
 
     Request metrics are labelled by the route's template (``/sessions/{session_id}/act``), never
-    by a session id, so their number stays bounded.
+    by a session id, so their number stays bounded. ``sessions``: also the gauges of the
+    sessions and the processes that plan them (not for a front, whose workers report theirs).
     """
 
-    def __init__(self, prefix: str = "clusterte_field") -> None:
+    def __init__(self, prefix: str = "clusterte_field", sessions: bool = True) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter(
@@ -55,42 +69,16 @@ class FieldMetrics:
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
-        self.archived = Gauge(
-            f"{prefix}_archived_sessions",
-            "Sessions ingested into the archive since the workers started",
-            registry=r,
-        )
-        self.expired = Gauge(
-            f"{prefix}_expired_sessions",
-            "Sessions closed by the service (idle) since the workers started",
-            registry=r,
-        )
-        self.open_sessions = Gauge(
-            f"{prefix}_open_sessions", "Sessions journaled and not closed", registry=r
-        )
-        self.live_sessions = Gauge(
-            f"{prefix}_live_sessions", "Sessions in workers' memory", registry=r
-        )
-        self.evicted = Gauge(
-            f"{prefix}_evicted_sessions",
-            "Sessions evicted from memory since the workers started",
-            registry=r,
-        )
-        self.rebuilt = Gauge(
-            f"{prefix}_rebuilt_sessions",
-            "Sessions rebuilt from their journals since the workers started",
-            registry=r,
-        )
-        self.rebuild_seconds = Gauge(
-            f"{prefix}_rebuild_seconds",
-            "Seconds spent replaying journals since the workers started",
-            registry=r,
-        )
-        self.workers = Gauge(f"{prefix}_workers", "Processes planning", registry=r)
-        self.rss = Gauge(
-            f"{prefix}_worker_rss_bytes", "Resident memory of the planning processes",
-            registry=r,
-        )  # fmt: skip
+        self._sessions: dict[str, Gauge] = {}
+        if sessions:
+            self.open_sessions = Gauge(
+                f"{prefix}_open_sessions", "Sessions journaled and not closed", registry=r
+            )
+            self.workers = Gauge(f"{prefix}_workers", "Processes planning", registry=r)
+            self._sessions = {
+                stat: Gauge(f"{prefix}_{name}", text, registry=r)
+                for stat, name, text in _SESSION_GAUGES
+            }
 
     def observe_request(self, route: str, status: int, seconds: float) -> None:
         self.requests.labels(route, str(status)).inc()
@@ -98,17 +86,13 @@ class FieldMetrics:
         if status >= 400:
             self.errors.labels(str(status)).inc()
 
-    def render(self, open_sessions: int, workers: list[dict[str, Any]]) -> bytes:
-        """The text exposition, with the gauges set from a fresh look at the workers."""
-        self.open_sessions.set(open_sessions)
-        self.live_sessions.set(sum(w["live"] for w in workers))
-        self.evicted.set(sum(w["evicted"] for w in workers))
-        self.rebuilt.set(sum(w["rebuilt"] for w in workers))
-        self.rebuild_seconds.set(sum(w["rebuild_seconds"] for w in workers))
-        self.archived.set(sum(w["archived"] for w in workers))
-        self.expired.set(sum(w["expired"] for w in workers))
-        self.workers.set(len(workers))
-        self.rss.set(sum(w["rss_bytes"] for w in workers))
+    def render(self, open_sessions: int = 0, workers: list[dict[str, Any]] = ()) -> bytes:
+        """The text exposition, with the session gauges set from a fresh look at the workers."""
+        if self._sessions:
+            self.open_sessions.set(open_sessions)
+            self.workers.set(len(workers))
+            for stat, gauge in self._sessions.items():
+                gauge.set(sum(w[stat] for w in workers))
         return generate_latest(self.registry)
 
 

@@ -5,8 +5,8 @@ The HTTP front (:func:`~clusterte.field.create_app`) talks to a *pool* of
 
 * :class:`LocalPool` -- one ``FieldSessions`` in the service's process (``clusterte serve``
   without ``--workers``): acts and observes run on the event loop.
-* :class:`DaskPool` -- one ``FieldSessions`` actor per worker of a ``dask.distributed``
-  cluster (``--workers N`` starts a local one, ``--address`` joins an existing scheduler).
+* :class:`DaskPool` -- one ``FieldSessions`` actor per worker of an existing
+  ``dask.distributed`` scheduler (``--address``, e.g. workers on other machines).
   Each session is owned by one worker (affinity: its requests go there, where it is in memory)
   and planning runs on as many cores as there are workers. The journals and the archive on the
   shared state directory stay the single source of truth: when a worker dies, its sessions are
@@ -23,29 +23,12 @@ from typing import Any
 
 from starlette.concurrency import run_in_threadpool
 
-from clusterte.field._sessions import (
-    FIELD_METHODS,
-    FieldError,
-    FieldSessions,
-    FieldSettings,
-    SessionBusy,
-    open_session_ids,
-)
-from clusterte.model_store import ModelStore
+from clusterte.field._common import FieldError, model_listing
+from clusterte.field._sessions import FieldSessions, FieldSettings, SessionBusy
 
 __all__ = ["DaskPool", "LocalPool"]
 
 log = logging.getLogger("clusterte.field")
-
-
-def _models(settings: FieldSettings) -> dict[str, Any]:
-    store = ModelStore(settings.models_root)
-    return {
-        "store": str(settings.models_root),
-        "versions": store.versions(),
-        "current": store.latest_version(),
-        "methods": list(FIELD_METHODS),
-    }
 
 
 class LocalPool:
@@ -78,7 +61,7 @@ class LocalPool:
         return self.sessions.info()
 
     async def models(self) -> dict[str, Any]:
-        return await run_in_threadpool(_models, self.settings)
+        return await run_in_threadpool(self.sessions.models)
 
     async def open(self, **request) -> dict[str, Any]:
         return await run_in_threadpool(self.sessions.open, **request)
@@ -125,75 +108,38 @@ class DaskPool:
     settings : FieldSettings
         What every worker serves; its paths must be the same on every worker's machine (a
         shared file system).
-    workers : int, optional
-        Start a local cluster of this many single-threaded worker processes.
-    address : str, optional
-        Or join the scheduler at this address (its workers must import ``clusterte``).
+    address : str
+        The scheduler (its workers must import ``clusterte``).
     heal_timeout : float, default=120
-        Seconds a request waits for a worker to serve it after its own died (a local
-        cluster's nanny restarts a killed worker in a few seconds).
+        Seconds a request waits for a worker to serve it after its own died.
     """
 
-    def __init__(
-        self,
-        settings: FieldSettings,
-        workers: int | None = None,
-        address: str | None = None,
-        heal_timeout: float = 120.0,
-    ) -> None:
-        if (workers is None) == (address is None):
-            raise ValueError("give workers (a local cluster) or address (a scheduler), not both")
-        if workers is not None and workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        self.settings = settings
-        self.n_workers, self.address = workers, address
-        self.heal_timeout = heal_timeout
+    def __init__(self, settings: FieldSettings, address: str, heal_timeout: float = 120.0) -> None:
+        self.settings, self.address, self.heal_timeout = settings, address, heal_timeout
         self.client = None
-        self.cluster = None
         self._actors: dict[str, Any] = {}  # worker address -> FieldSessions actor
         self._owner: dict[str, str] = {}  # session id -> worker address
         self._opening: Counter = Counter()  # opens under way, per worker
         self._heal_lock: asyncio.Lock | None = None
         self._info: dict[str, Any] | None = None
-        self.handovers = 0  # sessions moved off a lost worker
 
     @property
     def workers(self) -> int:
         return len(self._actors)
 
     async def start(self) -> None:
-        import dask
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         self._heal_lock = asyncio.Lock()
-        if self.address is None:
-            # A worker's statistical profiler takes the GIL every 10 ms to walk every thread's
-            # stack: planning is Python, so it paid for it (the local workers get this config).
-            dask.config.set({"distributed.worker.profile.enabled": False})
-            self.cluster = await LocalCluster(
-                n_workers=self.n_workers,
-                threads_per_worker=1,
-                processes=True,
-                asynchronous=True,
-                dashboard_address=None,
-                scheduler_kwargs={"dashboard": False},
-                silence_logs=logging.WARNING,
-            )
-            self.client = await Client(self.cluster, asynchronous=True)
-            await self.client.wait_for_workers(self.n_workers)
-        else:
-            self.client = await Client(self.address, asynchronous=True)
-            await self.client.wait_for_workers(1)
+        self.client = await Client(self.address, asynchronous=True)
+        await self.client.wait_for_workers(1)
         await self._spawn_actors()
         self._info = await next(iter(self._actors.values())).info()
 
     async def stop(self) -> None:
+        self._actors.clear()
         if self.client is not None:
-            for address in list(self._actors):
-                self._actors.pop(address, None)
             await self.client.close()
-        if self.cluster is not None:
-            await self.cluster.close()
 
     async def _worker_addresses(self) -> list[str]:
         identity = await self.client.scheduler.identity()
@@ -249,8 +195,6 @@ class DaskPool:
     def _route(self, session_id: str) -> str:
         address = self._owner.get(session_id)
         if address not in self._actors:
-            if address is not None:
-                self.handovers += 1
             address = self._least_loaded()
             self._owner[session_id] = address
         return address
@@ -282,7 +226,7 @@ class DaskPool:
         return dict(self._info)
 
     async def models(self) -> dict[str, Any]:
-        return await run_in_threadpool(_models, self.settings)
+        return await run_in_threadpool(model_listing, self.settings.models_root)
 
     async def open(self, **request) -> dict[str, Any]:
         address, record = await self._call(None, "open", **request)
@@ -331,6 +275,3 @@ class DaskPool:
                 if not _worker_lost(err):
                     raise
         return out
-
-    def open_sessions(self) -> list[str]:
-        return open_session_ids(self.settings.state_dir)

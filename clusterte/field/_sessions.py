@@ -60,8 +60,10 @@ from clusterte.archive import (
 )
 from clusterte.field._common import (
     FIELD_METHODS,
+    SESSION_KEY,
     FieldError,
     last_activity,
+    model_listing,
     open_session_ids,
     quote,
 )
@@ -208,6 +210,15 @@ def _write_atomic(path: Path, text: str) -> None:
         os.close(fd)
 
 
+#: The close report's fields of a session that archived nothing.
+_NOTHING_ARCHIVED = {"experience_id": None, "archived": False, "rows_written": 0}
+
+
+def _expired(idle: float, pending_dropped: int | None) -> dict[str, Any]:
+    """What a close report adds when the service closed an idle session."""
+    return {"expired": True, "idle_seconds": round(idle, 3), "pending_dropped": pending_dropped}
+
+
 def _finite(name: str, values, n: int) -> list[float]:
     v = list(values)
     if len(v) != n or not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
@@ -256,12 +267,7 @@ class FieldSessions:
 
     def models(self) -> dict[str, Any]:
         """The model store's complete versions and the one ``current`` names."""
-        return {
-            "store": str(self.settings.models_root),
-            "versions": self.store.versions(),
-            "current": self.store.latest_version(),
-            "methods": list(FIELD_METHODS),
-        }
+        return model_listing(self.settings.models_root)
 
     def _model(self, version: int) -> ClusterModel:
         with self._lock:
@@ -327,7 +333,7 @@ class FieldSessions:
                 raise FieldError(422, f"{name} must be a non-negative integer, got {quote(value)}")
         if session_key is None:
             session_key = uuid.uuid4().hex[:12]
-        elif not isinstance(session_key, str) or not re.fullmatch(r"[0-9a-f]{12}", session_key):
+        elif not isinstance(session_key, str) or not SESSION_KEY.fullmatch(session_key):
             raise FieldError(422, f"session_key must be 12 hex digits, got {quote(session_key)}")
         version = self._resolve(model) if method in FLEET_METHODS else None
         record = {
@@ -660,10 +666,14 @@ class FieldSessions:
                 "rows_written": ingest.n_rows_written,
             }
         else:
-            report |= {"experience_id": None, "archived": False, "rows_written": 0}
-        report |= extra
+            report |= _NOTHING_ARCHIVED
+        return self._closed(live, report | extra)
+
+    def _closed(self, live: _Live, report: dict[str, Any]) -> dict[str, Any]:
+        """Record ``report`` as ``live``'s close (``closed.json``, then memory)."""
         _write_atomic(live.folder / "closed.json", json.dumps(report))
         live.closed = report
+        r = live.record
         self.counts["archived"] += bool(report["archived"])
         with self._lock:  # the first to leave memory (a retried close can rebuild it)
             if r["session_id"] in self._live:
@@ -703,41 +713,34 @@ class FieldSessions:
                 continue
             try:
                 report = self._drop_unobserved(sid, limit)
-                if report is not None:
-                    self.counts["expired"] += 1
-                    reports.append(report)
-                    continue
-                with self._session(sid, wait=False) as live:
-                    idle = self._wall() - last_activity(folder)
-                    if live.closed is not None or idle < limit:
-                        continue  # closed or used meanwhile
-                    pending = live.session.pending
-                    extra = {
-                        "expired": True,
-                        "idle_seconds": round(idle, 3),
-                        "pending_dropped": None if pending is None else pending.step,
-                    }
-                    try:
-                        report = self._archive(live, extra)
-                    except FieldError as err:  # the archive refused it: say so, keep the journal
-                        report = {
-                            "session_id": sid,
-                            "n_steps": live.session.n_steps,
-                            "experience_id": None,
-                            "archived": False,
-                            "rows_written": 0,
-                            "refused": err.message,
-                            **extra,
-                        }
-                        _write_atomic(folder / "closed.json", json.dumps(report))
-                        live.closed = report
+                if report is None:
+                    report = self._expire_replayed(sid, limit)
             except (SessionBusy, FieldError):
                 continue  # in use right now, or gone: not idle
+            if report is None:
+                continue  # closed or used meanwhile
             self.counts["expired"] += 1
             reports.append(report)
             with self._lock:
                 self._live.pop(sid, None)
         return reports
+
+    def _expire_replayed(self, sid: str, limit: float) -> dict[str, Any] | None:
+        """Expire a session that observed something: its observed steps archived (the archive
+        refusing them is said in the report; the journal stays)."""
+        with self._session(sid, wait=False) as live:
+            idle = self._wall() - last_activity(live.folder)
+            if live.closed is not None or idle < limit:
+                return None
+            pending = live.session.pending
+            extra = _expired(idle, None if pending is None else pending.step)
+            try:
+                return self._archive(live, extra)
+            except FieldError as err:
+                report = {"session_id": sid, "n_steps": live.session.n_steps}
+                return self._closed(
+                    live, report | _NOTHING_ARCHIVED | {"refused": err.message} | extra
+                )
 
     def _drop_unobserved(self, sid: str, limit: float) -> dict[str, Any] | None:
         """Expire a session that is not in memory and never observed an action without
@@ -747,25 +750,16 @@ class FieldSessions:
                 return None
         folder = self.root / sid
         journal = folder / "journal.jsonl"
-        if journal.exists() and b'"op": "observe"' in journal.read_bytes():
-            return None
         with _flocked(folder / "lock", wait=False):
             idle = self._wall() - last_activity(folder)
             if (folder / "closed.json").is_file() or idle < limit:
                 return None
-            if journal.exists() and b'"op": "observe"' in journal.read_bytes():
+            entries = journal.read_bytes() if journal.exists() else b""
+            if b'"op": "observe"' in entries:
                 return None
-            acts = journal.read_bytes().count(b'"op": "act"') if journal.exists() else 0
-            report = {
-                "session_id": sid,
-                "n_steps": 0,
-                "experience_id": None,
-                "archived": False,
-                "rows_written": 0,
-                "expired": True,
-                "idle_seconds": round(idle, 3),
-                "pending_dropped": 0 if acts else None,
-            }
+            pending = 0 if b'"op": "act"' in entries else None
+            report = {"session_id": sid, "n_steps": 0} | _NOTHING_ARCHIVED
+            report |= _expired(idle, pending)
             _write_atomic(folder / "closed.json", json.dumps(report))
             return report
 
