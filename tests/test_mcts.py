@@ -237,13 +237,19 @@ def test_greedy_action_avoids_obstacles():
     assert not arena.segment_collides(pose[:2], end_of(pose, mean, a)[:2])
 
 
-def test_config_validation_and_time_budget():
+def test_config_validation_and_time_budget(monkeypatch):
     with pytest.raises(ValueError):
         MCTSConfig(iterations=0)
     with pytest.raises(ValueError):
         MCTSConfig(gamma=0.0)
+    # A clock that advances 10 ms per reading: the 50 ms budget must stop the search after the
+    # iteration that reads past the deadline, whatever this machine's speed.
+    import clusterte.adapt.mcts._search as search_module
+
+    readings = iter(np.arange(0.0, 100.0, 0.01))
+    monkeypatch.setattr(search_module.time, "perf_counter", lambda: float(next(readings)))
     mean, var = synthetic_repertoire(300, np.random.default_rng(0))
     cfg = replace(MCTSConfig(), iterations=10**6, time_budget_s=0.05)
     _, st = plan([0, 0, 0], [1.5, 0.5], mean, var, Arena(-2, 2, -2, 2), cfg,
                  np.random.default_rng(0), return_stats=True)  # fmt: skip
-    assert st["iterations"] < 10**6 and st["seconds"] < 1.0
+    assert st["iterations"] == 6  # readings 0.01 .. 0.06 after t0 = 0; 0.06 > 0.05 stops it

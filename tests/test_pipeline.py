@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +125,7 @@ def test_second_run_is_cached_and_identical(first_run, smoke_config):
     from flows.pipeline import pipeline
 
     results, t_first = first_run
+    started = datetime.now(UTC)
     t0 = time.perf_counter()
     again = pipeline(smoke_config)
     t_second = time.perf_counter() - t0
@@ -131,7 +134,44 @@ def test_second_run_is_cached_and_identical(first_run, smoke_config):
     assert again.clusters.skipped  # no new experiences: the re-clustering skipped
     assert again.clusters.model_dir == results.clusters.model_dir
     print(f"first run {t_first:.1f} s, cached rerun {t_second:.1f} s ({t_second / t_first:.0%})")
-    assert t_second < 0.5 * t_first
+    # Cached means no stage task ran its body again: every task run of the rerun with the
+    # stage cache policy is in the Cached state (a wall-clock ratio would depend on the machine).
+    states = asyncio.run(_task_run_states(started))
+    assert len(states) >= 5, f"too few stage tasks in the rerun: {sorted(states)}"
+    recomputed = {name: s for name, s in states.items() if s != {"Cached"}}
+    assert not recomputed, f"stage tasks that ran again: {recomputed}"
+
+
+def _stage_tasks() -> dict[str, str]:
+    """Task key -> name of every task under the stage cache policy (the tasks package's own;
+    keyed by task key, as a subflow's call is a task run under the flow's name)."""
+    import importlib
+    import pkgutil
+
+    import tasks
+    from tasks.caching import STAGE_CACHE
+
+    names = {}
+    for info in pkgutil.iter_modules(tasks.__path__):
+        module = importlib.import_module(f"tasks.{info.name}")
+        for value in vars(module).values():
+            if getattr(value, "cache_policy", None) is STAGE_CACHE:
+                names[value.task_key] = value.name
+    return names
+
+
+async def _task_run_states(after: datetime) -> dict[str, set[str]]:
+    """Stage task name -> the state names of its runs created after ``after``."""
+    from prefect.client.orchestration import get_client
+
+    names = _stage_tasks()
+    out: dict[str, set[str]] = {}
+    async with get_client() as client:
+        runs = await client.read_task_runs(limit=None)
+    for run in runs:
+        if run.task_key in names and run.created is not None and run.created >= after:
+            out.setdefault(names[run.task_key], set()).add(run.state.name)
+    return out
 
 
 def test_scheduled_recluster_deployment_runs(first_run, smoke_config, repo):
