@@ -11,6 +11,14 @@
   cluster explains) is ``sim_mixture``'s components instead of the intact prior alone: where the
   fleet is thin or a cluster merges situations, the simulated conditions stay available
   (issue #23).
+- ``proposed_tau``: ``proposed_sub`` whose pooled means carry the between-robot variance
+  ``tau^2`` the fleet shows (``noise / count + tau^2``, a moment estimate): robots of one
+  sub-cluster are not one robot (issue #30).
+- ``proposed_cal``: ``proposed_sub`` that earns its confidence (issue #30): ``tau^2``'s scale
+  and a temper of the evidence chosen by leave-one-experience-out replay on the fleet's own
+  experiences (:mod:`clusterte.adapt.calibration`), and CRP weights: cluster ``c`` gets
+  ``N_c / (N + alpha)``, a situation the fleet has not met ``alpha / (N + alpha)`` (the DP's
+  own new-cluster mass, not a fixed ``w0``), shared by the simulated library's components.
 - ``proposed_ft``: ``proposed`` on the model clustered with the SVD basis fine-tuned on fleet
   outcomes (seed §5; ``clustering.finetune``).
 - ``proposed_ft_sub``: both.
@@ -40,6 +48,8 @@ FleetMethod = Literal[
     "proposed_select",
     "proposed_sub",
     "proposed_hybrid",
+    "proposed_temper",
+    "proposed_cal",
     "proposed_ft",
     "proposed_ft_sub",
 ]
@@ -69,11 +79,18 @@ FLEET_BASELINES: tuple[str, ...] = get_args(FleetBaseline)
 VARIANTS = {
     "proposed_sub": (False, True),
     "proposed_hybrid": (False, True),
+    "proposed_temper": (False, True),
+    "proposed_cal": (False, True),
     "proposed_ft": (True, False),
     "proposed_ft_sub": (True, True),
 }
 #: Fleet methods whose fallback is the simulated mixture, not the intact prior alone.
-SIM_FALLBACK = ("proposed_hybrid",)
+SIM_FALLBACK = ("proposed_hybrid", "proposed_cal")
+#: Fleet methods calibrated on the fleet's experiences (``ClusterModel.calibration``): a
+#: between-robot variance and a tempered evidence ...
+TEMPERED = ("proposed_temper", "proposed_cal")
+#: ... and of those, the ones with the DP's new-situation mass on the simulated library.
+CALIBRATED = ("proposed_cal",)
 #: The rows that say what the gain comes from (issue #22), each tested against
 #: ``clusterte.report.ATTRIBUTION_REFERENCES``.
 ATTRIBUTION = (*FLEET_BASELINES, "proposed_select")

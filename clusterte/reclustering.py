@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
+from clusterte.adapt.calibration import calibrate
 from clusterte.adapt.context import AdaptationContext, FleetKernels
 from clusterte.basis_finetune import TooFewExperiences, finetune_basis
 from clusterte.dp import (
@@ -172,7 +173,8 @@ def extend_model(
     (warm-started from ``init.finetuned``) into ``model.finetuned`` (its ``vectors`` and
     ``basis_fit`` say how; with fewer than 4 usable experiences the SVD basis is kept).
     ``clustering.subclusters``: sub-clusters of ``model`` (and of
-    ``model.finetuned``). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
+    ``model.finetuned``), and ``model.calibration`` for ``proposed_tau`` and ``proposed_cal``
+    (:func:`clusterte.adapt.calibration.calibrate`, on these experiences only). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
     per experience; without them the experience ids do.
     """
     if clustering.finetune.enabled:
@@ -211,6 +213,9 @@ def extend_model(
         add_subclusters(model, experiences, ctx, clustering, seed, seed_keys)
         if model.finetuned is not None:
             add_subclusters(model.finetuned, experiences, ctx, clustering, seed, seed_keys)
+        model.calibration = calibrate(
+            model, experiences, ctx.calibrated_components, ctx.features(), seed=seed
+        ).to_json()
     return model
 
 

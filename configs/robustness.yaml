@@ -33,7 +33,9 @@ evaluation:
   planner_seeds: 2
   # proposed_hybrid: the method change of issue #23 (proposed_sub falling back to the simulated
   # mixture instead of the intact prior), judged on every draw against proposed_sub.
-  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, fleet_pooled, oracle]
+  # proposed_temper, proposed_cal: the mixture that earns its confidence (issue #30), its
+  # temper and between-robot variance chosen on each draw's own fleet (leave-one-out replay).
+  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, proposed_temper, proposed_cal, fleet_pooled, oracle]
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:
   - "oracle:rte"
@@ -47,3 +49,8 @@ comparisons:
   - "proposed_hybrid:rte"
   - "proposed_hybrid:sim_mixture"
   - "proposed_hybrid:proposed_sub"
+  - "proposed_temper:rte"
+  - "proposed_temper:proposed_sub"
+  - "proposed_cal:rte"
+  - "proposed_cal:sim_mixture"
+  - "proposed_cal:proposed_sub"

@@ -42,7 +42,7 @@ from flows.tracking import mlflow_run
 from tasks.common import save_figure, write_json, write_parquet, write_text
 
 #: The methods whose shortfall against the oracle is diagnosed per situation.
-DIAGNOSED = ("proposed", "proposed_sub", "proposed_hybrid", "fleet_pooled")
+DIAGNOSED = ("proposed", "proposed_sub", "proposed_hybrid", "proposed_cal", "fleet_pooled")
 #: Fleet robots per situation, binned for the pooled diagnostics table.
 ROBOT_BINS = ((0, 0), (1, 3), (4, 6), (7, 10**6))
 #: What :func:`publish` copies to ``docs/results/``: the study's file -> its committed name

@@ -74,7 +74,15 @@ def test_seed_section5_variants_end_to_end(first_run):
     assert set(ft.basis_fit) >= {"penalty", "heldout_error", "heldout_error_svd"}
     summary = json.loads((results.evaluation.out_dir / "summary.json").read_text())
     seen = summary["methods"]["seen"]
-    assert {"proposed_sub", "proposed_ft", "proposed_ft_sub"} <= set(seen)
+    assert {"proposed_sub", "proposed_cal", "proposed_ft", "proposed_ft_sub"} <= set(seen)
+    # proposed_cal's calibration: fitted with the sub-clusters, on the fleet's experiences
+    from clusterte.adapt.calibration import TAU_SCALES, TEMPERS
+
+    cal = model.calibration
+    assert cal is not None and len(cal["table"]) == len(TAU_SCALES) * len(TEMPERS)
+    assert (cal["tau_scale"], cal["temper"]) in {
+        (r["tau_scale"], r["temper"]) for r in cal["table"]
+    }
     tests = summary["variants"]["seen"]
     assert {"proposed_sub_vs_proposed", "proposed_sub_vs_rte", "proposed_ft_sub_vs_rte"} <= set(
         tests

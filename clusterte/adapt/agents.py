@@ -77,6 +77,10 @@ class Component:
     pooled : PooledData, optional
         Fleet observations the prior is conditioned on before the robot's own (a sub-cluster's
         posterior); its evidence is then ``p(robot's data | pooled)``.
+    between_var : array of shape (3,), optional
+        Between-robot variance added to every pooled mean's noise
+        (:meth:`~clusterte.priors.PooledData.noise_var`); None: the pooled robots are taken
+        to be one robot.
     """
 
     mean: np.ndarray
@@ -84,6 +88,7 @@ class Component:
     log_weight: float = 0.0
     label: str = ""
     pooled: PooledData | None = None
+    between_var: np.ndarray | None = None
 
 
 class MixtureAgent:
@@ -102,6 +107,10 @@ class MixtureAgent:
     select : {"mixture", "argmax"}, default="mixture"
     learn : bool, default=True
         False: :meth:`observe` is a no-op (the prior stays the prediction).
+    temper : float, default=1.0
+        Power of the evidence in the weights, ``w_c ~ prior_c * p(D | c) ** temper`` in
+        (0, 1]: below 1 the mixture commits more slowly to the component that explains the
+        first few observations best (tempered, or "safe", Bayes).
     """
 
     def __init__(
@@ -111,12 +120,15 @@ class MixtureAgent:
         features: np.ndarray,
         select: str = "mixture",
         learn: bool = True,
+        temper: float = 1.0,
     ):
         if not components:
             raise ValueError("an agent needs at least one prior component")
         if select not in ("mixture", "argmax"):
             raise ValueError(f"unknown selection rule {select!r}")
-        self.name, self.select, self.learn = name, select, learn
+        if not 0.0 < temper <= 1.0:
+            raise ValueError(f"temper must be in (0, 1]; got {temper}")
+        self.name, self.select, self.learn, self.temper = name, select, learn, float(temper)
         self.components = components
         self.gps = [
             [GaussianProcess(c.kernels[d], features, c.mean[:, d]) for d in range(D_OUT)]
@@ -129,7 +141,7 @@ class MixtureAgent:
         self._pooled_lml = np.zeros(len(components))
         for c, comp in enumerate(components):
             if comp.pooled is not None and comp.pooled.n:
-                noise = comp.pooled.noise_var(self.noise[c])
+                noise = comp.pooled.noise_var(self.noise[c], comp.between_var)
                 for d, gp in enumerate(self.gps[c]):
                     for j, i in enumerate(comp.pooled.policy_ids):
                         gp.observe(int(i), float(comp.pooled.mean[j, d]), float(noise[j, d]))
@@ -146,9 +158,10 @@ class MixtureAgent:
         )
 
     def weights(self) -> np.ndarray:
-        """Posterior component probabilities (seed eq. 26), shape (C,); one-hot for
-        ``select="argmax"``."""
-        logp = self.log_prior + self.log_evidence()
+        """Posterior component probabilities (seed eq. 26; the evidence to the power
+        ``temper``), shape (C,); one-hot for ``select="argmax"``."""
+        evidence = self.log_evidence()
+        logp = self.log_prior + (evidence if self.temper == 1.0 else self.temper * evidence)
         if self.select == "argmax":
             w = np.zeros(len(logp))
             w[int(np.argmax(logp))] = 1.0
@@ -314,6 +327,7 @@ def subcluster_components(
     intact: np.ndarray,
     intact_kernels,
     intact_weight: float,
+    between_scale: float = 0.0,
 ) -> list[Component]:
     """Clusters x sub-clusters (seed §5), plus the intact prior with weight ``w0``.
 
@@ -332,6 +346,9 @@ def subcluster_components(
     alpha : float
         The second DP's concentration.
     intact, intact_kernels, intact_weight : as :func:`proposed_components`.
+    between_scale : float, default=0
+        Between-robot variance of a sub-cluster's pooled means (:class:`Component`) as a
+        multiple of its cluster kernels' noise variance; 0: none.
 
     Returns
     -------
@@ -345,6 +362,9 @@ def subcluster_components(
     for c, comp in enumerate(base[: len(cluster_weights)]):
         subs = [s for s in subclusters if s.cluster == c]
         n_c = sum(len(s.members) for s in subs)
+        between = (
+            between_scale * np.array([k.noise_var for k in comp.kernels]) if between_scale else None
+        )
         for j, sub in enumerate(subs):
             comps.append(
                 Component(
@@ -353,6 +373,7 @@ def subcluster_components(
                     comp.log_weight + float(np.log(max(sub.weight, 1e-300))),
                     f"{comp.label}.sub{j}",
                     sub.pooled,
+                    between,
                 )
             )
         new = alpha / (n_c + alpha) if subs else 1.0

@@ -20,9 +20,19 @@ from clusterte.adapt.agents import (
     subcluster_components,
     with_sim_fallback,
 )
+from clusterte.adapt.calibration import MixtureCalibration
 from clusterte.gp import Kernel
-from clusterte.methods import FLEET_METHODS, METHODS, SIM_FALLBACK, VARIANTS
+from clusterte.methods import (
+    CALIBRATED,
+    FLEET_METHODS,
+    METHODS,
+    SIM_FALLBACK,
+    TEMPERED,
+    VARIANTS,
+)
 from clusterte.priors import ClusterModel
+
+_EMPTY = ClusterModel(clusters=[], rank=0)
 
 
 @dataclass(frozen=True)
@@ -222,6 +232,34 @@ class AdaptationContext:
             ],
         )
 
+    def calibrated_components(self, model: ClusterModel, tau_scale: float) -> list[Component]:
+        """``proposed_cal``'s components: clusters x sub-clusters whose pooled means carry a
+        between-robot variance ``tau_scale`` times their cluster's noise, cluster ``c`` weighted ``N_c / (N + alpha)`` and the DP's
+        new-situation mass ``alpha / (N + alpha)`` shared by the simulated library (the
+        intact prior and every simulated condition). ``alpha``: the model's DP concentration
+        (the configured ``intact_prior_weight`` as the mass if it has none)."""
+        q = self.features().shape[1]
+        intact_k = self.kernels("cluster", q, self.intact_noise)
+        simulated = self._simulated_components(q)
+        if model.n_clusters == 0:
+            return with_sim_fallback([], simulated, 1.0)
+        n = float(sum(len(c.members) for c in model.clusters))
+        alpha = float(model.dp_alpha)
+        new = alpha / (n + alpha) if np.isfinite(alpha) and alpha > 0 else self.intact_prior_weight
+        vectors = self.vectors if model.vectors is None else model.vectors
+        comps = subcluster_components(
+            model.prior_means(self.intact, vectors),
+            [c.kernels for c in model.clusters],
+            model.weights,
+            model.subclusters,
+            model.subcluster_alpha,
+            self.intact,
+            intact_k,
+            new,
+            tau_scale,
+        )
+        return with_sim_fallback(comps, simulated, new)
+
     def make_agent(
         self,
         method: str,
@@ -294,6 +332,17 @@ class AdaptationContext:
                     self.intact_prior_weight,
                 )
             return MixtureAgent(method, comps, feats)
+        if method in CALIBRATED:
+            if model is None or model.n_clusters == 0:
+                return MixtureAgent(method, self.calibrated_components(_EMPTY, 0.0), feats)
+            if model.calibration is None:
+                raise ValueError(
+                    f"{method} needs a calibrated model: enable clustering.subclusters and "
+                    "re-cluster (the calibration is fitted with the sub-clusters)"
+                )
+            cal = MixtureCalibration.from_json(model.calibration)
+            comps = self.calibrated_components(model, cal.tau_scale)
+            return MixtureAgent(method, comps, feats, temper=cal.temper)
         if method in FLEET_METHODS:
             intact_k = self.kernels("cluster", q, self.intact_noise)
             finetuned, sub = VARIANTS.get(method, (False, False))
@@ -317,6 +366,7 @@ class AdaptationContext:
                 [c.kernels for c in model.clusters],
                 model.weights,
             )
+            cal = None
             if not sub:
                 comps = proposed_components(*args, self.intact, intact_k, self.intact_prior_weight)
                 if method == "proposed_select":
@@ -327,6 +377,10 @@ class AdaptationContext:
                     "and re-cluster"
                 )
             else:
+                if method in TEMPERED:
+                    if model.calibration is None:
+                        raise ValueError(f"{method} needs a calibrated model: re-cluster")
+                    cal = MixtureCalibration.from_json(model.calibration)
                 comps = subcluster_components(
                     *args,
                     model.subclusters,
@@ -334,10 +388,13 @@ class AdaptationContext:
                     self.intact,
                     intact_k,
                     self.intact_prior_weight,
+                    0.0 if cal is None else cal.tau_scale,
                 )
             if method in SIM_FALLBACK:
                 comps = with_sim_fallback(
                     comps, self._simulated_components(q), self.intact_prior_weight
                 )
+            if cal is not None:
+                return MixtureAgent(method, comps, feats, temper=cal.temper)
             return MixtureAgent(method, comps, feats)
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")

@@ -190,6 +190,10 @@ class ClusterModel:
         JSON-able record of how :attr:`vectors` were fitted.
     finetuned : ClusterModel, optional
         The same experiences clustered on a basis fine-tuned on them (saved in ``finetuned/``).
+    calibration : dict, optional
+        JSON-able: how much the mixture of this model's sub-clusters may trust the fleet,
+        fitted on the fleet's own experiences
+        (:class:`clusterte.adapt.calibration.MixtureCalibration`); None: not calibrated.
     """
 
     clusters: list[ClusterPrior]
@@ -208,6 +212,7 @@ class ClusterModel:
     vectors: np.ndarray | None = None
     basis_fit: dict | None = None
     finetuned: ClusterModel | None = None
+    calibration: dict | None = None
 
     JSON_NAME = "model.json"
     NPZ_NAME = "model.npz"
@@ -357,6 +362,7 @@ class ClusterModel:
                 for s in self.subclusters
             ],
             "basis_fit": self.basis_fit,
+            "calibration": self.calibration,
             "finetuned": self.finetuned is not None,
             "clusters": [
                 {
@@ -457,6 +463,7 @@ class ClusterModel:
             vectors=arr.get("vectors"),
             basis_fit=meta.get("basis_fit"),
             finetuned=finetuned,
+            calibration=meta.get("calibration"),
         )
 
     def __eq__(self, other: object) -> bool:
@@ -487,6 +494,7 @@ class ClusterModel:
             and _arrays_equal(self.vectors, other.vectors)
             and _jsonable(self.basis_fit) == _jsonable(other.basis_fit)
             and self.finetuned == other.finetuned
+            and _jsonable(self.calibration) == _jsonable(other.calibration)
         )
 
     __hash__ = None  # type: ignore[assignment]

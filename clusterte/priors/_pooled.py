@@ -81,10 +81,18 @@ class PooledData:
         """Number of observations pooled."""
         return int(self.count.sum())
 
-    def noise_var(self, noise_var: np.ndarray) -> np.ndarray:
+    def noise_var(self, noise_var: np.ndarray, between_var: np.ndarray | None = None) -> np.ndarray:
         """Noise variance of each pooled mean, shape (n, 3), for per-observation
-        ``noise_var`` (3,)."""
-        return np.asarray(noise_var, dtype=float)[None, :] / self.count[:, None]
+        ``noise_var`` (3,).
+
+        ``between_var`` (3,): the variance between robots of one sub-cluster around their
+        shared function, added to every mean (``noise / count + tau^2``): however many robots
+        observed a policy, a new robot's own outcome differs from their mean by at least that.
+        """
+        var = np.asarray(noise_var, dtype=float)[None, :] / self.count[:, None]
+        if between_var is not None:
+            var = var + np.asarray(between_var, dtype=float)[None, :]
+        return var
 
 
 @dataclass(frozen=True, eq=False)
