@@ -841,3 +841,32 @@ def gap_closure(methods: Mapping, method: str) -> float | None:
     if None in (rte, oracle, value) or rte - oracle <= 0:
         return None
     return (rte - value) / (rte - oracle)
+
+
+def calibration_entry(calibration: dict | None) -> dict | None:
+    """What a draw's summary keeps of its model's calibration
+    (:class:`clusterte.adapt.calibration.MixtureCalibration` JSON): the chosen ``tau_scale``
+    and ``temper``, the moment estimate ``between_var``, the chosen point's replay log score
+    per step and that of ``tau_scale = 0, temper = 1`` (``proposed_sub``'s own setting), and
+    how many experiences and steps were replayed."""
+    if not calibration:
+        return None
+    table = calibration.get("table") or []
+    chosen = next(
+        (
+            r
+            for r in table
+            if r["tau_scale"] == calibration["tau_scale"] and r["temper"] == calibration["temper"]
+        ),
+        None,
+    )
+    plain = next((r for r in table if r["tau_scale"] == 0.0 and r["temper"] == 1.0), None)
+    return {
+        "tau_scale": calibration["tau_scale"],
+        "temper": calibration["temper"],
+        "between_var": calibration["between_var"],
+        "log_score": None if chosen is None else chosen["log_score"],
+        "log_score_uncalibrated": None if plain is None else plain["log_score"],
+        "n_experiences": None if chosen is None else chosen["n_experiences"],
+        "n_steps": None if chosen is None else chosen["n_steps"],
+    }

@@ -25,8 +25,10 @@ from prefect import flow
 
 from clusterte import numerics, report
 from clusterte.config import load_config, load_robustness_config
+from clusterte.priors import ClusterModel
 from clusterte.robustness import (
     ClosureData,
+    calibration_entry,
     closure_data,
     draw_config,
     draw_deployment,
@@ -284,6 +286,36 @@ def markdown(summary: dict) -> str:
             ci = d.get("gap_closure_ci") or {}
             cells = [_closure(d["gap_closure"].get(m), ci.get(m)) for m in methods]
             lines.append(f"| {d['spec']['index']} | " + " | ".join(cells) + " |")
+    calibrated = [d for d in draws if d.get("calibration")]
+    if calibrated:
+        lines += [
+            "",
+            "## The calibration each draw's fleet chose (proposed_temper, proposed_cal)",
+            "",
+        ]
+        lines.append(
+            "Leave-one-experience-out replay on the draw's own fleet experiences "
+            "(`clusterte.adapt.calibration`): tau² as a multiple of the cluster noise, the "
+            "evidence's temper, and the mean log predictive density per replayed step at the "
+            "chosen point and at proposed_sub's own (tau² 0, temper 1)."
+        )
+        lines += [
+            "",
+            "| draw | tau² scale | temper | log score | proposed_sub's | experiences (steps) "
+            "| moment tau² (dx, dy, dyaw) |",
+            "|---:|---:|---:|---:|---:|---:|---|",
+        ]
+        for d in calibrated:
+            c = d["calibration"]
+            score, plain = c.get("log_score"), c.get("log_score_uncalibrated")
+            lines.append(
+                f"| {d['spec']['index']} | {c['tau_scale']:g} | {c['temper']:g} | "
+                f"{'–' if score is None else f'{score:.3f}'} | "
+                f"{'–' if plain is None else f'{plain:.3f}'} | "
+                f"{c.get('n_experiences')} ({c.get('n_steps')}) | "
+                + ", ".join(f"{v:.2g}" for v in c["between_var"])
+                + " |"
+            )
     lines += ["", "## Pooled (random effects over draws, Hartung-Knapp)", ""]
     lines.append(
         "| comparison | estimate [95% CI] | p | p (Holm) | tau² | I² | gap closure [95% CI] "
@@ -358,6 +390,8 @@ def robustness(
             entries.append(
                 draw_entry(dep, result.evaluation.summary, pairs, results_dir, closures[-1])
             )
+            model = ClusterModel.load(result.clusters.model_dir)
+            entries[-1]["calibration"] = calibration_entry(model.calibration)
             diagnostics.append(draw_diagnostics(result, k))
         pooled = pool_draws([{"primary": e["primary"]} for e in entries], pairs, closures=closures)
         summary = {

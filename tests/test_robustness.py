@@ -666,3 +666,24 @@ def test_the_diagnostics_table_counts_only_situations_with_a_closure(tmp_path):
     pd.testing.assert_frame_equal(
         pd.read_parquet(committed / "robustness-diagnostics.parquet"), diag
     )
+
+
+def test_a_draws_calibration_entry_and_its_table():
+    from clusterte.robustness import calibration_entry
+    from flows.robustness import markdown
+
+    table = [
+        {"tau_scale": t, "temper": b, "log_score": t - b, "n_experiences": 9, "n_steps": 90}
+        for t in (0.0, 1.0)
+        for b in (1.0, 0.5)
+    ]
+    cal = {"between_var": [0.0, 0.1, 0.2], "tau_scale": 1.0, "temper": 0.5, "table": table}
+    entry = calibration_entry(cal)
+    assert entry["log_score"] == 0.5 and entry["log_score_uncalibrated"] == -1.0
+    assert entry["n_experiences"] == 9 and calibration_entry(None) is None
+    spec = {"index": 0, "seed": 1, "gap_scale": 1.0, "situations": ["intact"],
+            "robots_per_situation": 3}  # fmt: skip
+    draw = {"spec": spec, "primary": {}, "reality_gap": {"intact_prediction_error": None},
+            "gap_closure": {}, "calibration": entry}  # fmt: skip
+    text = markdown({"draws": [draw], "pooled": {}})
+    assert "| 0 | 1 | 0.5 | 0.500 | -1.000 | 9 (90) | 0, 0.1, 0.2 |" in text
