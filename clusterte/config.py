@@ -427,6 +427,25 @@ class DrawRangesConfig(_Section):
         return DrawRanges(**self.model_dump())
 
 
+class DensityConfig(_Section):
+    """The within-world dose-response of a robustness study (issue #30,
+    :mod:`clusterte.density`): per draw the fleet methods ``methods`` re-fitted on the first
+    ``levels[i]`` fleet robots of each situation and run on the draw's seen cases with
+    ``planner_seeds`` planner draws each."""
+
+    levels: tuple[int, ...] = (1, 2, 3, 4, 6)
+    methods: tuple[FleetMethod, ...] = ("proposed_sub", "proposed_cal")
+    planner_seeds: int = Field(1, ge=1, le=20)
+
+    @model_validator(mode="after")
+    def _levels(self) -> DensityConfig:
+        if not self.levels or min(self.levels) < 1 or len(set(self.levels)) != len(self.levels):
+            raise ValueError(f"density.levels must be distinct counts >= 1; got {self.levels}")
+        if not self.methods:
+            raise ValueError("density.methods: name at least one fleet method")
+        return self
+
+
 class RobustnessConfig(_Section):
     """A study over a family of drawn deployments (issue #23, ``configs/robustness.yaml``).
 
@@ -448,6 +467,8 @@ class RobustnessConfig(_Section):
     fleet: dict = {}
     evaluation: dict = {}
     comparisons: tuple[str, ...] = ("proposed:rte", "oracle:rte")
+    #: The within-world dose-response (None: not run).
+    density: DensityConfig | None = None
     source: str = Field("", exclude=True, description="the file this config was read from")
 
     @model_validator(mode="after")

@@ -36,6 +36,15 @@ evaluation:
   # proposed_temper, proposed_cal: the mixture that earns its confidence (issue #30), its
   # temper and between-robot variance chosen on each draw's own fleet (leave-one-out replay).
   methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, proposed_temper, proposed_cal, fleet_pooled, oracle]
+# The within-world dose-response (issue #30, clusterte.density): per draw the fleet methods
+# re-fitted on the first n fleet robots of each situation (nested; a situation with fewer keeps
+# all) and run on the draw's seen cases with its test robots, targets and planner seeds. Each
+# level costs a model fit (about 70 s) and 32 episodes (about 50 s) per draw on 2 cores; the
+# issue's 1, 2, 3, 4, 6 would add about 10 min to a draw, so three levels for now.
+density:
+  levels: [1, 2, 4]
+  methods: [proposed_sub, proposed_cal]
+  planner_seeds: 1
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:
   - "oracle:rte"

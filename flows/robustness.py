@@ -25,6 +25,7 @@ from prefect import flow
 
 from clusterte import numerics, report
 from clusterte.config import load_config, load_robustness_config
+from clusterte.density import dose_response_table, half_closure_level, plot_dose_response
 from clusterte.priors import ClusterModel
 from clusterte.robustness import (
     ClosureData,
@@ -38,6 +39,7 @@ from clusterte.robustness import (
 )
 from clusterte.sim.conditions import read_yaml
 from flows import provenance
+from flows.density import density_response
 from flows.pipeline import pipeline
 from flows.provenance import COMMITTED, git_commit
 from flows.tracking import mlflow_run
@@ -55,6 +57,12 @@ PUBLISHED = (
     ("forest.png", "{name}_forest.png"),
     ("gap_closure.png", "{name}_gap_closure.png"),
     ("diagnostics.parquet", "{name}-diagnostics.parquet"),
+)
+#: Published too when the study ran its dose-response (``density`` in its config).
+PUBLISHED_DENSITY = (
+    ("dose_response.parquet", "{name}-dose_response.parquet"),
+    ("dose_response_draws.parquet", "{name}-dose_response_draws.parquet"),
+    ("dose_response.png", "{name}_dose_response.png"),
 )
 
 
@@ -316,6 +324,31 @@ def markdown(summary: dict) -> str:
                 + ", ".join(f"{v:.2g}" for v in c["between_var"])
                 + " |"
             )
+    dose = summary.get("dose_response")
+    if dose:
+        lines += ["", "## Dose-response within worlds (robots per situation, nested subsets)", ""]
+        lines.append(
+            "Each draw's fleet methods re-fitted on the first n fleet robots of every situation "
+            "(a situation with fewer keeps all of them) and run on the draw's seen cases with "
+            "its test robots, targets and planner seeds; gap closure against the draw's own "
+            "rte and oracle episodes, pooled over draws (Fieller on random effects)."
+        )
+        lines += ["", "| method | robots per situation | draws | gap closure [95% CI] |",
+                  "|---|---:|---:|---:|"]  # fmt: skip
+        for r in dose["pooled"]:
+            ci = None if r["ci_low"] is None else (r["ci_low"], r["ci_high"])
+            lines.append(
+                f"| {r['method']} | {r['robots_per_situation']} | {r['draws']} | "
+                f"{_closure(r['gap_closure'], ci)} |"
+            )
+        halves = ", ".join(
+            f"{m}: {'not reached' if n is None else n}"
+            for m, n in dose["half_closure_level"].items()
+        )
+        lines += [
+            "",
+            f"Fewest robots per situation with a pooled closure of at least 0.5: {halves}.",
+        ]
     lines += ["", "## Pooled (random effects over draws, Hartung-Knapp)", ""]
     lines.append(
         "| comparison | estimate [95% CI] | p | p (Holm) | tau² | I² | gap closure [95% CI] "
@@ -342,7 +375,10 @@ def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]
     """Copy a study's files (:data:`PUBLISHED`: summary, results, plots and the per-draw
     diagnostics, one table with a ``draw`` column) from ``out_dir`` to ``committed``
     (:func:`flows.provenance.publish`)."""
-    return provenance.publish(out_dir, name, PUBLISHED, committed)
+    files = PUBLISHED
+    if (Path(out_dir) / PUBLISHED_DENSITY[0][0]).is_file():
+        files = files + PUBLISHED_DENSITY
+    return provenance.publish(out_dir, name, files, committed)
 
 
 @flow(name="robustness", log_prints=True)
@@ -363,7 +399,7 @@ def robustness(
     n = rcfg.draws if draws is None else min(draws, rcfg.draws)
     out = base_cfg.stage_dir("robustness", _study_key(Path(config_path), base_path))
     evaluation = {**rcfg.evaluation, "primary": list(rcfg.comparisons)}
-    entries, diagnostics, closures = [], [], []
+    entries, diagnostics, closures, density_tables, density_data = [], [], [], [], []
     with mlflow_run(base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
         run.params({"draws": n, "draw_seed": rcfg.seed, "base": rcfg.base})
         for k in range(n):
@@ -393,6 +429,18 @@ def robustness(
             model = ClusterModel.load(result.clusters.model_dir)
             entries[-1]["calibration"] = calibration_entry(model.calibration)
             diagnostics.append(draw_diagnostics(result, k))
+            if rcfg.density is not None:
+                dr = density_response(
+                    load_config(path),
+                    result.fleet,
+                    result.evaluation,
+                    rcfg.density.levels,
+                    rcfg.density.methods,
+                    rcfg.density.planner_seeds,
+                    dask_address,
+                )
+                density_tables.append(dr.table.assign(draw=k))
+                density_data.append(dr.data)
         pooled = pool_draws([{"primary": e["primary"]} for e in entries], pairs, closures=closures)
         summary = {
             "draws": entries,
@@ -404,6 +452,18 @@ def robustness(
                 "machine": numerics.machine(),
             },
         }
+        if density_tables:
+            per_draw = pd.concat(density_tables, ignore_index=True)
+            pooled_density = dose_response_table(density_data)
+            summary["dose_response"] = {
+                "pooled": pooled_density.to_dict(orient="records"),
+                "half_closure_level": {
+                    m: half_closure_level(pooled_density, m) for m in rcfg.density.methods
+                },
+            }
+            write_parquet(per_draw, out / "dose_response_draws.parquet")
+            write_parquet(pooled_density, out / "dose_response.parquet")
+            save_figure(plot_dose_response(per_draw, pooled_density), out / "dose_response.png")
         diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
         write_json(summary, out / "summary.json")
         write_parquet(diag, out / "diagnostics.parquet")
@@ -422,13 +482,7 @@ def robustness(
                         f"pooled.{name}.gap_closure": e["gap_closure"],
                     }
                 )
-        for f in (
-            "summary.json",
-            "results.md",
-            "forest.png",
-            "gap_closure.png",
-            "diagnostics.parquet",
-        ):
+        for f, _ in PUBLISHED + (PUBLISHED_DENSITY if density_tables else ()):
             run.artifact(out / f)
         if publish_results:
             for path in publish(out, rcfg.name):

@@ -569,6 +569,7 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
                     "methods": ["rte", "proposed", "oracle"],
                 },
                 "comparisons": ["oracle:rte", "proposed:rte"],
+                "density": {"levels": [1, 2], "methods": ["proposed"]},
             }
         )
     )
@@ -599,5 +600,21 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     diag = pd.read_parquet(study.out_dir / "diagnostics.parquet")
     assert set(diag["draw"]) == {0, 1} and set(diag["method"]) == {"proposed"}
     assert "Where the fleet priors fall short" in results
+    # The dose-response (issue #30): level 1 re-fits on one robot per situation, level 2 (every
+    # situation's fleet) on all of them; each level's runs are the draw's seen cases.
+    per_draw = pd.read_parquet(study.out_dir / "dose_response_draws.parquet")
+    assert sorted(zip(per_draw["draw"], per_draw["robots_per_situation"], strict=True)) == [
+        (0, 1), (0, 2), (1, 1), (1, 2)
+    ]  # fmt: skip
+    assert (per_draw["n_cases"] <= 3).all() and set(per_draw["method"]) == {"proposed"}
+    fits = sorted(
+        json.loads(p.read_text())["n_experiences"]
+        for p in Path(first_run[0].fleet.archive_root).parents[1].glob("models/density/*/fit.json")
+    )
+    assert fits == [3, 3, 6, 6]
+    assert {r["robots_per_situation"] for r in s["dose_response"]["pooled"]} == {1, 2}
+    assert (study.out_dir / "dose_response.png").stat().st_size > 1000
+    assert "Dose-response within worlds" in results
     again = robustness(str(config))
     assert again.summary["pooled"] == s["pooled"] and again.out_dir == study.out_dir
+    assert again.summary["dose_response"] == s["dose_response"]
