@@ -6,25 +6,19 @@ import json
 import math
 import os
 import platform
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 
 def write_json_atomic(path: Path | str, obj: dict, **dump_kwargs) -> None:
+    """``obj`` as indented JSON in ``path`` (its directory created), through the project's one
+    atomic write (:func:`clusterte._io.atomic_write_bytes`: temporary file, fsync, rename)."""
+    from clusterte._io import atomic_write_bytes
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1, **dump_kwargs)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, **dump_kwargs) + "\n").encode())
 
 
 def jsonable(x):
