@@ -53,7 +53,7 @@ serve: setup  ## the field service for robots on http://127.0.0.1:8765 (issue #2
 
 test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q --durations=20
 
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow"
