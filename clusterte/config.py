@@ -80,6 +80,12 @@ class RealityConfig(_Section):
     def model(self) -> RealityModel:
         return RealityModel(self.systematic, self.jitter, self.odometry_noise)
 
+    def deployed(self) -> RealityModel | None:
+        """The deployed robots' reality, None when it is the design simulator itself (what
+        robot jobs take)."""
+        reality = self.model()
+        return None if reality.is_identity else reality
+
 
 class RepertoireConfig(_Section):
     niches: int = Field(500, ge=4, le=20000)

@@ -35,8 +35,7 @@ def level_jobs(cfg: ExperimentConfig, cases: pd.DataFrame, model_dir: Path, leve
     targets and planner seeds as the evaluation's (its case seeds), test set
     ``density-<level>``, no intact reference."""
     settings, task = cfg.sim.settings(), TaskSettings.from_config(cfg.arena)
-    reality = cfg.reality.model()
-    reality = None if reality.is_identity else reality
+    reality = cfg.reality.deployed()
     test_set = f"{DENSITY_TEST_SET}-{level}"
     jobs = []
     for case in cases[cases["test_set"] == "seen"].itertuples():
@@ -44,9 +43,9 @@ def level_jobs(cfg: ExperimentConfig, cases: pd.DataFrame, model_dir: Path, leve
             case, methods, context_path, settings, task, cfg.mcts.model_dump(),
             {1.0: str(model_dir)}, {}, (), planner_seeds, reality, cfg.deployment_stage_seed,
         ):  # fmt: skip
-            if job.tags[0][1] == "reference":
+            if dict(job.tags)["test_set"] == "reference":
                 continue
-            tags = (("test_set", test_set), *job.tags[1:])
+            tags = tuple(("test_set", test_set) if k == "test_set" else (k, v) for k, v in job.tags)
             jobs.append(
                 dataclasses.replace(job, tags=tags, experience_id=f"{job.experience_id}-d{level}")
             )

@@ -193,8 +193,7 @@ def evaluate(
     )
     methods = list(ev.methods)
     settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
-    reality = cfg.reality.model()
-    reality = None if reality.is_identity else reality
+    reality = cfg.reality.deployed()
     key = task_key(
         write_report,
         fleet.context,

@@ -142,8 +142,7 @@ def deploy_fleet(
     # The ground truth of every robot deployed so far (scoring only); this wave's robots.
     truth_so_far = fleet_situations(cfg, stop)
     truth = truth_so_far.iloc[start:stop].reset_index(drop=True)
-    reality = cfg.reality.model()
-    reality = None if reality.is_identity else reality
+    reality = cfg.reality.deployed()
     bounds = OutcomeBounds.from_repertoire(repertoire.load(), repertoire.repertoire_id)
     archive = ExperienceArchive(
         archive_root, repertoire.repertoire_id, repertoire.n_policies, bounds=bounds
