@@ -9,7 +9,7 @@ CONFIG ?= configs/quick.yaml
 export PREFECT_HOME ?= $(CURDIR)/.prefect
 export MLFLOW_TRACKING_URI ?= sqlite:///$(CURDIR)/mlruns/mlflow.db
 
-.PHONY: setup lock run smoke study ablation robustness serve test test-fast lint format bench ui clean
+.PHONY: setup lock run smoke study ablation robustness serve test test-extended test-all test-fast lint format bench ui clean
 
 # Installs the locked versions (requirements.lock), then the package itself without resolving.
 $(STAMP): pyproject.toml $(LOCK)
@@ -51,11 +51,18 @@ WORKERS ?= 0
 serve: setup  ## the field service for robots on http://127.0.0.1:8765 (issue #24; CONFIG=..., WORKERS=N planning processes, #32)
 	$(BIN)/clusterte serve $(CONFIG) --workers $(WORKERS)
 
-test: setup  ## unit tests + end-to-end tests on configs/smoke.yaml
+test: setup  ## unit tests + the core end-to-end tests on configs/smoke.yaml (about 4 min)
+	$(BIN)/ruff check .
+	$(BIN)/pytest -q -m "not extended" --durations=20
+
+test-extended: setup  ## the heaviest behaviour tests (`extended` marker); CI runs them after `make test`
+	$(BIN)/pytest -q -m extended --durations=10
+
+test-all: setup  ## every test in one session
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q --durations=20
 
-test-fast: setup
+test-fast: setup  ## unit tests only (no end-to-end)
 	$(BIN)/pytest -q -m "not slow"
 
 lint: setup

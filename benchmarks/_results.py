@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 from pathlib import Path
@@ -13,7 +12,7 @@ import numpy as np
 
 def write_json_atomic(path: Path | str, obj: dict, **dump_kwargs) -> None:
     """``obj`` as indented JSON in ``path`` (its directory created), through the project's one
-    atomic write (:func:`clusterte._io.atomic_write_bytes`: temporary file, fsync, rename)."""
+    atomic write (:func:`clusterte._io.atomic_write_bytes`)."""
     from clusterte._io import atomic_write_bytes
 
     path = Path(path)
@@ -22,20 +21,11 @@ def write_json_atomic(path: Path | str, obj: dict, **dump_kwargs) -> None:
 
 
 def jsonable(x):
-    """Strict JSON: NaN / inf -> null, numpy scalars and arrays -> Python, paths -> str."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
+    """Strict JSON (:func:`clusterte._io.jsonable`): NaN / inf -> null, numpy scalars and arrays
+    -> Python, paths -> str."""
+    from clusterte._io import jsonable as to_json
+
+    return to_json(x)
 
 
 def machine_info() -> dict:

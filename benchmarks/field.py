@@ -34,7 +34,7 @@ from _results import machine_info, write_json_atomic  # noqa: E402
 from clusterte.adapt import AdaptationSession
 from clusterte.adapt.context import AdaptationContext
 from clusterte.field import FieldClient
-from clusterte.methods import FLEET_METHODS
+from clusterte.methods import HEADLINE, REFERENCE, method_spec
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
 from clusterte.seeding import episode_rng
@@ -80,7 +80,7 @@ def main() -> None:
         default=[50.0, 0.0],
         help="idle time before each act (the robot executing the last action)",
     )
-    ap.add_argument("--methods", nargs="+", default=["rte", "proposed"])
+    ap.add_argument("--methods", nargs="+", default=[REFERENCE, HEADLINE])
     ap.add_argument("--out", default="benchmarks/results/field.json")
     args = ap.parse_args()
 
@@ -116,7 +116,9 @@ def main() -> None:
                         http += t
                         plans += p
                         local = AdaptationSession(
-                            ctx.make_agent(method, model if method in FLEET_METHODS else None),
+                            ctx.make_agent(
+                                method, model if method_spec(method).fleet_model else None
+                            ),
                             ctx.params,
                             settings.arena,
                             settings.mcts,

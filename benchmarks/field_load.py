@@ -49,6 +49,7 @@ import flows  # noqa: E402,F401, I001  (portable numerics before numpy's first u
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
+from clusterte.methods import HEADLINE  # noqa: E402
 from benchmarks._results import jsonable, machine_info, write_json_atomic  # noqa: E402
 from clusterte.archive import ExperienceArchive  # noqa: E402
 from flows.field import field_settings  # noqa: E402
@@ -405,7 +406,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/quick.yaml")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="0: in process")
-    ap.add_argument("--method", default="proposed")
+    ap.add_argument("--method", default=HEADLINE)
     ap.add_argument("--robots", type=int, default=64, help="paced robots at once")
     ap.add_argument("--acts", type=int, default=12, help="actions per robot")
     ap.add_argument("--action-seconds", type=float, default=3.0)

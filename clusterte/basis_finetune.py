@@ -549,6 +549,97 @@ class FinetunedBasis:
         }
 
 
+def _check_finetune_options(
+    holdout_fraction: Any, ridge: Any, seed: Any, iterations: Any, penalties: Sequence[float]
+) -> tuple[float, float, int, list[float]]:
+    """Checked ``(holdout_fraction, ridge, seed, penalties)`` of :func:`finetune_basis`."""
+    holdout_fraction = _check_fraction("holdout_fraction", holdout_fraction)
+    ridge = _check_ridge(ridge)
+    seed = _check_seed(seed)
+    if isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral):
+        raise ValueError(f"iterations must be an integer, got {iterations!r}")
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    penalty_list = [float(p) for p in penalties]
+    if not penalty_list or not all(math.isfinite(p) and p > 0 for p in penalty_list):
+        raise ValueError(
+            f"penalties must be a non-empty list of finite values > 0, got {penalties}"
+        )
+    return holdout_fraction, ridge, seed, penalty_list
+
+
+def _split_experiences(
+    pool: _Pool, holdout_fraction: float, seed: int, seed_keys: Mapping[str, int] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Shuffled ``(held-out, training, inner validation, inner fit)`` experience indices."""
+    E = pool.n_experiences
+    if E < 4:
+        raise TooFewExperiences(
+            f"finetune_basis needs at least 4 experiences with >= 2 finite observations each "
+            f"(held-out, inner fit and inner validation sets), got {E}"
+        )
+    if seed_keys is None:
+        ordered = sorted(range(E), key=pool.ids.__getitem__)
+    else:
+        ordered = sorted(range(E), key=lambda i: (pool.keys[i], pool.ids[i]))
+    shuffled = np.array(ordered, dtype=np.intp)[np.random.default_rng(seed).permutation(E)]
+    n_heldout = min(max(round(holdout_fraction * E), 1), E - 2)
+    held_idx, train_idx = shuffled[:n_heldout], shuffled[n_heldout:]
+    n_val = min(max(round(_INNER_VALIDATION_FRACTION * len(train_idx)), 1), len(train_idx) - 1)
+    val_idx, inner_idx = train_idx[:n_val], train_idx[n_val:]
+    return held_idx, train_idx, val_idx, inner_idx
+
+
+def _validate_penalties(
+    intact: np.ndarray,
+    V0: np.ndarray,
+    inner: _Pool,
+    val: _Pool,
+    penalty_list: list[float],
+    iterations: int,
+    ridge: float,
+) -> tuple[np.ndarray, list[dict]]:
+    """The SVD's inner-validation error and one record per penalty fine-tuned on ``inner``."""
+    val_error_svd = _pool_error(intact, V0, val, ridge)
+    records = []
+    for penalty in penalty_list:
+        err = _pool_error(
+            intact, _finetune(intact, V0, inner, penalty, iterations, ridge), val, ridge
+        )
+        records.append(
+            {
+                "penalty": penalty,
+                "error": err.tolist(),
+                "mean_error": float(err.mean()),
+                # scale-free: dyaw (rad) must not outvote dx and dy (m)
+                "relative_error": float(np.mean(err / np.maximum(val_error_svd, 1e-300))),
+            }
+        )
+    return val_error_svd, records
+
+
+def _heldout_and_final(
+    intact: np.ndarray,
+    V0: np.ndarray,
+    pools: tuple[_Pool, _Pool, _Pool],
+    penalty: float | None,
+    iterations: int,
+    ridge: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(held-out error of the SVD, held-out error, final vectors)``; ``penalty`` None keeps V0.
+
+    ``pools`` are the (all, training, held-out) experiences.
+    """
+    pool, train, held = pools
+    heldout_error_svd = _pool_error(intact, V0, held, ridge)
+    if penalty is None:
+        return heldout_error_svd, heldout_error_svd.copy(), V0
+    V_train = _finetune(intact, V0, train, penalty, iterations, ridge)
+    heldout_error = _pool_error(intact, V_train, held, ridge)
+    final = _finetune(intact, V0, pool, penalty, iterations, ridge)
+    return heldout_error_svd, heldout_error, final
+
+
 def finetune_basis(
     intact: np.ndarray,
     vectors: np.ndarray,
@@ -608,66 +699,25 @@ def finetune_basis(
         On malformed inputs, or fewer than 4 usable experiences.
     """
     intact, V0 = check_basis(intact, vectors, copy=True)
-    holdout_fraction = _check_fraction("holdout_fraction", holdout_fraction)
-    ridge = _check_ridge(ridge)
-    seed = _check_seed(seed)
-    if isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral):
-        raise ValueError(f"iterations must be an integer, got {iterations!r}")
-    if iterations < 0:
-        raise ValueError(f"iterations must be >= 0, got {iterations}")
-    penalty_list = [float(p) for p in penalties]
-    if not penalty_list or not all(math.isfinite(p) and p > 0 for p in penalty_list):
-        raise ValueError(
-            f"penalties must be a non-empty list of finite values > 0, got {penalties}"
-        )
-
+    holdout_fraction, ridge, seed, penalty_list = _check_finetune_options(
+        holdout_fraction, ridge, seed, iterations, penalties
+    )
     pool = _build_pool(experiences, intact.shape[0], _SCORE_FIT_FRACTION, seed, seed_keys)
-    E = pool.n_experiences
-    if E < 4:
-        raise TooFewExperiences(
-            f"finetune_basis needs at least 4 experiences with >= 2 finite observations each "
-            f"(held-out, inner fit and inner validation sets), got {E}"
-        )
-    if seed_keys is None:
-        ordered = sorted(range(E), key=pool.ids.__getitem__)
-    else:
-        ordered = sorted(range(E), key=lambda i: (pool.keys[i], pool.ids[i]))
-    shuffled = np.array(ordered, dtype=np.intp)[np.random.default_rng(seed).permutation(E)]
-    n_heldout = min(max(round(holdout_fraction * E), 1), E - 2)
-    held_idx, train_idx = shuffled[:n_heldout], shuffled[n_heldout:]
-    n_val = min(max(round(_INNER_VALIDATION_FRACTION * len(train_idx)), 1), len(train_idx) - 1)
-    val_idx, inner_idx = train_idx[:n_val], train_idx[n_val:]
+    held_idx, train_idx, val_idx, inner_idx = _split_experiences(
+        pool, holdout_fraction, seed, seed_keys
+    )
     held, train = pool.subset(held_idx), pool.subset(train_idx)
     val, inner = pool.subset(val_idx), pool.subset(inner_idx)
 
-    val_error_svd = _pool_error(intact, V0, val, ridge)
-    records = []
-    for penalty in penalty_list:
-        err = _pool_error(
-            intact, _finetune(intact, V0, inner, penalty, iterations, ridge), val, ridge
-        )
-        records.append(
-            {
-                "penalty": penalty,
-                "error": err.tolist(),
-                "mean_error": float(err.mean()),
-                # scale-free: dyaw (rad) must not outvote dx and dy (m)
-                "relative_error": float(np.mean(err / np.maximum(val_error_svd, 1e-300))),
-            }
-        )
+    val_error_svd, records = _validate_penalties(
+        intact, V0, inner, val, penalty_list, iterations, ridge
+    )
     best = int(np.argmin([rec["relative_error"] for rec in records]))
     keep_svd = records[best]["relative_error"] > 1.0 - _MIN_RELATIVE_GAIN
-
-    heldout_error_svd = _pool_error(intact, V0, held, ridge)
-    if keep_svd:
-        chosen = math.inf
-        heldout_error = heldout_error_svd.copy()
-        final = V0
-    else:
-        chosen = penalty_list[best]
-        V_train = _finetune(intact, V0, train, chosen, iterations, ridge)
-        heldout_error = _pool_error(intact, V_train, held, ridge)
-        final = _finetune(intact, V0, pool, chosen, iterations, ridge)
+    chosen = math.inf if keep_svd else penalty_list[best]
+    heldout_error_svd, heldout_error, final = _heldout_and_final(
+        intact, V0, (pool, train, held), None if keep_svd else chosen, iterations, ridge
+    )
     return FinetunedBasis(
         vectors=final,
         penalty=chosen,
@@ -675,7 +725,7 @@ def finetune_basis(
         heldout_error=heldout_error,
         validation=tuple(records),
         n_train=len(train_idx),
-        n_heldout=n_heldout,
+        n_heldout=len(held_idx),
         changed_policies=int(np.any(final != V0, axis=(0, 1)).sum()),
         validation_error_svd=val_error_svd,
     )

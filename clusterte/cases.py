@@ -9,15 +9,17 @@ seeds (common random numbers), and each case also runs the intact robot with the
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import pandas as pd
 
 from clusterte.fleet import RobotJob, TaskSettings
-from clusterte.methods import FLEET_BASELINES, FLEET_METHODS, LEFT_OUT, ORACLES
+from clusterte.methods import INTACT_REFERENCE, method_spec
 from clusterte.seeding import TEST_SITUATIONS, test_case_seed
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
 from clusterte.sim.reality import RealityModel
 from clusterte.sim.world import SimSettings
+from clusterte.test_sets import LEFT_OUT, NOVEL, REFERENCE, SEEN
 
 #: Suffix of the test sets of heading-dependent cases (on a slope).
 SLOPE_SUFFIX = "_slope"
@@ -53,7 +55,7 @@ def sample_test_cases(
         rows.append(
             {
                 "case": f"seen-{k:03d}",
-                "test_set": case_test_set("seen", spec),
+                "test_set": case_test_set(SEEN, spec),
                 "condition": world.names[src],
                 "spec": spec.model_dump_json(),
             }
@@ -63,7 +65,7 @@ def sample_test_cases(
             rows.append(
                 {
                     "case": f"novel-{i:02d}-{s}",
-                    "test_set": case_test_set("novel", spec),
+                    "test_set": case_test_set(NOVEL, spec),
                     "condition": spec.name,
                     "spec": spec.model_dump_json(),
                 }
@@ -73,128 +75,156 @@ def sample_test_cases(
     return cases
 
 
-def case_jobs(
-    case,
-    methods: Sequence[str],
-    context_path: str,
-    settings: SimSettings,
-    task: TaskSettings,
-    mcts: dict,
-    models: Mapping[float, str | None],
-    oracle_paths: Mapping[str, str],
-    collab_fractions: Sequence[float] = (),
-    planner_seeds: int = 1,
-    reality: RealityModel | None = None,
-    reality_seed: int = 0,
-    baseline_paths: Mapping[str, str] | None = None,
-    left_out_models: Mapping[str, str] | None = None,
-    probe_path: str | None = None,
-    probe_policies: int = 0,
-) -> list[RobotJob]:
-    """Every job of one test case (a row of :func:`sample_test_cases`).
+@dataclass(frozen=True)
+class CaseSetup:
+    """What every test case of one evaluation shares: the methods and where their priors are.
 
     Parameters
     ----------
-    case : the case (an ``itertuples`` row: case, test_set, condition, spec, seed).
     methods : the methods to run, in order.
+    context_path, settings, task, mcts : the adaptation context file, the design physics, the
+        arena task and the planner settings (a dict of :class:`~clusterte.adapt.MCTSConfig`).
     models : cluster model directory per fleet fraction (1.0 = the whole archive).
-    oracle_paths : method (``oracle``, ``oracle_rf``) -> ``.npz`` of its
-        :class:`~clusterte.adapt.context.OraclePrior` for this case's condition.
-    collab_fractions : fleet fractions < 1 to run ``proposed`` at too (seen cases only).
+    collab_fractions : fleet fractions < 1 to run the ``fleet_fractions`` methods at too (seen
+        cases only).
     planner_seeds : replicates of every method with another planner draw (same condition and
         targets); the intact reference runs once.
-    reality, reality_seed : the test robot's reality (None: the design simulator), drawn from
-        the case's seed: every job of the case, the reference too, is the same robot.
-    baseline_paths : attribution baseline (:data:`clusterte.methods.FLEET_BASELINES`) -> its
+    reality, reality_seed : the test robots' reality (None: the design simulator), drawn from
+        each case's seed: every job of a case, the reference too, is the same robot.
+    baseline_paths : a method with a fleet-fitted prior (its spec's ``fleet_prior``) -> its
         fleet model directory or ``FleetKernels`` JSON.
     left_out_models : situation -> the cluster model fitted without that situation's fleet
         experiences: a seen case of that situation also runs every fleet method with it, as
         test set ``left_out`` (the other methods' left-out rows are their seen rows: they do
         not use the fleet, see :func:`left_out_rows`).
-    probe_path, probe_policies : the test robot's oracle table and the size of the case's probe
-        set (:func:`clusterte.fleet.robot_probe`): every job of the case but the intact
-        reference is scored on the same policies.
+    probe_policies : the size of each case's probe set (:func:`clusterte.fleet.robot_probe`).
+    """
+
+    methods: Sequence[str]
+    context_path: str
+    settings: SimSettings
+    task: TaskSettings
+    mcts: dict
+    models: Mapping[float, str | None] = field(default_factory=dict)
+    collab_fractions: Sequence[float] = ()
+    planner_seeds: int = 1
+    reality: RealityModel | None = None
+    reality_seed: int = 0
+    baseline_paths: Mapping[str, str] = field(default_factory=dict)
+    left_out_models: Mapping[str, str] = field(default_factory=dict)
+    probe_policies: int = 0
+
+    def __post_init__(self):
+        missing = [
+            m
+            for m in self.methods
+            if method_spec(m).fleet_prior is not None and m not in self.baseline_paths
+        ]
+        if missing:
+            raise ValueError(f"no fleet-learned prior given for {', '.join(missing)}")
+
+    def model_of(self, method: str, fraction: float) -> str | None:
+        """The model directory (or kernels file) ``method`` adapts with at ``fraction``."""
+        if method_spec(method).fleet_model:
+            return self.models.get(fraction)
+        return self.baseline_paths.get(method)
+
+
+def case_jobs(
+    case, setup: CaseSetup, oracle_paths: Mapping[str, str], probe_path: str | None = None
+) -> list[RobotJob]:
+    """Every job of one test case (a row of :func:`sample_test_cases`: case, test_set,
+    condition, spec, seed).
+
+    ``oracle_paths``: method -> ``.npz`` of its :class:`~clusterte.adapt.context.OraclePrior`
+    for this case's test robot (every method with an ``oracle`` table needs one);
+    ``probe_path``: the test robot's oracle table, the reference of the case's probe set (every
+    job of the case but the intact reference is scored on the same policies).
 
     Returns
     -------
-    The jobs: per replicate each method and ``proposed`` at each fraction < 1; then the intact
-    reference.
+    The jobs: per replicate each method and the ``fleet_fractions`` methods at each fraction
+    < 1 (and the fleet methods on the left-out set); then the intact reference.
     """
-    missing = [m for m in methods if m in ORACLES and m not in oracle_paths]
+    specs = {m: method_spec(m) for m in setup.methods}
+    missing = [m for m, s in specs.items() if s.oracle is not None and m not in oracle_paths]
     if missing:
         raise ValueError(f"no oracle prior given for {', '.join(missing)}")
-    baseline_paths = dict(baseline_paths or {})
-    missing = [m for m in methods if m in FLEET_BASELINES and m not in baseline_paths]
-    if missing:
-        raise ValueError(f"no fleet-learned prior given for {', '.join(missing)}")
 
-    def model_of(method: str, fraction: float) -> str | None:
-        if method in FLEET_METHODS:
-            return models.get(fraction)
-        return baseline_paths.get(method)
-
-    def job(
-        method: str,
-        test_set: str,
-        spec_json: str,
-        fraction: float = 1.0,
-        replicate: int = 0,
-        model_dir: str | None = None,
-    ) -> RobotJob:
-        tags = (
-            ("test_set", test_set),
-            ("condition", case.condition if test_set != "reference" else "intact"),
-            ("case", case.case),
-            ("fleet_fraction", f"{fraction:.2f}"),
-            ("replicate", str(replicate)),
-        )
-        suffix = (f"-r{replicate}" if replicate else "") + ("-lo" if test_set == LEFT_OUT else "")
-        probe = test_set != "reference" and probe_path is not None
-        return RobotJob(
-            f"test-{case.case}",
-            f"{case.case}-{method}-{fraction:.2f}{suffix}",
-            spec_json,
-            int(case.seed),
-            method,
-            context_path,
-            settings,
-            task,
-            mcts,
-            model_dir or model_of(method, fraction),
-            oracle_paths.get(method) if method in ORACLES else None,
-            tags,
-            replicate,
-            reality,
-            reality_seed,
-            probe_path if probe else None,
-            probe_policies if probe else 0,
-        )
+    def job(method, test_set, spec_json, fraction=1.0, replicate=0, model_dir=None) -> RobotJob:
+        return _job(case, setup, oracle_paths, probe_path, method, test_set, spec_json,
+                    fraction, replicate, model_dir)  # fmt: skip
 
     jobs = []
-    for r in range(planner_seeds):
-        jobs += [job(m, case.test_set, case.spec, replicate=r) for m in methods]
-        if case.test_set.startswith("seen") and "proposed" in methods:
+    for r in range(setup.planner_seeds):
+        jobs += [job(m, case.test_set, case.spec, replicate=r) for m in setup.methods]
+        if case.test_set.startswith(SEEN):
             jobs += [
-                job("proposed", case.test_set, case.spec, f, replicate=r)
-                for f in collab_fractions
+                job(m, case.test_set, case.spec, f, replicate=r)
+                for m in setup.methods
+                if specs[m].fleet_fractions
+                for f in setup.collab_fractions
                 if f < 1.0
             ]
-        left_out = (left_out_models or {}).get(case.condition)
-        if case.test_set == "seen" and left_out:
+        left_out = setup.left_out_models.get(case.condition)
+        if case.test_set == SEEN and left_out:
             jobs += [
                 job(m, LEFT_OUT, case.spec, replicate=r, model_dir=left_out)
-                for m in methods
-                if m in FLEET_METHODS
+                for m in setup.methods
+                if specs[m].fleet_model
             ]
-    jobs.append(job("no_adapt", "reference", ConditionSpec().model_dump_json()))
+    jobs.append(job(INTACT_REFERENCE, REFERENCE, ConditionSpec().model_dump_json()))
     return jobs
+
+
+def _job(
+    case,
+    setup: CaseSetup,
+    oracle_paths: Mapping[str, str],
+    probe_path: str | None,
+    method: str,
+    test_set: str,
+    spec_json: str,
+    fraction: float,
+    replicate: int,
+    model_dir: str | None,
+) -> RobotJob:
+    """One robot job of ``case``: ``method`` on test set ``test_set`` at ``fraction``."""
+    tags = (
+        ("test_set", test_set),
+        ("condition", case.condition if test_set != REFERENCE else "intact"),
+        ("case", case.case),
+        ("fleet_fraction", f"{fraction:.2f}"),
+        ("replicate", str(replicate)),
+    )
+    suffix = (f"-r{replicate}" if replicate else "") + ("-lo" if test_set == LEFT_OUT else "")
+    probe = test_set != REFERENCE and probe_path is not None
+    return RobotJob(
+        f"test-{case.case}",
+        f"{case.case}-{method}-{fraction:.2f}{suffix}",
+        spec_json,
+        int(case.seed),
+        method,
+        setup.context_path,
+        setup.settings,
+        setup.task,
+        setup.mcts,
+        model_dir or setup.model_of(method, fraction),
+        oracle_paths.get(method) if method_spec(method).oracle is not None else None,
+        tags,
+        replicate,
+        setup.reality,
+        setup.reality_seed,
+        probe_path if probe else None,
+        setup.probe_policies if probe else 0,
+    )
 
 
 def left_out_rows(actions: pd.DataFrame) -> pd.DataFrame:
     """The ``left_out`` test set complete: its fleet methods' own rows, plus, for the same cases,
     the seen rows of every method that does not use the fleet, relabelled (their episode on a
     left-out case is their seen episode, bit for bit). The fleet baselines
-    (:data:`clusterte.methods.FLEET_BASELINES`) are left out of it: their priors were learned on
+    (methods with a ``fleet_prior``) are left out of it: their priors were learned on
     the whole archive, the left-out situation included.
 
     Parameters
@@ -211,10 +241,10 @@ def left_out_rows(actions: pd.DataFrame) -> pd.DataFrame:
     cases = set(actions.loc[lo, "case"])
     fleet = set(actions.loc[lo, "method"])
     seen = actions[
-        (actions["test_set"] == "seen")
+        (actions["test_set"] == SEEN)
         & actions["case"].isin(cases)
         & ~actions["method"].isin(fleet)
-        & ~actions["method"].isin(FLEET_BASELINES)
+        & ~actions["method"].map(lambda m: method_spec(m).fleet_prior is not None)
         & (actions["fleet_fraction"] == actions.loc[lo, "fleet_fraction"].iloc[0])
     ]
     return pd.concat([actions, seen.assign(test_set=LEFT_OUT)], ignore_index=True)

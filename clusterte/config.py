@@ -9,11 +9,26 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_validator,
+)
 
-from clusterte.methods import ATTRIBUTION, METHODS, VARIANTS, FleetMethod, Method
+from clusterte.methods import (
+    CONTROL,
+    HEADLINE,
+    REFERENCE,
+    ModelPart,
+    default_methods,
+    method_spec,
+    methods_where,
+)
 from clusterte.sim.conditions import (
     ConditionDistribution,
     ConditionSpec,
@@ -24,7 +39,45 @@ from clusterte.sim.conditions import (
     read_yaml,
 )
 from clusterte.sim.reality import RealityModel
-from clusterte.sim.world import ANCHOR_SERVO_GAIN, SimSettings
+from clusterte.sim.world import (
+    ANCHOR_SERVO_GAIN,
+    JOINT_DAMPING_LIMIT,
+    SimSettings,
+    joint_damping_is_stable,
+    stable_joint_damping,
+)
+
+
+def _registered(name: str) -> str:
+    method_spec(name)  # raises, naming the registered methods
+    return name
+
+
+def _fleet_method(name: str) -> str:
+    if not method_spec(name).fleet_model:
+        fleet = ", ".join(methods_where(lambda s: s.fleet_model))
+        raise ValueError(f"{name!r} does not adapt with the fleet's model; choose from {fleet}")
+    return name
+
+
+#: A registered method's name (:mod:`clusterte.methods`).
+Method = Annotated[str, AfterValidator(_registered)]
+#: A method that adapts with the fleet's cluster model.
+FleetMethod = Annotated[str, AfterValidator(_fleet_method)]
+#: What fleet.agent may say instead of a method: the headline method once a model exists,
+#: else the reference.
+AUTO_AGENT = "auto"
+
+
+def _fleet_agent(name: str) -> str:
+    if name != AUTO_AGENT:
+        spec = method_spec(name)
+        if spec.oracle is not None or spec.fleet_prior is not None:
+            raise ValueError(
+                f"{name!r} needs evaluation-time data (an oracle table or a fleet-fitted "
+                f"prior): a fleet robot cannot adapt with it; use a method or {AUTO_AGENT!r}"
+            )
+    return name
 
 
 class _Section(BaseModel):
@@ -170,12 +223,12 @@ class FleetConfig(_Section):
     world: str = "conditions/world.yaml"
     n_robots: int = Field(40, ge=1)
     batch_size: int = Field(8, ge=1)
-    agent: Literal["rte", "proposed", "auto"] = "rte"
+    agent: Annotated[str, AfterValidator(_fleet_agent)] = REFERENCE
     # Deployment in waves (the seed's periodic re-clustering as it would run in production):
     # the n_robots are split over the waves; wave 1 adapts with `agent`, every later wave with
     # `wave_agent` (a fleet method) on the model re-clustered after the wave before.
     waves: int = Field(1, ge=1, le=100)
-    wave_agent: FleetMethod = "proposed"
+    wave_agent: FleetMethod = HEADLINE
     # Exactly this many fleet robots in each situation of the world (name -> count, summing to
     # n_robots; a situation left out gets none), in a seeded order
     # (clusterte.fleet_counts.assign_situations). None: each robot's situation is drawn from
@@ -266,9 +319,7 @@ class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
     novel_seeds: int = Field(2, ge=1, description="test cases (seeds) per novel condition")
-    methods: tuple[Method, ...] = tuple(
-        m for m in METHODS if m not in VARIANTS and m not in ATTRIBUTION
-    )
+    methods: tuple[Method, ...] = Field(default_factory=default_methods)
     collab_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)
     intact_prior_weight: float = Field(0.05, ge=0, lt=1)
     bootstrap: int = Field(2000, ge=100)
@@ -339,11 +390,32 @@ class ExperimentConfig(_Section):
         if self.fleet.waves > 1:
             used.append(("fleet.wave_agent is", self.fleet.wave_agent))
         for where, method in used:
-            finetuned, sub = VARIANTS.get(method, (False, False))
-            if finetuned and not self.clustering.finetune.enabled:
+            parts = method_spec(method).model_parts
+            if ModelPart.FINETUNED in parts and not self.clustering.finetune.enabled:
                 raise ValueError(f"{where} {method}: set clustering.finetune.enabled")
-            if sub and not self.clustering.subclusters.enabled:
+            if parts - {ModelPart.FINETUNED} and not self.clustering.subclusters.enabled:
                 raise ValueError(f"{where} {method}: set clustering.subclusters.enabled")
+        return self
+
+    @model_validator(mode="after")
+    def _joint_damping_is_stable(self) -> ExperimentConfig:
+        """A systematic joint damping above the simulator's stability bound (at the deployed
+        robots' timestep and mass scale) is refused: every deployed robot would be clipped."""
+        systematic = self.reality.systematic
+        if "joint_damping" not in systematic:
+            return self
+        design = self.sim.settings()
+        timestep = float(systematic.get("timestep", design.timestep))
+        mass = design.mass_scale * float(systematic.get("mass_scale", 1.0))
+        damping = float(systematic["joint_damping"])
+        if not joint_damping_is_stable(damping, timestep, mass):
+            bound = stable_joint_damping(damping, timestep, mass)
+            raise ValueError(
+                f"reality.systematic.joint_damping {damping:g} N m s/rad is above the "
+                f"simulator's stability bound {bound:.6g} (JOINT_DAMPING_LIMIT "
+                f"{JOINT_DAMPING_LIMIT:g} * mass_scale {mass:g} / timestep {timestep:.6g} s): "
+                "lower it, or raise mass_scale or lower the timestep"
+            )
         return self
 
     @property
@@ -440,7 +512,7 @@ class DensityConfig(_Section):
     ``planner_seeds`` planner draws each."""
 
     levels: tuple[int, ...] = (1, 2, 3, 4, 6)
-    methods: tuple[FleetMethod, ...] = ("proposed_sub", "proposed_cal")
+    methods: tuple[FleetMethod, ...] = Field(min_length=1)
     planner_seeds: int = Field(1, ge=1, le=20)
 
     @model_validator(mode="after")
@@ -472,7 +544,7 @@ class RobustnessConfig(_Section):
     ranges: DrawRangesConfig = DrawRangesConfig()
     fleet: dict = {}
     evaluation: dict = {}
-    comparisons: tuple[str, ...] = ("proposed:rte", "oracle:rte")
+    comparisons: tuple[str, ...] = (f"{HEADLINE}:{REFERENCE}", f"{CONTROL}:{REFERENCE}")
     #: The within-world dose-response (None: not run).
     density: DensityConfig | None = None
     source: str = Field("", exclude=True, description="the file this config was read from")
@@ -483,8 +555,9 @@ class RobustnessConfig(_Section):
             a, sep, b = pair.partition(":")
             if not sep or not a or not b or a == b:
                 raise ValueError(f"comparisons {pair!r}: write two methods as 'a:b'")
-        if not any(p.split(":") == ["oracle", "rte"] for p in self.comparisons):
-            raise ValueError("comparisons must include 'oracle:rte' (the positive control)")
+        control = f"{CONTROL}:{REFERENCE}"
+        if control not in self.comparisons:
+            raise ValueError(f"comparisons must include {control!r} (the positive control)")
         return self
 
     def base_path(self) -> Path:

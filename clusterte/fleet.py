@@ -24,7 +24,7 @@ from clusterte.adapt.episode import (
     sample_targets,
 )
 from clusterte.adapt.mcts import Arena, MCTSConfig
-from clusterte.methods import KERNEL_BASELINES
+from clusterte.methods import FleetPrior, method_spec
 from clusterte.priors import ClusterModel
 from clusterte.seeding import (
     FLEET_SITUATIONS,
@@ -151,7 +151,7 @@ def robot_agent(job: RobotJob):
     """The agent of ``job``'s method (its cluster model, fleet kernels or oracle table)."""
     ctx = _context(job.context_path)
     model, kernels = None, None
-    if job.model_dir and job.method in KERNEL_BASELINES:
+    if job.model_dir and method_spec(job.method).fleet_prior is FleetPrior.KERNELS:
         kernels = FleetKernels.load(job.model_dir)
     elif job.model_dir:
         model = _model(job.model_dir)

@@ -18,7 +18,7 @@ Saving, concurrency and crash safety
 OS file lock via :mod:`filelock`, released by the OS when its holder dies), it claims the next
 free version number by renaming the temporary directory to ``vNNNN`` (a directory rename is
 atomic: the version appears complete or not at all) and moves ``LATEST`` to it when it is newer
-than what ``LATEST`` names, by temp file + fsync + ``os.replace``. So concurrent saves get
+than what ``LATEST`` names, by :func:`clusterte._io.atomic_write_bytes`. So concurrent saves get
 distinct versions, ``LATEST`` never goes backwards and always names a complete version.
 
 A save killed before the rename leaves only a ``.tmp-*`` directory, which readers ignore and the
@@ -36,19 +36,13 @@ import contextlib
 import os
 import re
 import shutil
-import signal
-import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import filelock
 
-from clusterte._locking import LOCK_TIMEOUT_S, holding
-
-try:  # POSIX: used to tell a dead saver's temporary directory from a live one
-    import fcntl
-except ImportError:  # pragma: no cover - Windows
-    fcntl = None  # type: ignore[assignment]
+from clusterte._io import FaultPoints, atomic_write_bytes, sync_dir, sync_tree
+from clusterte._locking import LOCK_TIMEOUT_S, create_flocked, holding, remove_if_abandoned
 
 __all__ = [
     "DEFAULT_MARKER",
@@ -71,7 +65,7 @@ FAULT_ENV = "CLUSTERTE_MODEL_STORE_FAULT"
 FAULT_POINTS = (
     "after-write",  # the model is in the temporary directory, nothing claimed
     "after-claim",  # the version directory is in place, LATEST not yet moved
-    "during-latest-write",  # the new LATEST is in its temporary file, not yet in place
+    "during-latest-write",  # half of the new LATEST is in its temporary file, not in place
 )
 
 _VERSION_RE = re.compile(r"v(\d{4,})")
@@ -80,32 +74,9 @@ _OWNER_SUFFIX = ".owner"
 _LATEST_TMP_PREFIX = ".LATEST-"
 
 
-def _fault_point(name: str) -> None:
-    """TEST ONLY: SIGKILL this process when ``$CLUSTERTE_MODEL_STORE_FAULT`` names this point."""
-    if os.environ.get(FAULT_ENV) == name:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _fsync_path(path: Path, directory: bool = False) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platform dependent
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - some filesystems refuse fsync on directories
-        if not directory:
-            raise
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    """fsync every file and directory under ``root`` (the rename must not outrun the data)."""
-    for dirpath, _, filenames in os.walk(root):
-        for name in filenames:
-            _fsync_path(Path(dirpath) / name)
-        _fsync_path(Path(dirpath), directory=True)
+#: TEST ONLY: ``_fault_point(name)`` SIGKILLs this process when ``$CLUSTERTE_MODEL_STORE_FAULT``
+#: is ``name`` (the storage layer's :class:`~clusterte._io.FaultPoints`).
+_fault_point = FaultPoints(FAULT_ENV, FAULT_POINTS)
 
 
 # Owner files of this process: a POSIX record lock (what flock becomes on NFS) cannot tell two
@@ -117,19 +88,9 @@ class _OwnerLock:
     """An exclusive flock on ``root/.tmp-XXXX.owner``, held while ``root/.tmp-XXXX/`` is written."""
 
     def __init__(self, root: Path) -> None:
-        while True:
-            fd, name = tempfile.mkstemp(dir=root, prefix=_TMP_PREFIX, suffix=_OWNER_SUFFIX)
-            if fcntl is None:  # pragma: no cover
-                break
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            # A sweep may have taken the file for abandoned in the instant before the lock.
-            with contextlib.suppress(FileNotFoundError):
-                if os.stat(name).st_ino == os.fstat(fd).st_ino:
-                    break
-            os.close(fd)
-        self.path = Path(name)
+        fd, self.path = create_flocked(root, _TMP_PREFIX, _OWNER_SUFFIX)
         self._fd: int | None = fd
-        _LIVE_OWNERS.add(name)
+        _LIVE_OWNERS.add(str(self.path))
 
     def release(self) -> None:
         self.path.unlink(missing_ok=True)
@@ -145,25 +106,9 @@ class _OwnerLock:
         A missing owner file counts as abandoned (its saver finished or died). The file is
         unlinked while its lock is held, so a creator still waiting for the lock starts over.
         """
-        if fcntl is None or str(path) in _LIVE_OWNERS:
+        if str(path) in _LIVE_OWNERS:
             return False
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except FileNotFoundError:
-            return True
-        except OSError:  # pragma: no cover
-            return False
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                return False
-            with contextlib.suppress(FileNotFoundError):
-                if os.stat(path).st_ino == os.fstat(fd).st_ino:
-                    os.unlink(path)
-            return True
-        finally:
-            os.close(fd)
+        return remove_if_abandoned(path, missing=True)
 
 
 class ModelStore:
@@ -299,7 +244,7 @@ class ModelStore:
                 )
             if key is not None:
                 (tmp / KEY_NAME).write_text(key)
-            _fsync_tree(tmp)
+            sync_tree(tmp)
             _fault_point("after-write")
             with self.lock():
                 if key is not None and (found := self.find(key)) is not None:
@@ -331,24 +276,18 @@ class ModelStore:
                     if not target.exists():
                         raise
                 else:
-                    _fsync_path(self.root, directory=True)
+                    sync_dir(self.root)
                     return version, target
             version += 1
 
     def _point_latest_to(self, name: str) -> None:
         """Replace ``LATEST`` atomically with ``name`` (with the lock held)."""
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=_LATEST_TMP_PREFIX, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(name)
-                f.flush()
-                _fault_point("during-latest-write")
-                os.fsync(f.fileno())
-            os.replace(tmp, self.root / LATEST_NAME)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        _fsync_path(self.root, directory=True)
+        atomic_write_bytes(
+            self.root / LATEST_NAME,
+            name.encode("utf-8"),
+            prefix=_LATEST_TMP_PREFIX,
+            fault=_fault_point.hook("during-latest-write"),
+        )
 
     def _remove_abandoned(self) -> None:
         """Remove temporary files and directories of killed savers (with the lock held)."""

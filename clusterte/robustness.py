@@ -29,7 +29,7 @@ from scipy import optimize, stats
 from clusterte.report import holm, main_fraction
 from clusterte.sim.conditions import ConditionDistribution, Jitter, Payload, WeightedCondition
 from clusterte.sim.conditions import ConditionSpec as Spec
-from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
+from clusterte.sim.world import SimSettings, stable_joint_damping
 
 __all__ = [
     "stable_gap",
@@ -287,20 +287,17 @@ def stable_gap(systematic: Mapping[str, float], design: SimSettings) -> dict[str
     :class:`~clusterte.sim.world.SimSettings` needs ``joint_damping * timestep <=
     JOINT_DAMPING_LIMIT * mass_scale`` (the deployed robot's timestep and mass scale); a drawn
     severity can ask for more damping than the simulator can integrate. The cap is rounded down
-    to the 6 decimals a drawn damping has, so the gap a draw's spec records is the one its
-    robots run with.
+    to the 6 decimals a drawn damping has (:func:`~clusterte.sim.world.stable_joint_damping`
+    with ``decimals=6``), so the gap a draw's spec records is the one its robots run with.
     """
     out = dict(systematic)
     if "joint_damping" not in out:
         return out
     timestep = float(out.get("timestep", design.timestep))
     mass = design.mass_scale * float(out.get("mass_scale", 1.0))
-    damping = min(
-        float(out["joint_damping"]), math.floor(JOINT_DAMPING_LIMIT * mass / timestep * 1e6) / 1e6
+    out["joint_damping"] = stable_joint_damping(
+        float(out["joint_damping"]), timestep, mass, decimals=6
     )
-    while damping * timestep > JOINT_DAMPING_LIMIT * mass:  # the bound, rounded, may sit above
-        damping = round(damping - 1e-6, 6)
-    out["joint_damping"] = damping
     return out
 
 

@@ -354,7 +354,37 @@ def cmd_archive(args) -> int:
     return 0
 
 
+def cmd_methods(args) -> int:
+    """Print the method registry: name, what it needs, its report family, served or not."""
+    from clusterte.methods import specs
+
+    rows = []
+    for s in specs():
+        needs = (
+            ["fleet model", *sorted(p.value for p in s.model_parts)]
+            if s.fleet_model
+            else [f"fleet prior: {s.fleet_prior.value}"]
+            if s.fleet_prior
+            else [f"oracle table: {s.oracle.value}"]
+            if s.oracle
+            else ["simulation only"]
+        )
+        rows.append((s.name, ", ".join(needs), s.row.value, "yes" if s.field else "no", s.summary))
+    if args.json:
+        keys = ("name", "needs", "family", "field", "summary")
+        print(json.dumps([dict(zip(keys, r, strict=True)) for r in rows], indent=2))
+        return 0
+    width = max(len(r[0]) for r in rows)
+    nw = max(len(r[1]) for r in rows)
+    print(f"{'method':<{width}}  {'needs':<{nw}}  {'family':<11}  field  summary")
+    for name, needs, family, field, summary in rows:
+        print(f"{name:<{width}}  {needs:<{nw}}  {family:<11}  {field:<5}  {summary}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from clusterte.methods import HEADLINE
+
     p = argparse.ArgumentParser(
         prog="clusterte",
         description="Collaborative learning of priors for repertoire-based robot adaptation (Prefect + MLflow).",
@@ -526,7 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     fs.add_argument(
         "--cafile", help="CA certificate (PEM) to trust for an https --url with its own CA"
     )
-    fs.add_argument("--method", default="proposed", help="the robots' method (default proposed)")
+    fs.add_argument("--method", default=HEADLINE, help=f"the robots' method (default {HEADLINE})")
     fs.add_argument("--model", default="current", help="model version or 'current'")
     fs.add_argument(
         "--first", type=int, default=100_000, help="index of the first robot (its situation draw)"
@@ -547,6 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--work-pool", help="work pool for a served-by-worker deployment (default clusterte-pool)"
     )
     sc.set_defaults(func=cmd_schedule)
+
+    mt = sub.add_parser(
+        "methods",
+        help="list the registered adaptation methods (clusterte.methods): what each needs, "
+        "its report family, whether the field service serves it",
+    )
+    mt.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    mt.set_defaults(func=cmd_methods)
 
     v = sub.add_parser("validate-config", help="check a config and the condition files it names")
     v.add_argument("config")

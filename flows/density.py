@@ -10,11 +10,12 @@ from pathlib import Path
 import pandas as pd
 
 from clusterte import report
-from clusterte.cases import case_jobs
+from clusterte.cases import CaseSetup, case_jobs
 from clusterte.config import ExperimentConfig
 from clusterte.density import DENSITY_TEST_SET, density_closures, density_rows
 from clusterte.fleet import TaskSettings
 from clusterte.robustness import ClosureData
+from clusterte.test_sets import REFERENCE, SEEN
 from tasks.adapt import run_robot_batch
 from tasks.artifacts import EvaluationArtifact, FleetArtifact
 from tasks.caching import task_key
@@ -38,12 +39,20 @@ def level_jobs(cfg: ExperimentConfig, cases: pd.DataFrame, model_dir: Path, leve
     reality = cfg.reality.deployed()
     test_set = f"{DENSITY_TEST_SET}-{level}"
     jobs = []
-    for case in cases[cases["test_set"] == "seen"].itertuples():
-        for job in case_jobs(
-            case, methods, context_path, settings, task, cfg.mcts.model_dump(),
-            {1.0: str(model_dir)}, {}, (), planner_seeds, reality, cfg.deployment_stage_seed,
-        ):  # fmt: skip
-            if dict(job.tags)["test_set"] == "reference":
+    setup = CaseSetup(
+        methods,
+        context_path,
+        settings,
+        task,
+        cfg.mcts.model_dump(),
+        {1.0: str(model_dir)},
+        planner_seeds=planner_seeds,
+        reality=reality,
+        reality_seed=cfg.deployment_stage_seed,
+    )
+    for case in cases[cases["test_set"] == SEEN].itertuples():
+        for job in case_jobs(case, setup, {}):
+            if dict(job.tags)["test_set"] == REFERENCE:
                 continue
             tags = tuple(("test_set", test_set) if k == "test_set" else (k, v) for k, v in job.tags)
             jobs.append(

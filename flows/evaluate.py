@@ -13,10 +13,10 @@ from pathlib import Path
 import pandas as pd
 from prefect import flow
 
-from clusterte.cases import case_jobs, left_out_rows, sample_test_cases
+from clusterte.cases import CaseSetup, case_jobs, left_out_rows, sample_test_cases
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, robot_reality
-from clusterte.methods import ATTRIBUTION, FLEET_BASELINES, FLEET_METHODS, VARIANTS
+from clusterte.methods import OracleTable, Row, method_spec, methods_where
 from clusterte.sim.conditions import load_condition_list
 from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
@@ -55,16 +55,18 @@ def oracle_priors(
     methods,
     dask_address,
 ) -> dict[str, dict[tuple[str, SimSettings], str]]:
-    """Each test robot's own outcomes as a prior: method -> (spec JSON, physics) -> ``.npz``.
+    """Each test robot's own outcome tables that ``methods`` adapt with: table kind -> (spec
+    JSON, physics) -> ``.npz``.
 
     A test robot is its condition and its physics (the design simulator's, or its reality's).
-    ``oracle``: the repertoire from a reset on that robot plus its measured reset-free noise;
-    ``oracle_rf``: the mean of ``evaluation.oracle_rf_chains`` reset-free chains over the whole
-    repertoire (their spread is its noise).
+    ``OracleTable.RESET``: the repertoire from a reset on that robot plus its measured
+    reset-free noise; ``RESET_FREE``: the mean of ``evaluation.oracle_rf_chains`` reset-free
+    chains over the whole repertoire (their spread is its noise).
     """
     rep = fleet.repertoire
-    out: dict[str, dict[tuple[str, SimSettings], str]] = {}
-    if "oracle" in methods:
+    kinds = {method_spec(m).oracle for m in methods}
+    out: dict[OracleTable, dict[tuple[str, SimSettings], str]] = {}
+    if OracleTable.RESET in kinds:
         tables = {r: submit_condition(cfg, rep, r[0], dask_address, r[1]) for r in robots}
         noise = (
             {r: submit_reset_free(cfg, rep, r[0], dask_address, settings=r[1]) for r in robots}
@@ -72,15 +74,15 @@ def oracle_priors(
             else {}
         )
         default_noise = tuple(cfg.clustering.kernel.noise_var)
-        out["oracle"] = {}
+        out[OracleTable.RESET] = {}
         for r in robots:
             table, noise_table = tables[r].result(), noise[r].result() if noise else None
-            path = cfg.stage_dir("oracle", rep.repertoire_id) / (
+            path = cfg.stage_dir("oracle_tables", rep.repertoire_id) / (
                 task_key(oracle_prior, table.stem, noise_table and noise_table.stem, default_noise)
                 + ".npz"
             )
-            out["oracle"][r] = str(oracle_prior(table, noise_table, default_noise, path))
-    if "oracle_rf" in methods:
+            out[OracleTable.RESET][r] = str(oracle_prior(table, noise_table, default_noise, path))
+    if OracleTable.RESET_FREE in kinds:
         n = cfg.evaluation.oracle_rf_chains
         chains = {
             r: submit_reset_free(
@@ -88,13 +90,13 @@ def oracle_priors(
             )
             for r in robots
         }
-        out["oracle_rf"] = {}
+        out[OracleTable.RESET_FREE] = {}
         for r in robots:
             table = chains[r].result()
-            path = cfg.stage_dir("oracle", rep.repertoire_id) / (
+            path = cfg.stage_dir("oracle_tables", rep.repertoire_id) / (
                 task_key(oracle_rf_prior, table.stem, "rf") + ".npz"
             )
-            out["oracle_rf"][r] = str(oracle_rf_prior(table, path))
+            out[OracleTable.RESET_FREE][r] = str(oracle_rf_prior(table, path))
     return out
 
 
@@ -115,7 +117,7 @@ def fleet_baselines(
 ) -> dict[str, str]:
     """The fleet-learned priors of the attribution baselines among ``methods`` (issue #22):
     method -> model directory or kernels file (none needed: ``{}``)."""
-    needed = tuple(m for m in methods if m in FLEET_BASELINES)
+    needed = methods_where(lambda s: s.fleet_prior is not None, methods)
     if not needed:
         return {}
     inputs = (
@@ -192,8 +194,6 @@ def evaluate(
         cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.deployment_stage_seed
     )
     methods = list(ev.methods)
-    settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
-    reality = cfg.reality.deployed()
     key = task_key(
         write_report,
         fleet.context,
@@ -215,131 +215,157 @@ def evaluate(
     with mlflow_run(
         cfg, "evaluate", parent_run_id, sections=("evaluation", "arena", "mcts")
     ) as run:
-        # Each case's test robot: its condition and its physics (its reality, if any).
-        robot = {
-            c.case: (
-                c.spec,
-                robot_reality(reality, settings, cfg.deployment_stage_seed, int(c.seed))[0],
-            )
-            for c in cases.itertuples()
-        }
-        oracles = oracle_priors(
-            cfg, fleet, list(dict.fromkeys(robot.values())), methods, dask_address
-        )
-        fleet_methods = [m for m in methods if m in FLEET_METHODS]
-        models = fraction_models(cfg, fleet, clusters) if fleet_methods else {}
-        baseline_paths = fleet_baselines(cfg, fleet, clusters, methods)
-        left_out = left_out_models(cfg, fleet, cases) if ev.left_out and fleet_methods else {}
-        # The probe sets' reference: each test robot's oracle table (issue #22).
-        probes = oracles.get("oracle", {}) if ev.probe_policies else {}
+        setup, jobs = evaluation_jobs(cfg, fleet, clusters, cases, methods, dask_address)
         batches = []
-        for case in cases.itertuples():
-            jobs = case_jobs(
-                case,
-                methods,
-                str(fleet.context.path),
-                settings,
-                task,
-                mcts.model_dump(),
-                models,
-                {m: paths[robot[case.case]] for m, paths in oracles.items()},
-                ev.collab_fractions,
-                ev.planner_seeds,
-                reality,
-                cfg.deployment_stage_seed,
-                baseline_paths,
-                left_out,
-                probes.get(robot[case.case]),
-                ev.probe_policies,
-            )
-            runs = cfg.stage_dir("runs", task_key(run_robot_batch, jobs) + ".parquet")
-            batches.append(run_robot_batch.submit(jobs, runs, cfg.workers, dask_address))
+        for batch_jobs in jobs:
+            runs = cfg.stage_dir("runs", task_key(run_robot_batch, batch_jobs) + ".parquet")
+            batches.append(run_robot_batch.submit(batch_jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         actions = left_out_rows(actions)
         write_parquet(actions, base / "actions.parquet")
         write_parquet(cases, base / "cases.parquet")
-        attribution = tuple(m for m in methods if m in ATTRIBUTION)
-        baselines = [m for m in methods if m not in FLEET_METHODS and m not in attribution]
-        variants = tuple(m for m in fleet_methods if m in VARIANTS)
-        summary = write_report(
-            base / "actions.parquet",
-            cfg.arena,
-            baselines,
-            ev.bootstrap,
-            cfg.deployment_stage_seed,
-            base,
-            variants,
-            attribution,
-            ev.primary_pairs(),
-        )
-        used = {
-            **models_used(models),
-            **models_used(baseline_paths),
-            **models_used({f"left out: {s}": d for s, d in left_out.items()}),
-        }
-        summary = {**summary, "provenance": provenance(cfg, used)}
-        write_json(summary, base / "summary.json")
-        results_md = (
-            (base / "results.md").read_text() + "\n" + provenance_markdown(summary["provenance"])
-        )
-        write_text(results_md, base / "results.md")
-        for name in (
-            "summary.json",
-            "results.md",
-            "actions.parquet",
-            "episodes.parquet",
-            "cases.parquet",
-        ):
-            run.artifact(base / name)
-        for png in sorted(base.glob("*.png")):
-            run.artifact(png, "plots")
-        for method in methods:
-            with mlflow_run(cfg, f"method={method}", run.run_id) as child:
-                child.params({"method": method})
-                for test_set, per_method in summary["methods"].items():
-                    child.metrics(
-                        {f"{test_set}.{m}": per_method.get(method, {}).get(m) for m in METRICS}
-                    )
-                for test_set, per_method in summary.get("probe", {}).items():
-                    child.metrics(
-                        {
-                            f"{test_set}.{col}": e.get("mean")
-                            for col, e in per_method.get(method, {}).items()
-                        }
-                    )
-        for test_set, tests in {**summary["tests"], **_prefixed(summary)}.items():
-            for name, per_metric in tests.items():
-                run.metrics(
-                    {
-                        f"{test_set}.{name}.{m}.p": (t or {}).get("p_value")
-                        for m, t in per_metric.items()
-                    }
-                )
-        for test_set, family in summary.get("primary", {}).items():
-            run.metrics(
-                {
-                    f"{test_set}.primary.{name}.{key}": t.get(key)
-                    for name, t in family.items()
-                    for key in ("mean_difference", "p_value", "p_holm")
-                }
-            )
-        prov = summary["provenance"]
-        run.tags({k: v for k, v in prov.items() if k not in ("models", "machine")})
-        run.tags(
-            {
-                f"machine.{k}": v
-                for k, v in prov["machine"].items()
-                if isinstance(v, str | int | float)
-            }
-        )
-        for name, m in prov.get("models", {}).items():
-            run.tags(
-                {
-                    f"model.{name}.n_experiences": m["n_experiences"],
-                    f"model.{name}.experiences_hash": m["experiences_hash"],
-                }
-            )
+        summary = report_with_provenance(cfg, setup, base)
+        log_evaluation(run, cfg, base, summary, methods)
     print((base / "results.md").read_text())
     reproduction = compare_with_committed(summary, cfg.name)
     print(reproduction.line)
     return EvaluationArtifact(base, summary, reproduction.verdict, reproduction.line)
+
+
+def evaluation_jobs(
+    cfg: ExperimentConfig,
+    fleet: FleetArtifact,
+    clusters: ClusterArtifact,
+    cases: pd.DataFrame,
+    methods: list[str],
+    dask_address: str | None,
+) -> tuple[CaseSetup, list[list]]:
+    """The priors every method needs (oracle tables, fraction, baseline and left-out models)
+    and each case's robot jobs."""
+    ev = cfg.evaluation
+    settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
+    reality = cfg.reality.deployed()
+    # Each case's test robot: its condition and its physics (its reality, if any).
+    robot = {
+        c.case: (
+            c.spec,
+            robot_reality(reality, settings, cfg.deployment_stage_seed, int(c.seed))[0],
+        )
+        for c in cases.itertuples()
+    }
+    oracles = oracle_priors(cfg, fleet, list(dict.fromkeys(robot.values())), methods, dask_address)
+    fleet_methods = methods_where(lambda s: s.fleet_model, methods)
+    setup = CaseSetup(
+        methods,
+        str(fleet.context.path),
+        settings,
+        task,
+        mcts.model_dump(),
+        fraction_models(cfg, fleet, clusters) if fleet_methods else {},
+        ev.collab_fractions,
+        ev.planner_seeds,
+        reality,
+        cfg.deployment_stage_seed,
+        fleet_baselines(cfg, fleet, clusters, methods),
+        left_out_models(cfg, fleet, cases) if ev.left_out and fleet_methods else {},
+        ev.probe_policies,
+    )
+    # The probe sets' reference: each test robot's oracle table (issue #22).
+    probes = oracles.get(OracleTable.RESET, {}) if ev.probe_policies else {}
+    oracle_methods = methods_where(lambda s: s.oracle is not None, methods)
+    jobs = [
+        case_jobs(
+            case,
+            setup,
+            {m: oracles[method_spec(m).oracle][robot[case.case]] for m in oracle_methods},
+            probes.get(robot[case.case]),
+        )
+        for case in cases.itertuples()
+    ]
+    return setup, jobs
+
+
+def report_with_provenance(cfg: ExperimentConfig, setup: CaseSetup, base: Path) -> dict:
+    """The report of ``base / "actions.parquet"`` (each method in its registry family) with
+    the provenance of the run and of every model used."""
+    ev = cfg.evaluation
+    methods = setup.methods
+    summary = write_report(
+        base / "actions.parquet",
+        cfg.arena,
+        list(methods_where(lambda s: not s.fleet_model and s.row is Row.MAIN, methods)),
+        ev.bootstrap,
+        cfg.deployment_stage_seed,
+        base,
+        methods_where(lambda s: s.fleet_model and s.row is Row.VARIANT, methods),
+        methods_where(lambda s: s.row is Row.ATTRIBUTION, methods),
+        ev.primary_pairs(),
+    )
+    used = {
+        **models_used(setup.models),
+        **models_used(setup.baseline_paths),
+        **models_used({f"left out: {s}": d for s, d in setup.left_out_models.items()}),
+    }
+    summary = {**summary, "provenance": provenance(cfg, used)}
+    write_json(summary, base / "summary.json")
+    results_md = (
+        (base / "results.md").read_text() + "\n" + provenance_markdown(summary["provenance"])
+    )
+    write_text(results_md, base / "results.md")
+    return summary
+
+
+def log_evaluation(run, cfg: ExperimentConfig, base: Path, summary: dict, methods) -> None:
+    """The evaluation's files, per-method child runs, tests and provenance in MLflow."""
+    for name in (
+        "summary.json",
+        "results.md",
+        "actions.parquet",
+        "episodes.parquet",
+        "cases.parquet",
+    ):
+        run.artifact(base / name)
+    for png in sorted(base.glob("*.png")):
+        run.artifact(png, "plots")
+    for method in methods:
+        with mlflow_run(cfg, f"method={method}", run.run_id) as child:
+            child.params({"method": method})
+            for test_set, per_method in summary["methods"].items():
+                child.metrics(
+                    {f"{test_set}.{m}": per_method.get(method, {}).get(m) for m in METRICS}
+                )
+            for test_set, per_method in summary.get("probe", {}).items():
+                child.metrics(
+                    {
+                        f"{test_set}.{col}": e.get("mean")
+                        for col, e in per_method.get(method, {}).items()
+                    }
+                )
+    for test_set, tests in {**summary["tests"], **_prefixed(summary)}.items():
+        for name, per_metric in tests.items():
+            run.metrics(
+                {
+                    f"{test_set}.{name}.{m}.p": (t or {}).get("p_value")
+                    for m, t in per_metric.items()
+                }
+            )
+    for test_set, family in summary.get("primary", {}).items():
+        run.metrics(
+            {
+                f"{test_set}.primary.{name}.{key}": t.get(key)
+                for name, t in family.items()
+                for key in ("mean_difference", "p_value", "p_holm")
+            }
+        )
+    prov = summary["provenance"]
+    run.tags({k: v for k, v in prov.items() if k not in ("models", "machine")})
+    run.tags(
+        {f"machine.{k}": v for k, v in prov["machine"].items() if isinstance(v, str | int | float)}
+    )
+    for name, m in prov.get("models", {}).items():
+        run.tags(
+            {
+                f"model.{name}.n_experiences": m["n_experiences"],
+                f"model.{name}.experiences_hash": m["experiences_hash"],
+            }
+        )

@@ -9,12 +9,11 @@ import pandas as pd
 from prefect import flow
 
 from clusterte import report
-from clusterte.adapt.episode import episode_summary
 from clusterte.archive import ExperienceArchive, OutcomeBounds, upload_fleet_steps
-from clusterte.config import ExperimentConfig
+from clusterte.config import AUTO_AGENT, ExperimentConfig
 from clusterte.fleet import TaskSettings, draw_situations, fleet_jobs
 from clusterte.fleet_counts import assign_situations
-from clusterte.methods import FLEET_METHODS
+from clusterte.methods import HEADLINE, REFERENCE, method_spec
 from flows.tracking import mlflow_run
 from tasks.adapt import build_context, run_robot_batch
 from tasks.artifacts import (
@@ -120,17 +119,7 @@ def deploy_fleet(
     """
     context = adaptation_context(cfg, repertoire, conditions, basis)
     fc = cfg.fleet
-    if not 0 <= wave < fc.waves:
-        raise ValueError(f"wave {wave} outside the fleet's {fc.waves} waves")
-    if (wave > 0) != (previous is not None):
-        raise ValueError(f"wave {wave} needs the wave before it exactly when wave > 0")
-    agent = fc.agent if wave == 0 else fc.wave_agent
-    agent = agent if agent != "auto" else ("proposed" if model else "rte")
-    if agent in FLEET_METHODS and model is None:
-        raise ValueError(
-            f"wave {wave} adapts with {agent!r} but no cluster model was given: re-cluster "
-            "first, or use fleet.agent 'rte' / 'auto'"
-        )
+    agent = wave_agent(cfg, wave, model, previous)
     experiment = fleet_experiment(cfg)
     # One archive per fleet experiment; later waves (with a newer model) add to it under new
     # experience ids.
@@ -171,15 +160,7 @@ def deploy_fleet(
                     jobs, base / f"batch-{b0:05d}.parquet", cfg.workers, dask_address
                 )
             )
-        all_steps = []
-        for i, fut in enumerate(batches):
-            steps = pd.read_parquet(fut.result())
-            report = upload_fleet_steps(archive, steps, f"{fleet_key}-batch{i:04d}", duration)
-            print(
-                f"batch {i}: {report.n_added} experiences uploaded, {report.n_skipped} already archived"
-            )
-            all_steps.append(steps)
-        steps = pd.concat(all_steps, ignore_index=True)
+        steps = upload_batches(archive, batches, fleet_key, duration)
         experience_ids = (*(previous.experience_ids or ()), *wave_ids) if previous else wave_ids
         result = FleetArtifact(
             archive_root,
@@ -192,35 +173,65 @@ def deploy_fleet(
         )
         write_parquet(truth_so_far, result.ground_truth)
         write_parquet(steps, result.steps)
-        per_robot = pd.DataFrame(
-            [
-                {
-                    "robot_id": robot,
-                    **episode_summary(g, cfg.arena.n_targets, cfg.arena.max_actions_per_target),
-                }
-                for robot, g in steps.groupby("robot_id")
-            ]
+        per_robot = report.robot_metrics(
+            steps, cfg.arena.n_targets, cfg.arena.max_actions_per_target
         ).merge(truth[["robot_id", "situation"]], on="robot_id")
         write_parquet(per_robot, base / "robots.parquet")
-        for i, r in enumerate(per_robot.itertuples()):
-            run.metrics(
-                {"actions_per_target": r.actions_per_target, "success_rate": r.success_rate}, step=i
-            )
-        for situation, n in truth["situation"].value_counts().items():
-            run.metrics({f"experiences.{situation}": int(n)})
-        mean_apt = float(per_robot["actions_per_target"].mean())
-        run.metrics(
-            {
-                "robots": len(truth),
-                "experiences_so_far": result.n_experiences,
-                "archive_experiences": archive.n_experiences,
-                "mean_actions_per_target": mean_apt,
-            }
-        )
-        # The collaborative-learning curve over time: one point per wave.
-        run.metrics({"wave_actions_per_target": mean_apt}, step=wave)
-        run.params({"wave": wave, "agent": agent})
+        log_wave(run, per_robot, truth, result, archive.n_experiences, wave, agent)
         run.artifact(base / "robots.parquet")
         run.artifact(result.steps)
     print(per_robot.groupby("situation")[["actions_per_target", "success_rate"]].mean().to_string())
     return result
+
+
+def wave_agent(cfg: ExperimentConfig, wave: int, model: ClusterArtifact | None, previous) -> str:
+    """The method wave ``wave`` adapts with (``fleet.agent``, then ``fleet.wave_agent``;
+    ``auto``: the headline method once a model exists), checked against what it is given."""
+    fc = cfg.fleet
+    if not 0 <= wave < fc.waves:
+        raise ValueError(f"wave {wave} outside the fleet's {fc.waves} waves")
+    if (wave > 0) != (previous is not None):
+        raise ValueError(f"wave {wave} needs the wave before it exactly when wave > 0")
+    agent = fc.agent if wave == 0 else fc.wave_agent
+    agent = agent if agent != AUTO_AGENT else (HEADLINE if model else REFERENCE)
+    if method_spec(agent).fleet_model and model is None:
+        raise ValueError(
+            f"wave {wave} adapts with {agent!r} but no cluster model was given: re-cluster "
+            f"first, or use fleet.agent {REFERENCE!r} / {AUTO_AGENT!r}"
+        )
+    return agent
+
+
+def upload_batches(archive, batches, fleet_key: str, duration: float) -> pd.DataFrame:
+    """Each finished robot batch's steps uploaded to the archive, in batch order; all steps."""
+    all_steps = []
+    for i, fut in enumerate(batches):
+        steps = pd.read_parquet(fut.result())
+        upload = upload_fleet_steps(archive, steps, f"{fleet_key}-batch{i:04d}", duration)
+        print(
+            f"batch {i}: {upload.n_added} experiences uploaded, {upload.n_skipped} already archived"
+        )
+        all_steps.append(steps)
+    return pd.concat(all_steps, ignore_index=True)
+
+
+def log_wave(run, per_robot, truth, result, archive_experiences: int, wave: int, agent) -> None:
+    """A wave's per-robot and summary metrics in its MLflow run."""
+    for i, r in enumerate(per_robot.itertuples()):
+        run.metrics(
+            {"actions_per_target": r.actions_per_target, "success_rate": r.success_rate}, step=i
+        )
+    for situation, n in truth["situation"].value_counts().items():
+        run.metrics({f"experiences.{situation}": int(n)})
+    mean_apt = float(per_robot["actions_per_target"].mean())
+    run.metrics(
+        {
+            "robots": len(truth),
+            "experiences_so_far": result.n_experiences,
+            "archive_experiences": archive_experiences,
+            "mean_actions_per_target": mean_apt,
+        }
+    )
+    # The collaborative-learning curve over time: one point per wave.
+    run.metrics({"wave_actions_per_target": mean_apt}, step=wave)
+    run.params({"wave": wave, "agent": agent})

@@ -24,8 +24,14 @@ import yaml
 from prefect import flow
 
 from clusterte import numerics, report
-from clusterte.config import load_config, load_robustness_config
+from clusterte.config import (
+    ExperimentConfig,
+    RobustnessConfig,
+    load_config,
+    load_robustness_config,
+)
 from clusterte.density import dose_response_table, half_closure_level, plot_dose_response
+from clusterte.methods import CONTROL, INTACT_REFERENCE, REFERENCE, methods_where
 from clusterte.priors import ClusterModel
 from clusterte.robustness import (
     ClosureData,
@@ -38,17 +44,19 @@ from clusterte.robustness import (
     pool_draws,
 )
 from clusterte.sim.conditions import read_yaml
+from clusterte.sim.world import SimSettings
 from flows import provenance
-from flows.density import density_response
+from flows.density import DensityResult, density_response
 from flows.pipeline import pipeline
 from flows.provenance import COMMITTED, git_commit
 from flows.tracking import mlflow_run
 from tasks.common import save_figure, write_json, write_parquet, write_text
 
-#: The methods whose shortfall against the oracle is diagnosed per situation.
-DIAGNOSED = ("proposed", "proposed_sub", "proposed_hybrid", "proposed_cal", "fleet_pooled")
-#: Fleet robots per situation, binned for the pooled diagnostics table.
-ROBOT_BINS = ((0, 0), (1, 3), (4, 6), (7, 10**6))
+#: The study's Markdown is the library's (:mod:`clusterte.report`, issue #31); these names
+#: stay importable from here.
+ROBOT_BINS = report.ROBOT_BINS
+markdown = report.robustness_markdown
+diagnostics_markdown = report.robustness_diagnostics_markdown
 #: What :func:`publish` copies to ``docs/results/``: the study's file -> its committed name
 #: (``{name}``: the robustness config's name).
 PUBLISHED = (
@@ -112,7 +120,7 @@ def closed_methods(pairs) -> list[str]:
     """The methods whose gap closure each draw reports: every method of ``pairs`` but rte and
     the oracle."""
     methods = sorted({a for a, _ in pairs} | {b for _, b in pairs})
-    return [m for m in methods if m not in ("rte", "oracle")]
+    return [m for m in methods if m not in (REFERENCE, CONTROL)]
 
 
 def draw_closures(results_dir: Path, methods) -> dict[str, ClosureData | None]:
@@ -137,7 +145,7 @@ def draw_entry(
     (``closures``: from the paired cases, :func:`clusterte.robustness.draw_gap_closure`;
     without, the ratio of the method means and no interval)."""
     seen = summary["methods"].get("seen", {})
-    reference = summary["methods"].get("reference", {}).get("no_adapt", {})
+    reference = summary["methods"].get("reference", {}).get(INTACT_REFERENCE, {})
     methods = sorted({a for a, _ in pairs} | {b for _, b in pairs})
     closed = closed_methods(pairs)
     if closures is None:
@@ -169,206 +177,11 @@ def draw_diagnostics(result, index: int) -> pd.DataFrame:
         pd.read_parquet(out / "actions.parquet"),
         pd.read_parquet(result.fleet.steps),
         pd.read_parquet(result.fleet.ground_truth),
-        methods=DIAGNOSED,
+        methods=methods_where(lambda s: s.diagnosed),
     )
     if not diag.empty:
         diag.insert(0, "draw", index)
     return diag
-
-
-def diagnostics_markdown(diag: pd.DataFrame) -> list[str]:
-    """Where the fleet priors fall short: per method and fleet robots per situation (binned),
-    the mean gap closure, prior errors (the method's, and the intact simulated prior's) and the
-    mixture's top weight after 5 actions, over the (draw, situation)s with data: those where
-    the oracle beats rte (a gap closure that is not NaN); every column and the count are over
-    these, and the situations left out are counted below the table."""
-    if diag.empty:
-        return []
-    lines = [
-        "",
-        "## Where the fleet priors fall short (per situation, every draw)",
-        "",
-        "Gap closure = (rte − method) / (rte − oracle) per situation; a (draw, situation) where "
-        "the oracle does not beat rte has no closure and is left out of every column (counted "
-        "below); prior error: the probe set's error before any action (m), the method's and "
-        "rte's (the intact simulated prior).",
-        "",
-        "| method | fleet robots in the situation | situations with a closure | gap closure "
-        "| prior error | rte's prior error | top weight after 5 |",
-        "|---|---|---:|---:|---:|---:|---:|",
-    ]
-    with_data = diag[diag["gap_closure"].notna()]
-    if with_data.empty:
-        lines = [*lines[:-2], "No (draw, situation) has a closure."]
-    for method, g in with_data.groupby("method", sort=False):
-        for lo, hi in ROBOT_BINS:
-            b = g[(g["fleet_robots"] >= lo) & (g["fleet_robots"] <= hi)]
-            if b.empty:
-                continue
-            label = f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi < 10**6 else f">= {lo}")
-            lines.append(
-                f"| {method} | {label} | {len(b)} | {b['gap_closure'].mean():+.2f} | "
-                f"{b['prior_error'].mean():.3f} | {b['prior_error_reference'].mean():.3f} | "
-                f"{b['top_weight_5'].mean():.2f} |"
-            )
-    rows = diag.groupby("method", sort=False)["gap_closure"]
-    left_out = {m: (int(g.isna().sum()), len(g)) for m, g in rows}
-    if any(n for n, _ in left_out.values()):
-        lines += [
-            "",
-            "Left out (no closure: the oracle does not beat rte there), of the (draw, "
-            "situation)s with seen cases: "
-            + ", ".join(f"{m} {n} of {total}" for m, (n, total) in left_out.items())
-            + ".",
-        ]
-    return lines
-
-
-def _p(p) -> str:
-    return "–" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")
-
-
-def _closure(value, ci) -> str:
-    """A gap closure and its interval: ``0.43 [0.22, 0.64]``, ``[unbounded]`` without one."""
-    if value is None:
-        return "–"
-    interval = "unbounded" if ci is None else f"{ci[0]:+.2f}, {ci[1]:+.2f}"
-    return f"{value:+.2f} [{interval}]"
-
-
-def _fleet(spec: dict) -> str:
-    """A draw's fleet robots per situation: ``3-8 (mean 5.1)``."""
-    counts = spec.get("robots_by_situation")
-    if not counts:
-        return str(spec["robots_per_situation"])
-    return f"{min(counts)}–{max(counts)} (mean {sum(counts) / len(counts):.1f})"
-
-
-def markdown(summary: dict) -> str:
-    """The study's results.md: the draws and their positive control first, each draw's gap
-    closures, then every pooled comparison (Holm-adjusted p and gap closure with intervals)."""
-    fmt = _p
-    draws = summary["draws"]
-    lines = ["# Robustness over drawn deployments", ""]
-    lines.append(
-        "Per draw: a fleet world, a systematic reality gap (severity g: 1 is the base config's "
-        "gap), a number of fleet robots in each situation and a deployment seed of its own "
-        "(fleet robots, test cases, targets, planner seeds, jitter; the design-time stages are "
-        "the base config's); seen cases, actions per target, paired Wilcoxon per draw; pooled: "
-        "random effects over the draws' mean differences (the draw a random effect: the "
-        "question is the family of deployments, not these draws), DerSimonian-Laird tau², "
-        "Hartung-Knapp interval and p (t with draws − 1 df: with few draws the normal interval "
-        "is too narrow), Holm over the declared comparisons. Gap closure (rte − method) / "
-        "(rte − oracle) with Fieller's 95 % interval: per draw from the paired cases (t with "
-        "cases − 1 df, the covariance of the two differences from their shared rte), pooled "
-        "from random effects on each draw's method − rte − closure × (oracle − rte); "
-        "unbounded where the control (oracle − rte) is not significant."
-    )
-    lines += ["", "## Draws", ""]
-    lines.append(
-        "| draw | seed | g | fleet robots per situation | intact prediction error (m) | "
-        "oracle − rte (p) | situations (fleet robots) |"
-    )
-    lines.append("|---:|---:|---:|---:|---:|---:|---|")
-    for d in draws:
-        spec = d["spec"]
-        ctrl = (d["primary"]["seen"].get("oracle_vs_rte") or {}) if d["primary"] else {}
-        err = d["reality_gap"]["intact_prediction_error"]
-        counts = spec.get("robots_by_situation") or [None] * len(spec["situations"])
-        names = ", ".join(
-            name if n is None else f"{name} ({n})"
-            for name, n in zip(spec["situations"], counts, strict=True)
-        )
-        diff = ctrl.get("mean_difference")
-        lines.append(
-            f"| {spec['index']} | {spec.get('seed', '–')} | {spec['gap_scale']:.2f} | "
-            f"{_fleet(spec)} | {'–' if err is None else f'{err:.3f}'} | "
-            f"{'–' if diff is None else f'{diff:+.2f}'} ({fmt(ctrl.get('p_value'))}) | {names} |"
-        )
-    methods = list(dict.fromkeys(m for d in draws for m in d.get("gap_closure", {})))
-    if methods:
-        lines += ["", "## Gap closure per draw (Fieller 95 % interval, seen cases)", ""]
-        lines.append("| draw | " + " | ".join(methods) + " |")
-        lines.append("|---:|" + "---:|" * len(methods))
-        for d in draws:
-            ci = d.get("gap_closure_ci") or {}
-            cells = [_closure(d["gap_closure"].get(m), ci.get(m)) for m in methods]
-            lines.append(f"| {d['spec']['index']} | " + " | ".join(cells) + " |")
-    calibrated = [d for d in draws if d.get("calibration")]
-    if calibrated:
-        lines += [
-            "",
-            "## The calibration each draw's fleet chose (proposed_temper, proposed_cal)",
-            "",
-        ]
-        lines.append(
-            "Leave-one-experience-out replay on the draw's own fleet experiences "
-            "(`clusterte.adapt.calibration`): tau² as a multiple of the cluster noise, the "
-            "evidence's temper, and the mean log predictive density per replayed step at the "
-            "chosen point and at proposed_sub's own (tau² 0, temper 1)."
-        )
-        lines += [
-            "",
-            "| draw | tau² scale | temper | log score | proposed_sub's | experiences (steps) "
-            "| moment tau² (dx, dy, dyaw) |",
-            "|---:|---:|---:|---:|---:|---:|---|",
-        ]
-        for d in calibrated:
-            c = d["calibration"]
-            score, plain = c.get("log_score"), c.get("log_score_uncalibrated")
-            lines.append(
-                f"| {d['spec']['index']} | {c['tau_scale']:g} | {c['temper']:g} | "
-                f"{'–' if score is None else f'{score:.3f}'} | "
-                f"{'–' if plain is None else f'{plain:.3f}'} | "
-                f"{c.get('n_experiences')} ({c.get('n_steps')}) | "
-                + ", ".join(f"{v:.2g}" for v in c["between_var"])
-                + " |"
-            )
-    dose = summary.get("dose_response")
-    if dose:
-        lines += ["", "## Dose-response within worlds (robots per situation, nested subsets)", ""]
-        lines.append(
-            "Each draw's fleet methods re-fitted on the first n fleet robots of every situation "
-            "(a situation with fewer keeps all of them) and run on the draw's seen cases with "
-            "its test robots, targets and planner seeds; gap closure against the draw's own "
-            "rte and oracle episodes, pooled over draws (Fieller on random effects)."
-        )
-        lines += ["", "| method | robots per situation | draws | gap closure [95% CI] |",
-                  "|---|---:|---:|---:|"]  # fmt: skip
-        for r in dose["pooled"]:
-            ci = None if r["ci_low"] is None else (r["ci_low"], r["ci_high"])
-            lines.append(
-                f"| {r['method']} | {r['robots_per_situation']} | {r['draws']} | "
-                f"{_closure(r['gap_closure'], ci)} |"
-            )
-        halves = ", ".join(
-            f"{m}: {'not reached' if n is None else n}"
-            for m, n in dose["half_closure_level"].items()
-        )
-        lines += [
-            "",
-            f"Fewest robots per situation with a pooled closure of at least 0.5: {halves}.",
-        ]
-    lines += ["", "## Pooled (random effects over draws, Hartung-Knapp)", ""]
-    lines.append(
-        "| comparison | estimate [95% CI] | p | p (Holm) | tau² | I² | gap closure [95% CI] "
-        "| per draw |"
-    )
-    lines.append("|---|---:|---:|---:|---:|---:|---:|---|")
-    for name, e in summary["pooled"].items():
-        per = ", ".join("–" if v is None else f"{v:+.2f}" for v in e["per_draw"])
-        label = name.replace("_vs_", " − ")
-        if "estimate" not in e:
-            lines.append(f"| {label} | – | – | – | – | – | – | {per} |")
-            continue
-        lines.append(
-            f"| {label} | {e['estimate']:+.2f} [{e['ci'][0]:+.2f}, {e['ci'][1]:+.2f}] | "
-            f"{fmt(e['p_value'])} | {fmt(e.get('p_holm'))} | {e['tau2']:.3f} | "
-            f"{e['i2']:.2f} | {_closure(e.get('gap_closure'), e.get('gap_closure_ci'))} | "
-            f"{per} |"
-        )
-    lines.append("")
-    return "\n".join(lines)
 
 
 def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]:
@@ -381,6 +194,154 @@ def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]
     return provenance.publish(out_dir, name, files, committed)
 
 
+@dataclass(frozen=True)
+class _Study:
+    """What every draw of a study shares: its configs, comparisons and folder."""
+
+    rcfg: RobustnessConfig
+    base_path: Path
+    base_cfg: ExperimentConfig
+    base_data: dict
+    pairs: list
+    design: SimSettings
+    n: int
+    out: Path
+    evaluation: dict
+
+
+@dataclass(frozen=True)
+class _DrawResult:
+    """One draw's summary entry, paired closure data, diagnostics and dose-response."""
+
+    entry: dict
+    closures: dict[str, ClosureData | None]
+    diagnostics: pd.DataFrame
+    density: DensityResult | None
+
+
+def _study(config_path: str, draws: int | None) -> _Study:
+    rcfg = load_robustness_config(config_path)
+    base_path = rcfg.base_path()
+    base_cfg = load_config(base_path)
+    return _Study(
+        rcfg=rcfg,
+        base_path=base_path,
+        base_cfg=base_cfg,
+        base_data=read_yaml(base_path),
+        pairs=rcfg.comparison_pairs(),
+        design=base_cfg.sim.settings(),
+        n=rcfg.draws if draws is None else min(draws, rcfg.draws),
+        out=base_cfg.stage_dir("robustness", _study_key(Path(config_path), base_path)),
+        evaluation={**rcfg.evaluation, "primary": list(rcfg.comparisons)},
+    )
+
+
+def _run_draw(study: _Study, k: int, dask_address: str | None) -> _DrawResult:
+    """Draw ``k``'s deployment, its config, its pipeline and what the study keeps of it."""
+    rcfg, base_cfg = study.rcfg, study.base_cfg
+    dep = draw_deployment(
+        rcfg.seed, k, rcfg.ranges.ranges(), base_cfg.reality.systematic, study.design
+    )
+    print(
+        f"draw {k + 1}/{study.n} (deployment seed {dep.seed}): gap g = {dep.gap_scale}, "
+        f"{dep.n_robots} robots: "
+        + ", ".join(f"{name} {c}" for name, c in dep.situation_counts().items())
+    )
+    path = write_draw(
+        study.base_path,
+        study.base_data,
+        dep,
+        f"{rcfg.name}-d{k}",
+        rcfg.fleet,
+        study.evaluation,
+        study.out / f"draw-{k}",
+    )
+    result = pipeline(str(path), dask_address)
+    results_dir = result.evaluation.out_dir
+    closures = draw_closures(results_dir, closed_methods(study.pairs))
+    entry = draw_entry(dep, result.evaluation.summary, study.pairs, results_dir, closures)
+    model = ClusterModel.load(result.clusters.model_dir)
+    entry["calibration"] = calibration_entry(model.calibration)
+    diagnostics = draw_diagnostics(result, k)
+    density = None
+    if rcfg.density is not None:
+        density = density_response(
+            load_config(path),
+            result.fleet,
+            result.evaluation,
+            rcfg.density.levels,
+            rcfg.density.methods,
+            rcfg.density.planner_seeds,
+            dask_address,
+        )
+    return _DrawResult(entry, closures, diagnostics, density)
+
+
+def _study_summary(study: _Study, draws: list[_DrawResult]) -> dict:
+    """The draws' entries, their pooled comparisons and the study's provenance."""
+    entries = [d.entry for d in draws]
+    pooled = pool_draws(
+        [{"primary": e["primary"]} for e in entries],
+        study.pairs,
+        closures=[d.closures for d in draws],
+    )
+    return {
+        "draws": entries,
+        "pooled": pooled,
+        "provenance": {
+            "commit": git_commit(),
+            "config": study.rcfg.name,
+            "config_key": study.out.name,
+            "machine": numerics.machine(),
+        },
+    }
+
+
+def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> bool:
+    """Pool the draws' dose-responses into ``summary["dose_response"]`` and write their tables
+    and plot; False (nothing done) when the study ran none."""
+    done = [(k, d.density) for k, d in enumerate(draws) if d.density is not None]
+    if not done:
+        return False
+    per_draw = pd.concat([dr.table.assign(draw=k) for k, dr in done], ignore_index=True)
+    pooled_density = dose_response_table([dr.data for _, dr in done])
+    summary["dose_response"] = {
+        "pooled": pooled_density.to_dict(orient="records"),
+        "half_closure_level": {
+            m: half_closure_level(pooled_density, m) for m in study.rcfg.density.methods
+        },
+    }
+    write_parquet(per_draw, study.out / "dose_response_draws.parquet")
+    write_parquet(pooled_density, study.out / "dose_response.parquet")
+    save_figure(plot_dose_response(per_draw, pooled_density), study.out / "dose_response.png")
+    return True
+
+
+def _write_results(out: Path, summary: dict, draws: list[_DrawResult]) -> None:
+    """The study's summary, diagnostics, results.md and its forest and gap-closure plots."""
+    diagnostics = [d.diagnostics for d in draws]
+    diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
+    write_json(summary, out / "summary.json")
+    write_parquet(diag, out / "diagnostics.parquet")
+    write_text(report.robustness_results_markdown(summary, diag), out / "results.md")
+    save_figure(report.plot_forest(summary), out / "forest.png")
+    save_figure(report.plot_gap_closure(summary), out / "gap_closure.png")
+
+
+def _log_pooled(run, pooled: dict) -> None:
+    """Each pooled comparison with an estimate, its p-values and gap closure, as run metrics."""
+    for name, e in pooled.items():
+        if "estimate" in e:
+            run.metrics(
+                {
+                    f"pooled.{name}": e["estimate"],
+                    f"pooled.{name}.p": e["p_value"],
+                    f"pooled.{name}.p_holm": e["p_holm"],
+                    f"pooled.{name}.gap_closure": e["gap_closure"],
+                }
+            )
+
+
 @flow(name="robustness", log_prints=True)
 def robustness(
     config_path: str,
@@ -391,102 +352,21 @@ def robustness(
     """Run every draw of ``config_path`` (a robustness config; ``draws``: only the first
     ``draws``) through the pipeline and pool their comparisons; ``publish_results``: copy the
     study's files to ``docs/results/`` (:func:`publish`)."""
-    rcfg = load_robustness_config(config_path)
-    base_path = rcfg.base_path()
-    base_cfg, base_data = load_config(base_path), read_yaml(base_path)
-    pairs = rcfg.comparison_pairs()
-    design = base_cfg.sim.settings()
-    n = rcfg.draws if draws is None else min(draws, rcfg.draws)
-    out = base_cfg.stage_dir("robustness", _study_key(Path(config_path), base_path))
-    evaluation = {**rcfg.evaluation, "primary": list(rcfg.comparisons)}
-    entries, diagnostics, closures, density_tables, density_data = [], [], [], [], []
-    with mlflow_run(base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
-        run.params({"draws": n, "draw_seed": rcfg.seed, "base": rcfg.base})
-        for k in range(n):
-            dep = draw_deployment(
-                rcfg.seed, k, rcfg.ranges.ranges(), base_cfg.reality.systematic, design
-            )
-            print(
-                f"draw {k + 1}/{n} (deployment seed {dep.seed}): gap g = {dep.gap_scale}, "
-                f"{dep.n_robots} robots: "
-                + ", ".join(f"{name} {c}" for name, c in dep.situation_counts().items())
-            )
-            path = write_draw(
-                base_path,
-                base_data,
-                dep,
-                f"{rcfg.name}-d{k}",
-                rcfg.fleet,
-                evaluation,
-                out / f"draw-{k}",
-            )
-            result = pipeline(str(path), dask_address)
-            results_dir = result.evaluation.out_dir
-            closures.append(draw_closures(results_dir, closed_methods(pairs)))
-            entries.append(
-                draw_entry(dep, result.evaluation.summary, pairs, results_dir, closures[-1])
-            )
-            model = ClusterModel.load(result.clusters.model_dir)
-            entries[-1]["calibration"] = calibration_entry(model.calibration)
-            diagnostics.append(draw_diagnostics(result, k))
-            if rcfg.density is not None:
-                dr = density_response(
-                    load_config(path),
-                    result.fleet,
-                    result.evaluation,
-                    rcfg.density.levels,
-                    rcfg.density.methods,
-                    rcfg.density.planner_seeds,
-                    dask_address,
-                )
-                density_tables.append(dr.table.assign(draw=k))
-                density_data.append(dr.data)
-        pooled = pool_draws([{"primary": e["primary"]} for e in entries], pairs, closures=closures)
-        summary = {
-            "draws": entries,
-            "pooled": pooled,
-            "provenance": {
-                "commit": git_commit(),
-                "config": rcfg.name,
-                "config_key": out.name,
-                "machine": numerics.machine(),
-            },
-        }
-        if density_tables:
-            per_draw = pd.concat(density_tables, ignore_index=True)
-            pooled_density = dose_response_table(density_data)
-            summary["dose_response"] = {
-                "pooled": pooled_density.to_dict(orient="records"),
-                "half_closure_level": {
-                    m: half_closure_level(pooled_density, m) for m in rcfg.density.methods
-                },
-            }
-            write_parquet(per_draw, out / "dose_response_draws.parquet")
-            write_parquet(pooled_density, out / "dose_response.parquet")
-            save_figure(plot_dose_response(per_draw, pooled_density), out / "dose_response.png")
-        diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
-        write_json(summary, out / "summary.json")
-        write_parquet(diag, out / "diagnostics.parquet")
-        write_text(
-            markdown(summary) + "\n".join(diagnostics_markdown(diag)) + "\n", out / "results.md"
-        )
-        save_figure(report.plot_forest(summary), out / "forest.png")
-        save_figure(report.plot_gap_closure(summary), out / "gap_closure.png")
-        for name, e in pooled.items():
-            if "estimate" in e:
-                run.metrics(
-                    {
-                        f"pooled.{name}": e["estimate"],
-                        f"pooled.{name}.p": e["p_value"],
-                        f"pooled.{name}.p_holm": e["p_holm"],
-                        f"pooled.{name}.gap_closure": e["gap_closure"],
-                    }
-                )
-        for f, _ in PUBLISHED + (PUBLISHED_DENSITY if density_tables else ()):
+    study = _study(config_path, draws)
+    rcfg, out = study.rcfg, study.out
+    with mlflow_run(study.base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
+        run.params({"draws": study.n, "draw_seed": rcfg.seed, "base": rcfg.base})
+        results = [_run_draw(study, k, dask_address) for k in range(study.n)]
+        summary = _study_summary(study, results)
+        density = _dose_response(study, summary, results)
+        _write_results(out, summary, results)
+        _log_pooled(run, summary["pooled"])
+        for f, _ in PUBLISHED + (PUBLISHED_DENSITY if density else ()):
             run.artifact(out / f)
         if publish_results:
             for path in publish(out, rcfg.name):
                 print(f"published {path}")
+    pooled = summary["pooled"]
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
     print(f"\nresults: {out / 'results.md'}")
     return RobustnessArtifact(out, summary)

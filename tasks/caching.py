@@ -24,6 +24,7 @@ from prefect.cache_policies import CachePolicy
 from pydantic import BaseModel
 
 from clusterte import numerics
+from clusterte.methods import plugin_fingerprint
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("clusterte", "tasks")
@@ -172,9 +173,11 @@ def content_key(*parts: Any) -> str:
 
 
 def stage_key(module: str, *parts: Any) -> str:
-    """The content key of a stage: its inputs, the code of ``module``'s closure and the numeric
-    mode it runs under (a native-mode result is not a portable one)."""
-    return content_key(code_hash(module), numerics.key(), *parts)
+    """The content key of a stage: its inputs, the code of ``module``'s closure, the numeric
+    mode it runs under (a native-mode result is not a portable one) and the sources of any
+    method plugins loaded (:func:`clusterte.methods.plugin_fingerprint`; none: no part)."""
+    plugins = plugin_fingerprint()
+    return content_key(code_hash(module), numerics.key(), *parts, *([plugins] if plugins else []))
 
 
 def task_key(task: Any, *parts: Any) -> str:

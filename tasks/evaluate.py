@@ -13,7 +13,7 @@ from prefect import task
 from clusterte import report
 from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.condition_outcomes import DIMS
-from clusterte.methods import KERNEL_BASELINES
+from clusterte.methods import HEADLINE, REFERENCE, FleetPrior, method_spec
 from clusterte.priors import ClusterModel
 from clusterte.reclustering import (
     cluster_experiences,
@@ -24,6 +24,7 @@ from clusterte.reclustering import (
     robot_of,
     robot_seed_keys,
 )
+from clusterte.test_sets import SEEN
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
 from tasks.common import save_figure, write_json, write_parquet
@@ -125,20 +126,22 @@ def fleet_baseline_priors(
     rep_id = fleet.repertoire.repertoire_id
     record = {"experiences_hash": experiences_digest(records), "n_experiences": len(experiences)}
     models = {}
-    if "fleet_pooled" in methods:
-        models["fleet_pooled"] = pooled_model(experiences, ctx, clustering, seed, None, rep_id)
-    if "proposed_truth" in methods:
-        situation = pd.read_parquet(fleet.ground_truth).set_index("robot_id")["situation"]
-        names = [situation.get(robot_of(e[0]), "unknown") for e in experiences]
-        labels = pd.factorize(pd.Series(names))[0]
-        models["proposed_truth"] = pooled_model(experiences, ctx, clustering, seed, labels, rep_id)
-    if "fleet_experiences" in methods:
-        models["fleet_experiences"] = experiences_model(ClusterModel.load(model_dir), experiences)
+    for method in methods:
+        kind = method_spec(method).fleet_prior
+        if kind is FleetPrior.POOLED:
+            models[method] = pooled_model(experiences, ctx, clustering, seed, None, rep_id)
+        elif kind is FleetPrior.TRUTH:
+            situation = pd.read_parquet(fleet.ground_truth).set_index("robot_id")["situation"]
+            names = [situation.get(robot_of(e[0]), "unknown") for e in experiences]
+            labels = pd.factorize(pd.Series(names))[0]
+            models[method] = pooled_model(experiences, ctx, clustering, seed, labels, rep_id)
+        elif kind is FleetPrior.EXPERIENCES:
+            models[method] = experiences_model(ClusterModel.load(model_dir), experiences)
     for method, model in models.items():
         model.save(out / method)
         write_json(record, out / method / FIT_RECORD)
         paths[method] = str(out / method)
-    kernel_methods = [m for m in methods if m in KERNEL_BASELINES]
+    kernel_methods = [m for m in methods if method_spec(m).fleet_prior is FleetPrior.KERNELS]
     if kernel_methods:
         kernels = fleet_kernels(experiences, ctx, clustering, rte_lengthscale_bounds, seed)
         path = kernels.save(out / "fleet_kernels" / "fleet_kernels.json")
@@ -183,7 +186,7 @@ def write_report(
     main = report.main_fraction(actions[actions["test_set"] != "reference"])
     save_figure(report.plot_learning_curves(main, arena.n_targets), out / "learning_curves.png")
     save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
-    missing = main[(main["method"] == "rte") & main["condition"].str.contains("missing")]
+    missing = main[(main["method"] == REFERENCE) & main["condition"].str.contains("missing")]
     if len(missing):
         save_figure(
             report.plot_prediction_error(missing), out / "rte_missing_leg_prediction_error.png"
@@ -193,7 +196,7 @@ def write_report(
         ).to_dict("list")
     write_json(summary, out / "summary.json")
     save_figure(report.plot_method_means(summary), out / "method_means.png")
-    if (main["method"] == "proposed").any():
+    if (main["method"] == HEADLINE).any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
     for test_set in sorted(main["test_set"].unique()):
         case = sorted(main.loc[main["test_set"] == test_set, "case"].unique())[0]
@@ -203,7 +206,7 @@ def write_report(
         )
     for test_set in sorted(cap.loc[cap["test_set"] != "reference", "test_set"].unique()):
         save_figure(report.plot_by_condition(cap, test_set), out / f"by_condition_{test_set}.png")
-    collab = cap[cap["method"].isin(["proposed", "rte"]) & (cap["test_set"] == "seen")]
+    collab = cap[cap["method"].isin([HEADLINE, REFERENCE]) & (cap["test_set"] == SEEN)]
     if collab["fleet_fraction"].nunique() > 1:
         save_figure(report.plot_collab_curve(collab), out / "collab_curve.png")
     return summary

@@ -12,10 +12,10 @@ import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
 
+from clusterte import report
 from clusterte.adapt.context import AdaptationContext
 from clusterte.archive import ExperienceArchive
 from clusterte.model_store import ModelStore
-from clusterte.plotting import plt
 from clusterte.priors import ClusterModel
 from clusterte.reclustering import (
     cluster_experiences,
@@ -79,6 +79,21 @@ def _key_of(model_dir: Path | None) -> str | None:
     if model_dir is None:
         return None
     return fit_record(model_dir).get("fit_key") or Path(model_dir).name
+
+
+def _log_extensions(logger, model: ClusterModel) -> None:
+    """What the seed's §5 extensions fitted: the fine-tuned basis and the sub-clusters."""
+    if model.finetuned is not None:
+        fit = model.finetuned.basis_fit or {}
+        logger.info(
+            "fine-tuned basis (penalty %s): held-out error %s m vs SVD %s m; %s clusters",
+            fit.get("penalty"),
+            fit.get("heldout_error"),
+            fit.get("heldout_error_svd"),
+            model.finetuned.n_clusters,
+        )
+    if model.subclusters:
+        logger.info("%d sub-clusters in %d clusters", len(model.subclusters), model.n_clusters)
 
 
 @task(name="gibbs-recluster")
@@ -149,17 +164,7 @@ def recluster_task(
         feature_spec={"kind": ctx.features_kind},
     )
     extend_model(model, *inputs, init=previous, progress=progress, seed_keys=seed_keys)
-    if model.finetuned is not None:
-        fit = model.finetuned.basis_fit or {}
-        logger.info(
-            "fine-tuned basis (penalty %s): held-out error %s m vs SVD %s m; %s clusters",
-            fit.get("penalty"),
-            fit.get("heldout_error"),
-            fit.get("heldout_error_svd"),
-            model.finetuned.n_clusters,
-        )
-    if model.subclusters:
-        logger.info("%d sub-clusters in %d clusters", len(model.subclusters), model.n_clusters)
+    _log_extensions(logger, model)
     record = {
         "fit_key": fit_key,
         "experiences_hash": digest,
@@ -171,7 +176,7 @@ def recluster_task(
     def write(directory: Path) -> None:
         model.save(directory)
         write_parquet(pd.DataFrame(trace), directory / "trace.parquet")
-        trace_plot(trace, directory / "trace.png")
+        save_figure(report.plot_gibbs_trace(trace), directory / "trace.png")
         write_json(record, directory / FIT_RECORD)
 
     version, out = store.save(write, key=fit_key)
@@ -188,62 +193,17 @@ def recluster_task(
 @task(name="score-clusters")
 def score_clusters(model_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
     """ARI / NMI against the hidden situations (evaluation only: never an input to adaptation)."""
-    df, table, scores = cluster_scores(ClusterModel.load(model_dir), pd.read_parquet(ground_truth))
+    model, truth = ClusterModel.load(model_dir), pd.read_parquet(ground_truth)
+    df, table, scores = cluster_scores(model, truth)
     out = Path(out_dir)
     write_parquet(df, out / "assignments.parquet")
     write_parquet(table.reset_index(), out / "contingency.parquet")
-    fig, ax = plt.subplots(figsize=(1.2 + 0.5 * table.shape[1], 0.6 + 0.4 * table.shape[0]))
-    ax.imshow(table.to_numpy(), cmap="Blues")
-    for (i, j), v in np.ndenumerate(table.to_numpy()):
-        ax.text(j, i, str(v), ha="center", va="center", fontsize=8)
-    ax.set(
-        xticks=range(table.shape[1]),
-        xticklabels=table.columns,
-        yticks=range(table.shape[0]),
-        yticklabels=table.index,
-        xlabel="cluster",
-        title="hidden situation x cluster",
-    )
-    save_figure(fig, out / "contingency.png")
+    save_figure(report.plot_contingency(table), out / "contingency.png")
     write_json(scores, out / "scores.json")
     (out / "contingency.txt").write_text(table.to_string())
-    model = ClusterModel.load(model_dir)
-    truth = pd.read_parquet(ground_truth)
     for name, m in (("subclusters", model), ("finetuned_subclusters", model.finetuned)):
         if m is not None and m.subclusters:
             subs = subcluster_table(m, truth)
             write_parquet(subs, out / f"{name}.parquet")
-            save_figure(subcluster_plot(subs), out / f"{name}.png")
+            save_figure(report.plot_subclusters(subs), out / f"{name}.png")
     return scores
-
-
-def subcluster_plot(subs: pd.DataFrame):
-    """Stacked bars: each sub-cluster's members by hidden situation, grouped by cluster."""
-    wide = subs.pivot_table(
-        index=["cluster", "subcluster"], columns="situation", values="n", fill_value=0
-    )
-    fig, ax = plt.subplots(figsize=(1.5 + 0.35 * len(wide), 3.6))
-    bottom = np.zeros(len(wide))
-    for k, situation in enumerate(wide.columns):
-        ax.bar(
-            range(len(wide)), wide[situation], bottom=bottom, label=situation, color=f"C{k % 10}"
-        )
-        bottom += wide[situation].to_numpy()
-    ax.set_xticks(range(len(wide)), [f"{c}.{j}" for c, j in wide.index], rotation=90, fontsize=7)
-    ax.set(
-        xlabel="cluster.sub-cluster", ylabel="experiences", title="sub-clusters by hidden situation"
-    )
-    ax.legend(fontsize=6, ncol=2, loc="upper right")
-    fig.tight_layout()
-    return fig
-
-
-def trace_plot(trace: list[dict], path: Path) -> Path:
-    t = pd.DataFrame(trace)
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
-    ax[0].plot(t["sweep"], t["log_prob"], marker="o")
-    ax[0].set(xlabel="sweep", ylabel="joint log probability")
-    ax[1].plot(t["sweep"], t["n_clusters"], marker="o", color="C1")
-    ax[1].set(xlabel="sweep", ylabel="clusters")
-    fig.tight_layout()
-    return save_figure(fig, path)

@@ -121,3 +121,17 @@ def first_run(prefect_harness, smoke_config):
     t0 = time.perf_counter()
     results = pipeline(smoke_config)
     return results, time.perf_counter() - t0
+
+
+@pytest.fixture(scope="session")
+def field_config(first_run, smoke_config) -> str:
+    """Smoke with its own fleet (so its own archive and model store), up to the re-clustering."""
+    from flows.pipeline import pipeline
+
+    data = yaml.safe_load(Path(smoke_config).read_text())
+    data["name"] = "smoke_field"
+    data["fleet"] = {**data["fleet"], "n_robots": 4, "batch_size": 2}
+    config = Path(smoke_config).with_name("smoke_field.yaml")
+    config.write_text(yaml.safe_dump(data))
+    pipeline(str(config), until="recluster")
+    return str(config)

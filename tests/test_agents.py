@@ -7,7 +7,7 @@ import pytest
 
 from clusterte.adapt import Agent
 from clusterte.adapt.agents import Component, MixtureAgent, kernels_from, proposed_components
-from clusterte.adapt.episode import episode_summary, sample_targets
+from clusterte.adapt.episode import sample_targets
 from clusterte.adapt.mcts import Arena
 from clusterte.gp import GaussianProcess
 
@@ -128,22 +128,28 @@ def test_targets_respect_arena_and_spacing():
     assert np.all(np.linalg.norm(np.diff(t, axis=0), axis=1) >= 0.5)
 
 
-def test_episode_summary_charges_missed_targets_the_budget():
+def test_robot_metrics_charge_missed_targets_the_budget():
     import pandas as pd
+
+    from clusterte.report import robot_metrics
 
     steps = pd.DataFrame(
         {
+            "robot_id": "robot-0",
             "target_index": [0, 0, 1, 1, 1],
             "step": range(5),
             "reached": [False, True, False, False, False],
             "collision": [False] * 4 + [True],
             "distance_before": [1.0] * 5,
             "distance_after": [0.8] * 5,
+            **{c: [0.0] * 5 for c in ("pred_dx", "pred_dy", "dx", "dy")},
+            "valid": True,
         }
     )
-    s = episode_summary(steps, n_targets=3, max_actions=3)
+    (s,) = robot_metrics(steps, n_targets=3, max_actions=3).to_dict("records")
     assert s["actions_per_target"] == pytest.approx((2 + 3 + 3) / 3)
     assert s["success_rate"] == pytest.approx(1 / 3) and s["collisions"] == 1
+    assert s["n_actions"] == 5 and s["progress_per_action"] == pytest.approx(0.2)
 
 
 def test_a_robot_thrown_out_of_the_arena_is_put_back_inside(setup, fake_world):

@@ -142,6 +142,7 @@ WORKER = textwrap.dedent(
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.extended
 def test_stress_concurrent_ingests_lose_nothing(tmp_path):
     n_workers, rounds = 8, 4
     root = tmp_path / "archive"

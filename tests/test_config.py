@@ -59,17 +59,12 @@ def test_missing_condition_file_is_reported(repo, tmp_path):
 
 
 def test_one_list_of_methods():
-    from typing import get_args
-
     from clusterte.config import EvaluationConfig
-    from clusterte.methods import ATTRIBUTION, METHODS, VARIANTS, Method
+    from clusterte.methods import Row, method_names, methods_where
 
-    assert get_args(Method) == METHODS
     # the defaults: every method but the §5 variants (they need clustering options on) and the
     # attribution rows (they cost a fit each and say why, not whether, the method wins)
-    assert EvaluationConfig().methods == tuple(
-        m for m in METHODS if m not in VARIANTS and m not in ATTRIBUTION
-    )
+    assert EvaluationConfig().methods == methods_where(lambda s: s.row is Row.MAIN and s.default)
     assert EvaluationConfig().methods == (
         "no_adapt",
         "rte",
@@ -79,6 +74,7 @@ def test_one_list_of_methods():
         "oracle",
         "oracle_rf",
     )
+    assert len(set(method_names())) == len(method_names()) == 19
 
 
 def test_variant_methods_need_their_clustering_options():

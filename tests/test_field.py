@@ -16,25 +16,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
 
 pytestmark = pytest.mark.slow
 
 SERVE = "import sys; from flows.cli import main; sys.exit(main())"
-
-
-@pytest.fixture(scope="module")
-def field_config(first_run, smoke_config) -> str:
-    """Smoke with its own fleet (so its own archive and model store), up to the re-clustering."""
-    from flows.pipeline import pipeline
-
-    data = yaml.safe_load(Path(smoke_config).read_text())
-    data["name"] = "smoke_field"
-    data["fleet"] = {**data["fleet"], "n_robots": 4, "batch_size": 2}
-    config = Path(smoke_config).with_name("smoke_field.yaml")
-    config.write_text(yaml.safe_dump(data))
-    pipeline(str(config), until="recluster")
-    return str(config)
 
 
 def free_port() -> int:
@@ -167,6 +152,7 @@ def _n_policies(settings) -> int:
     return AdaptationContext.load(settings.context_path).K
 
 
+@pytest.mark.extended
 def test_a_killed_service_continues_open_sessions_from_their_journal(server, field_config):
     """SIGKILL mid-episode, restart: the open session replays its journal and the episode
     equals the in-process one; a close acknowledged before the kill stays archived."""
@@ -199,6 +185,7 @@ def test_a_killed_service_continues_open_sessions_from_their_journal(server, fie
     assert report["archived"] and report["n_steps"] == len(local)
 
 
+@pytest.mark.extended
 def test_sixteen_concurrent_sessions_all_reach_the_archive(server, field_config):
     from clusterte.archive import ExperienceArchive
     from clusterte.field import FieldClient
@@ -382,6 +369,7 @@ class _WatchedLock:
         self.release()
 
 
+@pytest.mark.extended
 def test_field_sim_runs_robots_concurrently_and_each_equals_its_in_process_episode(
     server, field_config, repo, tmp_path
 ):
@@ -582,6 +570,7 @@ def _self_signed(folder: Path) -> tuple[str, str]:
     return str(key_path), str(cert_path)
 
 
+@pytest.mark.extended
 def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, repo, tmp_path):
     """`clusterte serve --workers 2` over HTTPS: four robots at once, each redirected to its
     session's worker; one worker SIGKILLed mid-episode: its sessions continue on the other
@@ -659,6 +648,7 @@ def test_a_worker_killed_under_load_hands_its_sessions_to_another(field_config, 
         server.kill()
 
 
+@pytest.mark.extended
 def test_dask_workers_serve_sessions_through_the_same_app(field_config, tmp_path):
     """`clusterte serve --address` (a Dask scheduler, e.g. on other machines): one session
     actor per worker; a session planned there equals the one planned in process."""

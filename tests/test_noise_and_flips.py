@@ -11,7 +11,7 @@ from clusterte.adapt.agents import Component, MixtureAgent, condition_components
 from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.adapt.episode import ArenaTask, run_episode
 from clusterte.adapt.mcts import Arena, MCTSConfig
-from clusterte.cases import case_jobs, case_test_set, sample_test_cases
+from clusterte.cases import CaseSetup, case_jobs, case_test_set, sample_test_cases
 from clusterte.fleet import TaskSettings
 from clusterte.seeding import chain_seeds, episode_rng
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
@@ -241,18 +241,8 @@ def test_replicates_share_condition_and_targets_but_not_the_planner():
         seed=7,
     )
     task = TaskSettings((-1, 1, -1, 1), (), 0.25, 2, 3, 0.3)
-    jobs = case_jobs(
-        case,
-        ["rte", "oracle"],
-        "ctx.npz",
-        SimSettings(),
-        task,
-        {},
-        {},
-        {"oracle": "o.npz"},
-        (),
-        planner_seeds=3,
-    )
+    setup = CaseSetup(["rte", "oracle"], "ctx.npz", SimSettings(), task, {}, planner_seeds=3)
+    jobs = case_jobs(case, setup, {"oracle": "o.npz"})
     runs = [j for j in jobs if dict(j.tags)["test_set"] == "seen"]
     assert len(runs) == 6 and len(jobs) == 7  # 2 methods x 3 replicates + the reference
     assert {j.replicate for j in runs} == {0, 1, 2}
@@ -262,7 +252,7 @@ def test_replicates_share_condition_and_targets_but_not_the_planner():
     draws = [episode_rng(7, r).random() for r in range(3)]
     assert len(set(draws)) == 3 and draws[0] == np.random.default_rng([7, 11]).random()
     with pytest.raises(ValueError, match="no oracle prior given for oracle"):
-        case_jobs(case, ["oracle"], "ctx.npz", SimSettings(), task, {}, {}, {})
+        case_jobs(case, CaseSetup(["oracle"], "ctx.npz", SimSettings(), task, {}), {})
 
 
 def test_attribution_baselines_get_their_own_fleet_priors():
@@ -276,17 +266,10 @@ def test_attribution_baselines_get_their_own_fleet_priors():
     task = TaskSettings((-1, 1, -1, 1), (), 0.25, 2, 3, 0.3)
     methods = ["rte", "rte_fleet", "fleet_pooled", "proposed", "proposed_select"]
     paths = {"rte_fleet": "k/fleet_kernels.json", "fleet_pooled": "b/fleet_pooled"}
-    jobs = case_jobs(
-        case,
-        methods,
-        "ctx.npz",
-        SimSettings(),
-        task,
-        {},
-        {1.0: "m/v0001"},
-        {},
-        baseline_paths=paths,
+    setup = CaseSetup(
+        methods, "ctx.npz", SimSettings(), task, {}, {1.0: "m/v0001"}, baseline_paths=paths
     )
+    jobs = case_jobs(case, setup, {})
     model_of = {j.method: j.model_dir for j in jobs if dict(j.tags)["test_set"] == "seen"}
     assert model_of == {
         "rte": None,
@@ -296,4 +279,4 @@ def test_attribution_baselines_get_their_own_fleet_priors():
         "proposed_select": "m/v0001",
     }
     with pytest.raises(ValueError, match="no fleet-learned prior given for fleet_pooled"):
-        case_jobs(case, ["fleet_pooled"], "ctx.npz", SimSettings(), task, {}, {}, {})
+        CaseSetup(["fleet_pooled"], "ctx.npz", SimSettings(), task, {})

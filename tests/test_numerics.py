@@ -106,6 +106,7 @@ def _without_provenance(summary: dict) -> str:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not X86, reason="the pinned kernels are x86-64's")
+@pytest.mark.extended
 def test_an_avx2_machines_default_dispatch_gives_the_portable_summary(first_run, repo, tmp_root):
     """Cross-mode check on smoke: this session's run (portable mode, whatever this CPU is)
     against a run in native mode whose dispatch and BLAS are pinned by hand to what an AVX2

@@ -182,6 +182,7 @@ async def _task_run_states(after: datetime) -> dict[str, set[str]]:
     return out
 
 
+@pytest.mark.extended
 def test_scheduled_recluster_deployment_runs(first_run, smoke_config, repo):
     """Apply the deployment to the test server and execute one of its runs to completion."""
     import asyncio
@@ -223,6 +224,7 @@ def test_scheduled_recluster_deployment_runs(first_run, smoke_config, repo):
     assert state.is_completed(), state
 
 
+@pytest.mark.extended
 def test_dask_runner_gives_identical_results(prefect_harness, repo, tmp_root, first_run):
     distributed = pytest.importorskip("distributed")
     from flows.pipeline import pipeline
@@ -286,6 +288,7 @@ def test_clustering_settings_change_makes_a_new_model(first_run, smoke_config):
     assert same.skipped and same.model_dir == results.clusters.model_dir
 
 
+@pytest.mark.extended
 def test_evaluate_elsewhere_reuses_every_episode(first_run, smoke_config, tmp_path, monkeypatch):
     """Regression: `clusterte evaluate --out DIR` recomputed every episode."""
     import tasks.adapt as ta
@@ -369,6 +372,7 @@ def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, s
         deploy_fleet(cfg, results.repertoire, results.conditions, results.basis, wave=2)
 
 
+@pytest.mark.extended
 def test_multi_wave_reruns_reproduce_and_only_the_schedule_sees_a_field_upload(
     first_run, smoke_config
 ):
@@ -425,6 +429,7 @@ def test_multi_wave_reruns_reproduce_and_only_the_schedule_sees_a_field_upload(
     assert recluster(str(config)).skipped
 
 
+@pytest.mark.extended
 def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
     first_run, smoke_config, tmp_path
 ):
@@ -515,6 +520,7 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
         assert record["n_experiences"] == n - n_situation
 
 
+@pytest.mark.extended
 def test_a_code_change_that_keeps_every_outcome_keeps_every_number(
     first_run, smoke_config, tmp_path, monkeypatch
 ):
@@ -543,6 +549,7 @@ def test_a_code_change_that_keeps_every_outcome_keeps_every_number(
         assert second.evaluation.summary[key] == first.evaluation.summary[key], key
 
 
+@pytest.mark.extended
 def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_pools(
     first_run, smoke_config, tmp_path
 ):

@@ -528,13 +528,15 @@ def test_the_agent_and_the_log_see_the_odometry_not_the_physics(fake_world):
 def test_every_job_of_a_case_is_the_same_deployed_robot():
     from types import SimpleNamespace
 
-    from clusterte.cases import case_jobs
+    from clusterte.cases import CaseSetup, case_jobs
     from clusterte.fleet import TaskSettings
 
     model = RealityModel({"servo_gain_scale": 0.8}, {}, (0.01, 0.01, 0.02))
     case = SimpleNamespace(case="seen-000", test_set="seen", condition="intact", spec="{}", seed=11)
     task = TaskSettings((-1, 1, -1, 1), (), 0.25, 1, 2, 0.3)
-    jobs = case_jobs(case, ["rte"], "c.npz", SimSettings(), task, {}, {}, {}, (), 2, model, 3)
+    setup = CaseSetup(["rte"], "c.npz", SimSettings(), task, {}, planner_seeds=2, reality=model,
+                      reality_seed=3)  # fmt: skip
+    jobs = case_jobs(case, setup, {})
     assert {(j.reality, j.reality_seed, j.seed) for j in jobs} == {(model, 3, 11)}
 
 
@@ -544,7 +546,7 @@ def test_every_job_of_a_case_is_scored_on_the_same_probe_policies(tmp_path):
     from types import SimpleNamespace
 
     from clusterte.adapt.context import OraclePrior
-    from clusterte.cases import case_jobs
+    from clusterte.cases import CaseSetup, case_jobs
     from clusterte.fleet import TaskSettings, robot_probe
 
     K = 50
@@ -554,20 +556,10 @@ def test_every_job_of_a_case_is_scored_on_the_same_probe_policies(tmp_path):
     ctx = SimpleNamespace(K=K, filled=lambda o: np.where(np.isfinite(o), o, 0.0))
     case = SimpleNamespace(case="seen-000", test_set="seen", condition="c", spec="{}", seed=11)
     task = TaskSettings((-1, 1, -1, 1), (), 0.25, 1, 2, 0.3)
-    jobs = case_jobs(
-        case,
-        ["rte", "sim_mixture"],
-        "c.npz",
-        SimSettings(),
-        task,
-        {},
-        {},
-        {},
-        (),
-        2,
-        probe_path=table,
-        probe_policies=K,
+    setup = CaseSetup(
+        ["rte", "sim_mixture"], "c.npz", SimSettings(), task, {}, planner_seeds=2, probe_policies=K
     )
+    jobs = case_jobs(case, setup, {}, probe_path=table)
     tested = [j for j in jobs if j.method != "no_adapt"]
     assert len(tested) == 4 and jobs[-1].probe_path is None and jobs[-1].probe_policies == 0
     probes = [robot_probe(j, ctx) for j in tested]

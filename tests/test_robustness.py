@@ -322,14 +322,11 @@ def _draw_configs(tmp_path, repo, indices):
 
 
 def _case_targets(cfg, cases):
-    from clusterte.cases import case_jobs
+    from clusterte.cases import CaseSetup, case_jobs
     from clusterte.fleet import TaskSettings, robot_task
 
-    task = TaskSettings.from_config(cfg.arena)
-    return [
-        robot_task(case_jobs(c, ["rte"], "ctx", cfg.sim.settings(), task, {}, {}, {})[0]).targets
-        for c in cases.itertuples()
-    ]
+    setup = CaseSetup(["rte"], "ctx", cfg.sim.settings(), TaskSettings.from_config(cfg.arena), {})
+    return [robot_task(case_jobs(c, setup, {})[0]).targets for c in cases.itertuples()]
 
 
 def test_two_draws_share_no_test_cases_targets_or_fleet_robots(tmp_path, repo):

@@ -317,6 +317,7 @@ def test_dask_backend_matches_process_pool():
     np.testing.assert_array_equal(local.outcomes, remote.outcomes)
 
 
+@pytest.mark.extended
 def test_every_shipped_condition_builds_a_loadable_urdf(repo):
     """Regression: pybullet's URDF reader rejected some single-line files (jittered tibiae)."""
     import os

@@ -263,7 +263,7 @@ def test_subcluster_table_purity_and_plot(two_level):
     import pandas as pd
 
     from clusterte.reclustering import subcluster_purity, subcluster_table
-    from tasks.recluster import subcluster_plot
+    from clusterte.report import plot_subclusters
 
     prob, model = two_level
     model.subclusters = fit_subclusters(
@@ -282,7 +282,7 @@ def test_subcluster_table_purity_and_plot(two_level):
     rng = np.random.default_rng(0)  # a truth the sub-clusters cannot follow
     wrong = truth.assign(situation=rng.choice(["s0", "s1", "s2"], len(truth)))
     assert subcluster_purity(model, wrong) < 0.9
-    assert subcluster_plot(table).axes
+    assert plot_subclusters(table).axes
 
 
 def test_seed_keys_make_subclusters_independent_of_experience_ids(two_level):

@@ -10,7 +10,7 @@
 * :mod:`clusterte.adapt.episode` -- the arena task and the episode loop (imports the
   simulator, so it is not imported here).
 * :mod:`clusterte.adapt.context` -- the picklable bundle of everything an agent needs, and
-  the factory of each method's agent (the methods: :data:`clusterte.methods.METHODS`).
+  the factory of each method's agent (the methods: :mod:`clusterte.methods`).
 """
 
 from clusterte.adapt._agent import Agent

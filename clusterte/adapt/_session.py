@@ -70,6 +70,15 @@ def _vector(name: str, value, n: int) -> np.ndarray:
     return v
 
 
+def _end_pose(start: np.ndarray, measured: np.ndarray, lost: bool, end_pose) -> np.ndarray:
+    """The given ``end_pose``, or by default ``start`` moved by the outcome (none if lost)."""
+    if end_pose is None:
+        c, s = math.cos(start[2]), math.sin(start[2])
+        move = np.zeros(3) if lost else measured
+        return start + np.array([c * move[0] - s * move[1], s * move[0] + c * move[1], move[2]])
+    return _vector("end_pose", end_pose, 3)
+
+
 class AdaptationSession:
     """Plan with an agent, learn from what the robot measured, keep the log.
 
@@ -219,6 +228,24 @@ class AdaptationSession:
         SessionError
             No pending action, another policy, another start pose, or bad values.
         """
+        pending, start = self._check_pending(policy_id, start_pose)
+        measured = _vector("outcome", outcome, 3)
+        lost = not np.isfinite(measured).all()
+        end = _end_pose(start, measured, lost, end_pose)
+        if not (np.isfinite(end).all() and math.isfinite(time)):
+            raise SessionError("end_pose and time must be finite")
+        d = pending.decision
+        self.agent.observe(d.policy_id, np.zeros(3) if lost else measured)
+        self._pending = None
+        row = self._step_row(pending, measured, start, end, time, collision, flipped, lost)
+        if self._probe_error is not None:
+            row["probe_error"] = pending.probe_error
+        self._rows.append(row)
+        self._reached = row["reached"]
+        return row
+
+    def _check_pending(self, policy_id: int, start_pose) -> tuple[_Pending, np.ndarray]:
+        """The pending action and the checked start pose, or a :class:`SessionError`."""
         pending = self._pending
         if pending is None:
             raise SessionError("observe without act: no action is pending")
@@ -233,25 +260,27 @@ class AdaptationSession:
                 f"start_pose {start.tolist()} differs from the pose act planned from "
                 f"{pending.pose.tolist()}"
             )
-        measured = _vector("outcome", outcome, 3)
-        lost = not np.isfinite(measured).all()
-        if end_pose is None:
-            c, s = math.cos(start[2]), math.sin(start[2])
-            move = np.zeros(3) if lost else measured
-            end = start + np.array([c * move[0] - s * move[1], s * move[0] + c * move[1], move[2]])
-        else:
-            end = _vector("end_pose", end_pose, 3)
-        if not (np.isfinite(end).all() and math.isfinite(time)):
-            raise SessionError("end_pose and time must be finite")
+        return pending, start
+
+    def _step_row(
+        self,
+        pending: _Pending,
+        measured: np.ndarray,
+        start: np.ndarray,
+        end: np.ndarray,
+        at: float,
+        collision: bool,
+        flipped: bool,
+        lost: bool,
+    ) -> dict:
+        """The log row of the observed action (without ``probe_error``)."""
         d = pending.decision
-        self.agent.observe(d.policy_id, np.zeros(3) if lost else measured)
-        self._pending = None
         target = pending.target
         d_before = float(np.linalg.norm(start[:2] - target))
         d_after = float(np.linalg.norm(end[:2] - target))
         reached = d_after <= self.arena.target_radius
         w = self.agent.weights() if hasattr(self.agent, "weights") else np.ones(1)
-        row = {
+        return {
             "step": d.step,
             "target_index": d.target_index,
             "target_x": float(target[0]),
@@ -278,17 +307,12 @@ class AdaptationSession:
             "collision": bool(collision),
             "flipped": bool(flipped),
             "valid": not (flipped or lost),
-            "time": float(time),
+            "time": float(at),
             "plan_seconds": d.plan_seconds,
             "top_weight": float(w.max()),
             "top_component": int(np.argmax(w)),
             "weights": ",".join(f"{x:.4f}" for x in w),
         }
-        if self._probe_error is not None:
-            row["probe_error"] = pending.probe_error
-        self._rows.append(row)
-        self._reached = reached
-        return row
 
     def steps(self) -> pd.DataFrame:
         """The log: one row per observed action (columns of :meth:`observe`'s row)."""

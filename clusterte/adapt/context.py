@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -13,26 +13,13 @@ from clusterte.adapt.agents import (
     Component,
     MixtureAgent,
     condition_components,
-    experience_components,
     kernels_from,
-    proposed_components,
-    single_prior_agent,
     subcluster_components,
     with_sim_fallback,
 )
-from clusterte.adapt.calibration import MixtureCalibration
 from clusterte.gp import Kernel
-from clusterte.methods import (
-    CALIBRATED,
-    FLEET_METHODS,
-    METHODS,
-    SIM_FALLBACK,
-    TEMPERED,
-    VARIANTS,
-)
+from clusterte.methods import MethodInputs, method_spec
 from clusterte.priors import ClusterModel
-
-_EMPTY = ClusterModel(clusters=[], rank=0)
 
 
 @dataclass(frozen=True)
@@ -93,7 +80,7 @@ class FleetKernels:
                 }
                 for k in kernels
             ]
-            for name, kernels in (("rte", self.rte), ("sim", self.sim))
+            for name, kernels in ((f.name, getattr(self, f.name)) for f in fields(self))
         }
 
     def save(self, path: Path | str) -> Path:
@@ -114,7 +101,7 @@ class FleetKernels:
                 for k in data[name]
             )
 
-        return cls(kernels("rte"), kernels("sim"))
+        return cls(*(kernels(f.name) for f in fields(cls)))
 
 
 @dataclass
@@ -168,18 +155,25 @@ class AdaptationContext:
         """Variance (3,) of the deployed robots' odometry noise per dim."""
         return np.asarray(self.odometry_noise, float) ** 2
 
-    def kernels(self, which: str, q: int, noise_var: np.ndarray | None = None):
-        """Three kernels of RTE's (``which="rte"``) or the cluster priors' configuration.
+    @staticmethod
+    def _kernels(config: dict, q: int, noise_var: np.ndarray | None, odometry: np.ndarray):
+        noise = (
+            config["noise_var"] if noise_var is None else np.asarray(noise_var, float) + odometry
+        )
+        return kernels_from(config["kind"], config["lengthscale"], q, config["signal_var"], noise)
+
+    def rte_kernels(self, noise_var: np.ndarray | None = None, q: int = 2):
+        """Three kernels of RTE's configuration on the ``q``-D descriptor.
 
         ``noise_var`` (3,), a measured (simulated, exact-odometry) noise, if given replaces the
         configured noise variances, plus :meth:`odometry_var`.
         """
-        k = self.rte_kernel if which == "rte" else self.cluster_kernel
-        if noise_var is None:
-            noise = k["noise_var"]
-        else:
-            noise = np.asarray(noise_var, float) + self.odometry_var()
-        return kernels_from(k["kind"], k["lengthscale"], q, k["signal_var"], noise)
+        return self._kernels(self.rte_kernel, q, noise_var, self.odometry_var())
+
+    def cluster_kernels(self, q: int, noise_var: np.ndarray | None = None):
+        """Three kernels of the cluster priors' configuration on ``q`` inputs (``noise_var``
+        as in :meth:`rte_kernels`)."""
+        return self._kernels(self.cluster_kernel, q, noise_var, self.odometry_var())
 
     def sim_noise_of(self, m: int) -> np.ndarray | None:
         """Measured noise (3,) of simulated condition ``m``, or None."""
@@ -219,18 +213,24 @@ class AdaptationContext:
             noise = {k: z[k] for k in ("intact_noise", "sim_noise") if k in z.files}
             return cls(z["params"], z["intact"], z["sim_outcomes"], z["vectors"], **meta, **noise)
 
-    def _simulated_components(self, q: int) -> list[Component]:
+    def simulated_components(self, q: int) -> list[Component]:
         """``sim_mixture``'s priors: the intact outcome and each simulated condition, each with
         the configured cluster kernel on ``q`` inputs and its own measured noise."""
         return condition_components(
             self.intact,
             self.sim_outcomes_filled(),
             [
-                self.kernels("cluster", q, noise)
+                self.cluster_kernels(q, noise)
                 for noise in [self.intact_noise]
                 + [self.sim_noise_of(m) for m in range(len(self.sim_outcomes))]
             ],
         )
+
+    def cluster_priors(self, model: ClusterModel) -> tuple[np.ndarray, list]:
+        """Each cluster's prior mean (C, K, 3), on the model's basis (its fine-tuned one, if it
+        has one) or the context's, and its three kernels."""
+        vectors = self.vectors if model.vectors is None else model.vectors
+        return model.prior_means(self.intact, vectors), [c.kernels for c in model.clusters]
 
     def calibrated_components(self, model: ClusterModel, tau_scale: float) -> list[Component]:
         """``proposed_cal``'s components: clusters x sub-clusters whose pooled means carry a
@@ -239,17 +239,15 @@ class AdaptationContext:
         intact prior and every simulated condition). ``alpha``: the model's DP concentration
         (the configured ``intact_prior_weight`` as the mass if it has none)."""
         q = self.features().shape[1]
-        intact_k = self.kernels("cluster", q, self.intact_noise)
-        simulated = self._simulated_components(q)
+        intact_k = self.cluster_kernels(q, self.intact_noise)
+        simulated = self.simulated_components(q)
         if model.n_clusters == 0:
             return with_sim_fallback([], simulated, 1.0)
         n = float(sum(len(c.members) for c in model.clusters))
         alpha = float(model.dp_alpha)
         new = alpha / (n + alpha) if np.isfinite(alpha) and alpha > 0 else self.intact_prior_weight
-        vectors = self.vectors if model.vectors is None else model.vectors
         comps = subcluster_components(
-            model.prior_means(self.intact, vectors),
-            [c.kernels for c in model.clusters],
+            *self.cluster_priors(model),
             model.weights,
             model.subclusters,
             model.subcluster_alpha,
@@ -267,134 +265,17 @@ class AdaptationContext:
         oracle: OraclePrior | None = None,
         fleet_kernels: FleetKernels | None = None,
     ) -> MixtureAgent:
-        """The agent of ``method``.
+        """The agent of ``method``, built by its registry entry (:mod:`clusterte.methods`).
 
         Parameters
         ----------
-        method : one of :data:`clusterte.methods.METHODS`.
-        model : the fleet's cluster model (``proposed`` and its variants), or the model of an
-            attribution baseline: one pooled cluster (``fleet_pooled``), the clusters of the
-            hidden situations (``proposed_truth``), the clusters with one singleton
-            sub-cluster per experience (``fleet_experiences``).
-        oracle : the test condition's own outcomes and noise (``oracle``, ``oracle_rf``).
-        fleet_kernels : kernels learned from the fleet (``rte_fleet``, ``sim_mixture_fleet``).
+        method : a registered method (:func:`clusterte.methods.method_names`).
+        model : the fleet's cluster model (a fleet method), or the model of an attribution
+            baseline: one pooled cluster (``fleet_pooled``), the clusters of the hidden
+            situations (``proposed_truth``), the clusters with one singleton sub-cluster per
+            experience (``fleet_experiences``).
+        oracle : the test condition's own outcomes and noise (the oracles).
+        fleet_kernels : kernels learned from the fleet (the ``KERNELS`` fleet priors).
         """
-        desc = self.descriptor()
-        rte_k = self.kernels("rte", 2, self.intact_noise)
-        if method == "no_adapt":
-            return single_prior_agent(method, self.intact, rte_k, desc, learn=False)
-        if method == "rte":
-            return single_prior_agent(method, self.intact, rte_k, desc)
-        if method in ("rte_fleet", "sim_mixture_fleet") and fleet_kernels is None:
-            raise ValueError(f"{method} needs the kernels learned from the fleet")
-        if method == "rte_fleet":
-            return single_prior_agent(method, self.intact, fleet_kernels.rte, desc)
-        feats = self.features()
-        q = feats.shape[1]
-        if method == "sim_mixture_fleet":
-            comps = condition_components(self.intact, self.sim_outcomes_filled(), fleet_kernels.sim)
-            return MixtureAgent(method, comps, feats)
-        if method in ("oracle", "oracle_rf"):
-            if oracle is None:
-                raise ValueError(f"{method} needs the test condition's outcomes")
-            # proposed's GP inputs and the configured cluster kernel (not the hyperparameters
-            # proposed's clusters learn from the fleet).
-            kernels = self.kernels("cluster", q, oracle.noise_var)
-            return single_prior_agent(method, self.filled(oracle.outcomes), kernels, feats)
-        if method in ("aprol", "sim_mixture"):
-            comps = self._simulated_components(q)
-            return MixtureAgent(
-                method, comps, feats, select="argmax" if method == "aprol" else "mixture"
-            )
-        if method in ("fleet_pooled", "proposed_truth", "fleet_experiences"):
-            if model is None or model.n_clusters == 0:
-                raise ValueError(f"{method} needs its fleet model (fitted at evaluation)")
-            intact_k = self.kernels("cluster", q, self.intact_noise)
-            vectors = self.vectors if model.vectors is None else model.vectors
-            means = model.prior_means(self.intact, vectors)
-            kernels = [c.kernels for c in model.clusters]
-            if method == "fleet_experiences":
-                comps = experience_components(
-                    means,
-                    kernels,
-                    model.subclusters,
-                    self.intact,
-                    intact_k,
-                    self.intact_prior_weight,
-                )
-            else:
-                comps = proposed_components(
-                    means,
-                    kernels,
-                    model.weights,
-                    self.intact,
-                    intact_k,
-                    self.intact_prior_weight,
-                )
-            return MixtureAgent(method, comps, feats)
-        if method in CALIBRATED:
-            if model is None or model.n_clusters == 0:
-                return MixtureAgent(method, self.calibrated_components(_EMPTY, 0.0), feats)
-            if model.calibration is None:
-                raise ValueError(
-                    f"{method} needs a calibrated model: enable clustering.subclusters and "
-                    "re-cluster (the calibration is fitted with the sub-clusters)"
-                )
-            cal = MixtureCalibration.from_json(model.calibration)
-            comps = self.calibrated_components(model, cal.tau_scale)
-            return MixtureAgent(method, comps, feats, temper=cal.temper)
-        if method in FLEET_METHODS:
-            intact_k = self.kernels("cluster", q, self.intact_noise)
-            finetuned, sub = VARIANTS.get(method, (False, False))
-            if finetuned:
-                if model is None or model.finetuned is None:
-                    raise ValueError(
-                        f"{method} needs a model with a fine-tuned basis: enable "
-                        "clustering.finetune and re-cluster"
-                    )
-                model = model.finetuned
-            if model is None or model.n_clusters == 0:
-                comps = proposed_components(
-                    np.zeros((0, self.K, 3)), [], np.zeros(0), self.intact, intact_k, 1.0
-                )
-                if method in SIM_FALLBACK:
-                    comps = with_sim_fallback([], self._simulated_components(q), 1.0)
-                return MixtureAgent(method, comps, feats)
-            vectors = self.vectors if model.vectors is None else model.vectors
-            args = (
-                model.prior_means(self.intact, vectors),
-                [c.kernels for c in model.clusters],
-                model.weights,
-            )
-            cal = None
-            if not sub:
-                comps = proposed_components(*args, self.intact, intact_k, self.intact_prior_weight)
-                if method == "proposed_select":
-                    return MixtureAgent(method, comps, feats, select="argmax")
-            elif model.subcluster_alpha is None:
-                raise ValueError(
-                    f"{method} needs a model with sub-clusters: enable clustering.subclusters "
-                    "and re-cluster"
-                )
-            else:
-                if method in TEMPERED:
-                    if model.calibration is None:
-                        raise ValueError(f"{method} needs a calibrated model: re-cluster")
-                    cal = MixtureCalibration.from_json(model.calibration)
-                comps = subcluster_components(
-                    *args,
-                    model.subclusters,
-                    model.subcluster_alpha,
-                    self.intact,
-                    intact_k,
-                    self.intact_prior_weight,
-                    0.0 if cal is None else cal.tau_scale,
-                )
-            if method in SIM_FALLBACK:
-                comps = with_sim_fallback(
-                    comps, self._simulated_components(q), self.intact_prior_weight
-                )
-            if cal is not None:
-                return MixtureAgent(method, comps, feats, temper=cal.temper)
-            return MixtureAgent(method, comps, feats)
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        spec = method_spec(method)
+        return spec.build(self, method, MethodInputs(model, oracle, fleet_kernels))

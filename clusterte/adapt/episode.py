@@ -24,7 +24,6 @@ __all__ = [
     "ProbeSet",
     "arena_walls",
     "drive_episode",
-    "episode_summary",
     "run_episode",
     "sample_targets",
 ]
@@ -274,39 +273,3 @@ def drive_episode(
             if row["reached"]:
                 break
     return pd.DataFrame(rows)
-
-
-def episode_summary(steps: pd.DataFrame, n_targets: int, max_actions: int) -> dict:
-    """Actions per target (a missed target costs the budget), success rate, collisions.
-
-    Parameters
-    ----------
-    steps : DataFrame
-        Output of :func:`run_episode`.
-    n_targets : int
-    max_actions : int
-        Cost of a missed target.
-
-    Returns
-    -------
-    dict
-        ``actions_per_target``, ``success_rate``, ``collisions``, ``n_actions`` and (if there
-        are steps) ``progress_per_action``.
-    """
-    if steps.empty:
-        return {
-            "actions_per_target": float(max_actions),
-            "success_rate": 0.0,
-            "collisions": 0,
-            "n_actions": 0,
-        }
-    per_target = steps.groupby("target_index").agg(n=("step", "size"), reached=("reached", "any"))
-    per_target = per_target.reindex(range(n_targets), fill_value=0)
-    cost = np.where(per_target["reached"].astype(bool), per_target["n"], max_actions)
-    return {
-        "actions_per_target": float(np.mean(cost)),
-        "success_rate": float(per_target["reached"].astype(bool).mean()),
-        "collisions": int(steps["collision"].sum()),
-        "n_actions": len(steps),
-        "progress_per_action": float((steps["distance_before"] - steps["distance_after"]).mean()),
-    }

@@ -61,20 +61,21 @@ Ingest, concurrency and crash safety
 ====================================
 
 An upload is validated completely before anything is written; the whole upload is accepted or
-nothing is. The new part is staged under a temporary name (``.part-*.tmp``) and fsynced
-*outside* the lock. Then, holding ``manifest.lock`` (an OS file lock via :mod:`filelock`:
-``flock``, which the OS releases when its holder dies), the writer re-reads the manifest,
-checks the upload again against it (another writer may have archived some of its experiences
-meanwhile: identical ones are skipped, a conflict rejects), moves the part to its final name
-and replaces the manifest atomically (temp file + fsync + ``os.replace``). So any number of
-concurrent writers on one host, or on a shared filesystem whose file locks work across hosts,
-never lose an update; readers always see a complete manifest whose parts exist.
+nothing is. The new part is staged under a temporary name (``.part-*.tmp``) and synced to disk
+(:func:`clusterte._io.sync_file`) *outside* the lock. Then, holding ``manifest.lock`` (an OS
+file lock via :mod:`filelock`: ``flock``, which the OS releases when its holder dies), the
+writer re-reads the manifest, checks the upload again against it (another writer may have
+archived some of its experiences meanwhile: identical ones are skipped, a conflict rejects),
+moves the part to its final name (:func:`clusterte._io.replace_durably`) and replaces the
+manifest atomically (:func:`clusterte._io.atomic_write_bytes`). So any number of concurrent
+writers on one host, or on a shared filesystem whose file locks work across hosts, never lose
+an update; readers always see a complete manifest whose parts exist.
 
-A writer killed at any point (SIGKILL, power loss after fsync) leaves the previous manifest or
-the new one, never a mix. What it leaves behind (a staged ``.part-*.tmp``, a ``part-*.parquet``
-no manifest lists, a ``.manifest-*.tmp``) is ignored by readers and removed by the next
-writer. On any failure short of a kill the new files are removed again, so a rejected or
-failed upload leaves the archive byte-identical.
+A writer killed at any point (SIGKILL, power loss after a sync to disk) leaves the previous
+manifest or the new one, never a mix. What it leaves behind (a staged ``.part-*.tmp``, a
+``part-*.parquet`` no manifest lists, a ``.manifest-*.tmp``) is ignored by readers and removed
+by the next writer. On any failure short of a kill the new files are removed again, so a
+rejected or failed upload leaves the archive byte-identical.
 
 Ingestion is idempotent: an experience already archived with identical content is skipped; one
 with the same id but different content rejects the upload. The content hash covers

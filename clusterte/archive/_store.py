@@ -6,8 +6,6 @@ import contextlib
 import hashlib
 import json
 import os
-import signal
-import tempfile
 from collections.abc import Iterable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
@@ -20,7 +18,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from clusterte._locking import LOCK_TIMEOUT_S, holding
+from clusterte._io import FaultPoints, atomic_write_bytes, replace_durably, sync_file
+from clusterte._locking import LOCK_TIMEOUT_S, create_flocked, holding, remove_if_abandoned
 from clusterte.archive._bounds import OutcomeBounds
 from clusterte.archive._schema import (
     COLUMNS,
@@ -41,11 +40,6 @@ from clusterte.archive._validation import (
     _Validated,
     read_upload,
 )
-
-try:  # POSIX: used to tell a dead writer's staging file from a live one
-    import fcntl
-except ImportError:  # pragma: no cover - Windows
-    fcntl = None  # type: ignore[assignment]
 
 LOCK_NAME = "manifest.lock"
 """Lock file (in the archive root) held by a writer while it commits to the manifest."""
@@ -76,10 +70,9 @@ _MANIFEST_TMP_PREFIX = ".manifest-"
 _LIVE_STAGING: set[str] = set()
 
 
-def _fault_point(name: str) -> None:
-    """TEST ONLY: SIGKILL this process when ``$CLUSTERTE_ARCHIVE_FAULT`` names this point."""
-    if os.environ.get(FAULT_ENV) == name:
-        os.kill(os.getpid(), signal.SIGKILL)
+#: TEST ONLY: ``_fault_point(name)`` SIGKILLs this process when ``$CLUSTERTE_ARCHIVE_FAULT`` is
+#: ``name`` (the storage layer's :class:`~clusterte._io.FaultPoints`).
+_fault_point = FaultPoints(FAULT_ENV, FAULT_POINTS)
 
 
 def _now() -> str:
@@ -94,85 +87,20 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platform dependent
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
 def _write_manifest(root: Path, manifest: dict[str, Any]) -> None:
-    """Atomically replace ``root/manifest.json`` (temp file + fsync + os.replace).
+    """Atomically replace ``root/manifest.json`` (:func:`clusterte._io.atomic_write_bytes`).
 
     Called with the manifest lock held, so any ``.manifest-*.tmp`` left in ``root`` belongs to a
     writer that died and is removed by the next writer.
     """
     # json.dumps uses the C encoder (json.dump does not): ~10x faster on big manifests.
     data = (json.dumps(manifest, separators=(",", ":"), sort_keys=True) + "\n").encode()
-    fd, tmp = tempfile.mkstemp(dir=root, prefix=_MANIFEST_TMP_PREFIX, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            half = len(data) // 2
-            f.write(data[:half])
-            f.flush()
-            _fault_point("during-manifest-write")
-            f.write(data[half:])
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, root / MANIFEST_NAME)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(root)
-
-
-def _create_locked(directory: Path, prefix: str, suffix: str) -> tuple[int, Path]:
-    """A new temporary file in ``directory`` on which this process holds an exclusive flock.
-
-    Another writer's sweep may find the file in the instant between its creation and the lock,
-    take it for abandoned and remove it; then the name no longer leads to the locked inode and
-    a new file is made.
-    """
-    while True:
-        fd, name = tempfile.mkstemp(dir=directory, prefix=prefix, suffix=suffix)
-        if fcntl is None:  # pragma: no cover - no sweep of staging files without fcntl
-            return fd, Path(name)
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        with contextlib.suppress(FileNotFoundError):
-            if os.stat(name).st_ino == os.fstat(fd).st_ino:
-                return fd, Path(name)
-        os.close(fd)
-
-
-def _remove_if_abandoned(path: Path) -> bool:
-    """Remove the temporary file ``path`` if no live process holds its flock.
-
-    The file is unlinked while its lock is held, so a creator that is still waiting for the
-    lock (see :func:`_create_locked`) notices and starts over.
-    """
-    if fcntl is None:  # pragma: no cover - cannot tell: keep it
-        return False
-    try:
-        fd = os.open(path, os.O_RDWR)
-    except OSError:  # already gone, or not ours to judge
-        return False
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return False  # held: a live writer is staging it
-        with contextlib.suppress(FileNotFoundError):
-            if os.stat(path).st_ino == os.fstat(fd).st_ino:
-                os.unlink(path)
-        return True
-    finally:
-        os.close(fd)
+    atomic_write_bytes(
+        root / MANIFEST_NAME,
+        data,
+        prefix=_MANIFEST_TMP_PREFIX,
+        fault=_fault_point.hook("during-manifest-write"),
+    )
 
 
 class _StagedPart:
@@ -184,26 +112,25 @@ class _StagedPart:
     """
 
     def __init__(self, root: Path) -> None:
-        fd, self.path = _create_locked(root, _STAGING_PREFIX, _STAGING_SUFFIX)
+        fd, self.path = create_flocked(root, _STAGING_PREFIX, _STAGING_SUFFIX)
         self._fd: int | None = fd
         _LIVE_STAGING.add(str(self.path))
         self.digest = ""
         self.n_rows = 0
 
     def write(self, table: pa.Table) -> None:
-        """(Re)write the staged part and fsync it; its SHA-256 goes to :attr:`digest`."""
+        """(Re)write the staged part and sync it to disk; its SHA-256 goes to :attr:`digest`."""
         pq.write_table(table, self.path, compression="zstd")
         assert self._fd is not None
-        os.fsync(self._fd)  # the same inode: pq.write_table truncated and rewrote it in place
+        sync_file(self._fd)  # the same inode: pq.write_table truncated and rewrote it in place
         self.digest = _sha256_file(self.path)
         self.n_rows = table.num_rows
 
     def publish(self) -> Path:
         """Move the staged part to its content-addressed name (call with the lock held)."""
         final = self.path.parent / f"{_PART_PREFIX}{self.digest[:32]}{_PART_SUFFIX}"
-        os.replace(self.path, final)
-        _fsync_dir(self.path.parent)  # the part's name is durable before a manifest names it
-        return final
+        # The part's name is durable before a manifest names it.
+        return replace_durably(self.path, final)
 
     def close(self) -> None:
         """Release the staging lock and remove the temporary file if it was not published."""
@@ -566,7 +493,7 @@ class ExperienceArchive:
                 and name.endswith(_STAGING_SUFFIX)
                 and entry.path not in _LIVE_STAGING
             ):
-                _remove_if_abandoned(path)
+                remove_if_abandoned(path)
 
     def _ingest(self, v: _Validated) -> IngestReport:
         v.hashes = _content_hashes(v)

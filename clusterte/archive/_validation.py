@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -212,12 +213,8 @@ def _float_column(df: pd.DataFrame, col: str) -> np.ndarray:
     return arr
 
 
-def _validate(
-    df: pd.DataFrame,
-    repertoire_id: str,
-    n_policies: int,
-    upload_batch: str | None = None,
-) -> _Validated:
+def _check_columns(df: pd.DataFrame) -> int:
+    """Check that ``df`` is a non-empty DataFrame with exactly the schema's columns; its rows."""
     if not isinstance(df, pd.DataFrame):
         raise ArchiveValidationError(f"expected a pandas DataFrame, got {type(df).__name__}")
     n = len(df)
@@ -243,12 +240,19 @@ def _validate(
     if len(set(cols)) != len(cols):
         dup = sorted({c for c in cols if cols.count(c) > 1})
         raise ArchiveValidationError(f"duplicate column name(s): {dup}", column=dup[0])
+    return n
 
-    # String columns.
-    exp_codes, exp_uniques = _string_codes(df, "experience_id", sort=True)
-    robot_codes, robot_uniques = _string_codes(df, "robot_id", sort=True)
-    rep_codes, rep_uniques = _string_codes(df, "repertoire_id", sort=False)
-    batch_codes, batch_uniques = _string_codes(df, "upload_batch", sort=False)
+
+def _check_repertoire_and_batch(
+    df: pd.DataFrame,
+    repertoire_id: str,
+    upload_batch: str | None,
+    rep: tuple[np.ndarray, np.ndarray],
+    batch: tuple[np.ndarray, np.ndarray],
+) -> str:
+    """Check the constant repertoire id and upload batch (codes, uniques); the upload batch."""
+    rep_codes, rep_uniques = rep
+    batch_codes, batch_uniques = batch
     _check_constant(
         df,
         "repertoire_id",
@@ -263,10 +267,11 @@ def _validate(
     else:
         why = "the upload batch being ingested"
     _check_constant(df, "upload_batch", batch_codes, batch_uniques, upload_batch, why)
+    return upload_batch
 
-    # Integer columns.
-    step = _int_column(df, "step")
-    policy = _int_column(df, "policy_id")
+
+def _check_policy_range(df: pd.DataFrame, policy: np.ndarray, n_policies: int) -> None:
+    """Raise unless every policy id lies in ``0..n_policies - 1``."""
     neg = np.flatnonzero(policy < 0)
     if len(neg):
         row = int(neg[0])
@@ -285,6 +290,10 @@ def _validate(
             row=row,
             column="policy_id",
         )
+
+
+def _check_step_range(df: pd.DataFrame, step: np.ndarray) -> None:
+    """Raise unless every step is non-negative and within the int32 range."""
     negs = np.flatnonzero(step < 0)
     if len(negs):
         row = int(negs[0])
@@ -302,13 +311,21 @@ def _validate(
             row=row,
             column="step",
         )
-    step = step.astype(np.int32, copy=False)
-    policy = policy.astype(np.int32, copy=False)
 
-    # Float columns.
-    floats = {c: _float_column(df, c) for c in FLOAT_COLUMNS}
 
-    # Steps: sort by (experience, step); within each experience the k-th row must be step k.
+def _step_and_policy(df: pd.DataFrame, n_policies: int) -> tuple[np.ndarray, np.ndarray]:
+    """The checked ``step`` and ``policy_id`` columns, as int32 (step, policy)."""
+    step = _int_column(df, "step")
+    policy = _int_column(df, "policy_id")
+    _check_policy_range(df, policy, n_policies)
+    _check_step_range(df, step)
+    return step.astype(np.int32, copy=False), policy.astype(np.int32, copy=False)
+
+
+def _sort_order(
+    exp_codes: np.ndarray, step: np.ndarray, n: int
+) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """The (experience, step) sort order of the rows, and a function taking an array into it."""
     key = exp_codes.astype(np.int64) * (int(step.max()) + 1) + step
     if n == 1 or bool((key[1:] > key[:-1]).all()):  # already sorted (the usual case): no copy
         order = np.arange(n)
@@ -322,12 +339,27 @@ def _validate(
         def take(a: np.ndarray) -> np.ndarray:
             return a[order]
 
-    codes_s = take(exp_codes)
-    step_s = take(step)
+    return order, take
+
+
+def _experience_starts(codes_s: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(is_start (N,) bool, starts (E,)): where each experience begins among the sorted rows."""
     is_start = np.empty(n, dtype=bool)
     is_start[0] = True
     np.not_equal(codes_s[1:], codes_s[:-1], out=is_start[1:])
-    starts = np.flatnonzero(is_start)
+    return is_start, np.flatnonzero(is_start)
+
+
+def _check_steps(
+    df: pd.DataFrame,
+    order: np.ndarray,
+    codes_s: np.ndarray,
+    step_s: np.ndarray,
+    exp_uniques: np.ndarray,
+) -> np.ndarray:
+    """Raise unless the k-th sorted row of every experience is its step k; the starts (E,)."""
+    n = len(codes_s)
+    is_start, starts = _experience_starts(codes_s, n)
     group = np.cumsum(is_start) - 1
     expected = np.arange(n) - starts[group]
     wrong = np.flatnonzero(step_s != expected)
@@ -353,10 +385,20 @@ def _validate(
             column="step",
             experience_id=eid,
         )
-    ends = np.append(starts[1:], n)
+    return starts
 
-    # One robot per experience.
-    rob_s = take(robot_codes)
+
+def _check_one_robot(
+    df: pd.DataFrame,
+    order: np.ndarray,
+    codes_s: np.ndarray,
+    rob_s: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    uniques: tuple[np.ndarray, np.ndarray],
+) -> None:
+    """Raise unless every experience (sorted rows ``starts..ends``) has one robot."""
+    starts, ends = bounds
+    exp_uniques, robot_uniques = uniques
     rmin = np.minimum.reduceat(rob_s, starts)
     rmax = np.maximum.reduceat(rob_s, starts)
     mixed = np.flatnonzero(rmin != rmax)
@@ -374,6 +416,38 @@ def _validate(
             column="robot_id",
             experience_id=eid,
         )
+
+
+def _validate(
+    df: pd.DataFrame,
+    repertoire_id: str,
+    n_policies: int,
+    upload_batch: str | None = None,
+) -> _Validated:
+    """Check ``df`` (schema, dtypes, ids, steps, robots) and normalise it, sorted by step."""
+    n = _check_columns(df)
+
+    # String columns.
+    exp_codes, exp_uniques = _string_codes(df, "experience_id", sort=True)
+    robot_codes, robot_uniques = _string_codes(df, "robot_id", sort=True)
+    rep = _string_codes(df, "repertoire_id", sort=False)
+    batch = _string_codes(df, "upload_batch", sort=False)
+    upload_batch = _check_repertoire_and_batch(df, repertoire_id, upload_batch, rep, batch)
+
+    # Integer columns, then float columns.
+    step, policy = _step_and_policy(df, n_policies)
+    floats = {c: _float_column(df, c) for c in FLOAT_COLUMNS}
+
+    # Steps: sort by (experience, step); within each experience the k-th row must be step k.
+    order, take = _sort_order(exp_codes, step, n)
+    codes_s = take(exp_codes)
+    step_s = take(step)
+    starts = _check_steps(df, order, codes_s, step_s, exp_uniques)
+    ends = np.append(starts[1:], n)
+
+    # One robot per experience.
+    rob_s = take(robot_codes)
+    _check_one_robot(df, order, codes_s, rob_s, (starts, ends), (exp_uniques, robot_uniques))
 
     arrays: dict[str, np.ndarray] = {"step": step_s, "policy_id": take(policy)}
     for c, a in floats.items():

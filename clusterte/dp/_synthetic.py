@@ -50,6 +50,77 @@ class SyntheticProblem:
     sub_outcomes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 3)))
 
 
+def _smooth(rng: np.random.Generator, X: np.ndarray, n_fun: int) -> np.ndarray:
+    """(K, n_fun) random smooth functions of the descriptors ``X`` (K, 2)."""
+    W = rng.normal(0.0, 1.5, size=(n_fun, 3, 2))
+    ph = rng.uniform(0, 2 * np.pi, size=(n_fun, 3))
+    amp = rng.normal(0.0, 1.0, size=(n_fun, 3)) / np.sqrt(3)
+    return np.einsum("fj,kfj->kf", amp, np.sin(np.einsum("fjq,kq->kfj", W, X) + ph))
+
+
+def _draw_env(rng: np.random.Generator, h: int, env_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """One condition's ``(eps (3, h), eps0 (3,))``."""
+    return (
+        rng.normal(0.0, env_scale, size=(D_OUT, h)),
+        rng.normal(0.0, env_scale / 3.0, size=D_OUT),
+    )
+
+
+def _outcome(intact: np.ndarray, beta: np.ndarray, eps: np.ndarray, eps0: np.ndarray) -> np.ndarray:
+    """(K, 3) outcomes of eq. 15 under the condition ``(eps, eps0)``."""
+    return intact + np.einsum("kdh,dh->kd", beta, eps) + eps0
+
+
+def _svd_basis(
+    sim: np.ndarray, intact: np.ndarray, r: int, K: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(vectors (3, r, K), singular values (3, min(M, K)))`` of the simulated shifts."""
+    n_sim = len(sim)
+    vectors = np.zeros((D_OUT, r, K))
+    svals = np.zeros((D_OUT, min(n_sim, K)))
+    for d in range(D_OUT):
+        if n_sim:
+            _, s, Vt = np.linalg.svd(sim[:, :, d] - intact[:, d], full_matrices=False)
+            vectors[d] = Vt[:r]
+            svals[d] = s
+    return vectors, svals
+
+
+def _sub_outcomes(
+    rng: np.random.Generator, X: np.ndarray, truth: np.ndarray, sub_per_cluster: int, scale: float
+) -> np.ndarray:
+    """(C, S, K, 3) outcomes of each situation's S environments."""
+    if sub_per_cluster > 1:
+        # smooth deviations outside the linear model: a cluster's one prior mean cannot tell
+        # its environments apart, a GP posterior of each can
+        return np.stack(
+            [[t + scale * _smooth(rng, X, D_OUT) for _ in range(sub_per_cluster)] for t in truth]
+        )
+    return truth[:, None]
+
+
+def _draw_experiences(
+    rng: np.random.Generator,
+    sub: np.ndarray,
+    sizes: Sequence[int],
+    n_obs: tuple[int, int],
+    noise: float,
+) -> tuple[list[Experience], list[int], list[int]]:
+    """``(experiences, situation labels, environment labels)``, situation by situation."""
+    K = sub.shape[2]
+    exps, labels, sub_labels = [], [], []
+    for c, size in enumerate(sizes):
+        for j in range(int(size)):
+            n = int(rng.integers(n_obs[0], n_obs[1] + 1))
+            p = rng.integers(0, K, size=n)
+            s_env = j % sub.shape[1]
+            y = sub[c, s_env, p] + rng.normal(0.0, noise, size=(n, D_OUT))
+            exps.append(Experience(f"exp{len(exps):05d}", p, y))
+            labels.append(c)
+            sub_labels.append(s_env)
+    return exps, labels, sub_labels
+
+
 def synthetic_problem(
     n_policies: int = 300,
     n_sim: int = 12,
@@ -107,55 +178,20 @@ def synthetic_problem(
     rng = np.random.default_rng(seed)
     K, h = n_policies, env_dim
     X = rng.uniform(-1.0, 1.0, size=(K, 2))
-
-    def smooth(n_fun: int) -> np.ndarray:  # (K, n_fun) random smooth functions of X
-        W = rng.normal(0.0, 1.5, size=(n_fun, 3, 2))
-        ph = rng.uniform(0, 2 * np.pi, size=(n_fun, 3))
-        amp = rng.normal(0.0, 1.0, size=(n_fun, 3)) / np.sqrt(3)
-        return np.einsum("fj,kfj->kf", amp, np.sin(np.einsum("fjq,kq->kfj", W, X) + ph))
-
-    beta = smooth(D_OUT * h).reshape(K, D_OUT, h)
-    intact = 0.3 * smooth(D_OUT) + np.array([0.05, 0.0, 0.0])
-
-    def outcome(eps: np.ndarray, eps0: np.ndarray) -> np.ndarray:
-        return intact + np.einsum("kdh,dh->kd", beta, eps) + eps0
-
-    def draw_env() -> tuple[np.ndarray, np.ndarray]:
-        return (
-            rng.normal(0.0, env_scale, size=(D_OUT, h)),
-            rng.normal(0.0, env_scale / 3.0, size=D_OUT),
-        )
-
-    sim = np.stack([outcome(*draw_env()) for _ in range(n_sim)]) if n_sim else np.zeros((0, K, 3))
+    beta = _smooth(rng, X, D_OUT * h).reshape(K, D_OUT, h)
+    intact = 0.3 * _smooth(rng, X, D_OUT) + np.array([0.05, 0.0, 0.0])
+    sim = (
+        np.stack([_outcome(intact, beta, *_draw_env(rng, h, env_scale)) for _ in range(n_sim)])
+        if n_sim
+        else np.zeros((0, K, 3))
+    )
     r = min(n_sim, h + 1) if rank is None else int(rank)
-    vectors = np.zeros((D_OUT, r, K))
-    svals = np.zeros((D_OUT, min(n_sim, K)))
-    for d in range(D_OUT):
-        if n_sim:
-            _, s, Vt = np.linalg.svd(sim[:, :, d] - intact[:, d], full_matrices=False)
-            vectors[d] = Vt[:r]
-            svals[d] = s
-    envs = [draw_env() for _ in range(n_clusters)]
-    truth = np.stack([outcome(*env) for env in envs])
-    if sub_per_cluster > 1:
-        # smooth deviations outside the linear model: a cluster's one prior mean cannot tell
-        # its environments apart, a GP posterior of each can
-        sub = np.stack(
-            [[t + sub_scale * smooth(D_OUT) for _ in range(sub_per_cluster)] for t in truth]
-        )
-    else:
-        sub = truth[:, None]
+    vectors, svals = _svd_basis(sim, intact, r, K)
+    envs = [_draw_env(rng, h, env_scale) for _ in range(n_clusters)]
+    truth = np.stack([_outcome(intact, beta, *env) for env in envs])
+    sub = _sub_outcomes(rng, X, truth, sub_per_cluster, sub_scale)
     sizes = [per_cluster] * n_clusters if np.isscalar(per_cluster) else list(per_cluster)
-    exps, labels, sub_labels = [], [], []
-    for c, size in enumerate(sizes):
-        for j in range(int(size)):
-            n = int(rng.integers(n_obs[0], n_obs[1] + 1))
-            p = rng.integers(0, K, size=n)
-            s_env = j % sub.shape[1]
-            y = sub[c, s_env, p] + rng.normal(0.0, noise, size=(n, D_OUT))
-            exps.append(Experience(f"exp{len(exps):05d}", p, y))
-            labels.append(c)
-            sub_labels.append(s_env)
+    exps, labels, sub_labels = _draw_experiences(rng, sub, sizes, n_obs, noise)
     return SyntheticProblem(
         features=X,
         intact=intact,

@@ -20,7 +20,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 _EXPORTS = {
-    "FIELD_METHODS": "_common",
+    "field_methods": "_common",
     "FieldError": "_common",
     "open_session_ids": "_common",
     "DaskPool": "_pool",
@@ -34,7 +34,7 @@ _EXPORTS = {
 }
 
 __all__ = [
-    "FIELD_METHODS",
+    "field_methods",
     "DaskPool",
     "FieldClient",
     "FieldError",
@@ -50,7 +50,7 @@ __all__ = [
 if TYPE_CHECKING:
     from clusterte.field._app import create_app
     from clusterte.field._client import FieldClient, FieldRequestError, RemoteSession
-    from clusterte.field._common import FIELD_METHODS, FieldError, open_session_ids
+    from clusterte.field._common import FieldError, field_methods, open_session_ids
     from clusterte.field._pool import DaskPool, LocalPool
     from clusterte.field._sessions import FieldSessions, FieldSettings
 

@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Literal
 
 from fastapi import Depends, FastAPI, Request
@@ -17,7 +18,8 @@ from clusterte.field._common import cut, open_session_ids
 from clusterte.field._http import answer_field_errors, bearer_auth
 from clusterte.field._metrics import CONTENT_TYPE, FieldMetrics, Measure
 from clusterte.field._pool import DaskPool, LocalPool
-from clusterte.field._sessions import FieldSessions
+from clusterte.field._sessions import FieldSessions, FieldSettings
+from clusterte.methods import HEADLINE
 
 __all__ = ["create_app"]
 
@@ -37,7 +39,7 @@ class _Body(BaseModel):
 
 class OpenRequest(_Body):
     robot_id: str = Field(description="the robot's name, e.g. 'hexapod-07'")
-    method: str = Field("proposed", description="one of GET /models 'methods'")
+    method: str = Field(HEADLINE, description="one of GET /models 'methods'")
     repertoire_id: str = Field(description="content hash of the repertoire the robot runs")
     model: int | Literal["current"] = Field(
         "current", description="a model version, or 'current' (pinned for the session's life)"
@@ -66,45 +68,32 @@ class ObserveRequest(_Body):
     step: int | None = Field(None, ge=0, description="the decision's step (makes retries safe)")
 
 
-def create_app(
-    pool: FieldSessions | LocalPool | DaskPool,
-    token: str | None = None,
-    sweep_every: float | None = None,
-    advertise_url: bool = False,
-) -> FastAPI:
-    """The service around ``pool`` (a :class:`FieldSessions` plans in this process); with
-    ``token``, every request needs ``Authorization: Bearer <token>`` (401 otherwise).
-    ``advertise_url``: an open answers this service's own ``url`` (a worker behind a front:
-    the robot talks to it directly).
+async def _sweep_forever(pool: LocalPool | DaskPool, every: float) -> None:
+    """Sweep ``pool`` every ``every`` seconds, forever; a failed sweep is logged and retried."""
+    while True:
+        await asyncio.sleep(every)
+        try:
+            done = await pool.sweep()
+            if done["evicted"] or done["expired"]:
+                log.info(
+                    "sweep: %d evicted from memory, %d expired %s",
+                    done["evicted"],
+                    len(done["expired"]),
+                    done["expired"][:5],
+                )
+        except Exception:
+            log.exception("sweep failed (the next one retries)")
 
-    ``sweep_every`` seconds (default: a quarter of the settings' eviction time, at most 60),
-    idle sessions are evicted from memory and abandoned ones expired (:meth:`FieldSessions.sweep`).
-    The pool starts and stops with the app (its lifespan)."""
-    if isinstance(pool, FieldSessions):
-        pool = LocalPool(pool)
-    settings = pool.settings
-    every = sweep_every if sweep_every is not None else min(60.0, settings.evict_after / 4)
-    metrics = FieldMetrics()
 
-    async def sweeper() -> None:
-        while True:
-            await asyncio.sleep(every)
-            try:
-                done = await pool.sweep()
-                if done["evicted"] or done["expired"]:
-                    log.info(
-                        "sweep: %d evicted from memory, %d expired %s",
-                        done["evicted"],
-                        len(done["expired"]),
-                        done["expired"][:5],
-                    )
-            except Exception:
-                log.exception("sweep failed (the next one retries)")
+def _lifespan(
+    pool: LocalPool | DaskPool, every: float
+) -> Callable[[FastAPI], contextlib.AbstractAsyncContextManager[None]]:
+    """The app's lifespan: ``pool`` started, and swept every ``every`` seconds, while it runs."""
 
     @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await pool.start()
-        task = asyncio.create_task(sweeper())
+        task = asyncio.create_task(_sweep_forever(pool, every))
         try:
             yield
         finally:
@@ -113,15 +102,11 @@ def create_app(
                 await task
             await pool.stop()
 
-    app = FastAPI(
-        title="clusterte field service",
-        description="Robots adapt with the fleet's model and upload what they experienced.",
-        version="1",
-        lifespan=lifespan,
-    )
-    app.add_middleware(Measure, metrics=metrics)
+    return lifespan
 
-    answer_field_errors(app)
+
+def _answer_invalid_requests(app: FastAPI) -> None:
+    """A request failing validation gets a 422 with one readable message (logged)."""
 
     @app.exception_handler(RequestValidationError)
     def _invalid(request: Request, err: RequestValidationError) -> JSONResponse:
@@ -135,7 +120,15 @@ def create_app(
         log.info("%s %s -> 422 %s", request.method, request.url.path, message)
         return JSONResponse({"detail": message, "errors": errors}, status_code=422)
 
-    auth = [Depends(bearer_auth(token))]
+
+def _add_service_routes(
+    app: FastAPI,
+    pool: LocalPool | DaskPool,
+    settings: FieldSettings,
+    metrics: FieldMetrics,
+    auth: list,
+) -> None:
+    """The service's own routes: /health, /metrics, /workers and /models."""
 
     @app.get("/health", dependencies=auth)
     async def health() -> dict:
@@ -163,6 +156,16 @@ def create_app(
     @app.get("/models", dependencies=auth)
     async def models() -> dict:
         return await pool.models()
+
+
+def _add_session_routes(
+    app: FastAPI,
+    pool: LocalPool | DaskPool,
+    metrics: FieldMetrics,
+    auth: list,
+    advertise_url: bool,
+) -> None:
+    """The routes of a robot's session: open, describe, act, observe and close."""
 
     @app.post("/sessions", status_code=201, dependencies=auth)
     async def open_session(
@@ -209,4 +212,38 @@ def create_app(
         log.info("close %s: %s", session_id, report)
         return report
 
+
+def create_app(
+    pool: FieldSessions | LocalPool | DaskPool,
+    token: str | None = None,
+    sweep_every: float | None = None,
+    advertise_url: bool = False,
+) -> FastAPI:
+    """The service around ``pool`` (a :class:`FieldSessions` plans in this process); with
+    ``token``, every request needs ``Authorization: Bearer <token>`` (401 otherwise).
+    ``advertise_url``: an open answers this service's own ``url`` (a worker behind a front:
+    the robot talks to it directly).
+
+    ``sweep_every`` seconds (default: a quarter of the settings' eviction time, at most 60),
+    idle sessions are evicted from memory and abandoned ones expired (:meth:`FieldSessions.sweep`).
+    The pool starts and stops with the app (its lifespan)."""
+    if isinstance(pool, FieldSessions):
+        pool = LocalPool(pool)
+    settings = pool.settings
+    every = sweep_every if sweep_every is not None else min(60.0, settings.evict_after / 4)
+    metrics = FieldMetrics()
+    app = FastAPI(
+        title="clusterte field service",
+        description="Robots adapt with the fleet's model and upload what they experienced.",
+        version="1",
+        lifespan=_lifespan(pool, every),
+    )
+    app.add_middleware(Measure, metrics=metrics)
+
+    answer_field_errors(app)
+    _answer_invalid_requests(app)
+
+    auth = [Depends(bearer_auth(token))]
+    _add_service_routes(app, pool, settings, metrics, auth)
+    _add_session_routes(app, pool, metrics, auth, advertise_url)
     return app

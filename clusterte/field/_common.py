@@ -8,11 +8,11 @@ import re
 from pathlib import Path
 from typing import Any
 
-from clusterte.methods import FLEET_METHODS
+from clusterte.methods import methods_where
 from clusterte.model_store import ModelStore
 
 __all__ = [
-    "FIELD_METHODS",
+    "field_methods",
     "SESSION_KEY",
     "FieldError",
     "cut",
@@ -22,10 +22,13 @@ __all__ = [
     "quote",
 ]
 
-#: Methods a field robot can adapt with: the simulated priors and the fleet's cluster model
-#: (the oracles need the robot's own outcome table, the attribution baselines models of the
-#: evaluation).
-FIELD_METHODS: tuple[str, ...] = ("rte", "aprol", "sim_mixture", *FLEET_METHODS)
+
+def field_methods() -> tuple[str, ...]:
+    """Methods a field robot can adapt with: the registry's ``field`` entries (the simulated
+    priors and the fleet's cluster model; the oracles need the robot's own outcome table, the
+    attribution baselines models of the evaluation)."""
+    return methods_where(lambda s: s.field)
+
 
 #: A session id is ``<robot_id>-s<key>``; the key's form (a front routes by it).
 SESSION_KEY = re.compile(r"[0-9a-f]{12}")
@@ -86,5 +89,5 @@ def model_listing(models_root: Path) -> dict[str, Any]:
         "store": str(models_root),
         "versions": store.versions(),
         "current": store.latest_version(),
-        "methods": list(FIELD_METHODS),
+        "methods": list(field_methods()),
     }

@@ -5,8 +5,8 @@ Layout of ``state_dir/sessions/<session_id>/``
 
 * ``open.json``: the session's request, its pinned model version and seed (written atomically
   before the open is answered).
-* ``journal.jsonl``: one line per accepted ``act`` and ``observe`` (their inputs), appended and
-  fsynced before the request is answered.
+* ``journal.jsonl``: one line per accepted ``act`` and ``observe`` (their inputs), appended
+  durably (:func:`clusterte._io.append_durably`) before the request is answered.
 * ``closed.json``: the archive's ingest report (written after the experience is in the
   archive; its presence makes a close a no-op that answers the same report).
 * ``lock``: held (``flock``) by whichever process is changing the session, so that two
@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from clusterte._io import append_durably, atomic_write_bytes
 from clusterte.adapt import AdaptationSession, MCTSConfig, SessionError
 from clusterte.adapt.context import AdaptationContext
 from clusterte.adapt.mcts import Arena
@@ -59,21 +60,20 @@ from clusterte.archive import (
     validate_frame,
 )
 from clusterte.field._common import (
-    FIELD_METHODS,
     SESSION_KEY,
     FieldError,
+    field_methods,
     last_activity,
     model_listing,
     open_session_ids,
     quote,
 )
-from clusterte.methods import FLEET_METHODS
+from clusterte.methods import method_spec
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
 from clusterte.seeding import episode_rng
 
 __all__ = [
-    "FIELD_METHODS",
     "FieldError",
     "FieldSessions",
     "FieldSettings",
@@ -197,17 +197,9 @@ class _Live:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    """Replace ``path`` with ``text`` atomically and durably (the directory's sync must not
+    fail; the file gets ``open(path, "w")``'s permissions)."""
+    atomic_write_bytes(path, text.encode(), mode=0o666, strict=True)
 
 
 #: The close report's fields of a session that archived nothing.
@@ -318,10 +310,9 @@ class FieldSessions:
                 f"robot_id {quote(robot_id)}: 1-64 letters, digits, '_', '.', '-', starting with a "
                 "letter or digit",
             )
-        if method not in FIELD_METHODS:
-            raise FieldError(
-                422, f"unknown field method {quote(method)}; one of {list(FIELD_METHODS)}"
-            )
+        served = field_methods()
+        if method not in served:
+            raise FieldError(422, f"unknown field method {quote(method)}; one of {list(served)}")
         if repertoire_id != self.settings.repertoire_id:
             raise FieldError(
                 409,
@@ -335,7 +326,7 @@ class FieldSessions:
             session_key = uuid.uuid4().hex[:12]
         elif not isinstance(session_key, str) or not SESSION_KEY.fullmatch(session_key):
             raise FieldError(422, f"session_key must be 12 hex digits, got {quote(session_key)}")
-        version = self._resolve(model) if method in FLEET_METHODS else None
+        version = self._resolve(model) if method_spec(method).fleet_model else None
         record = {
             "session_id": f"{robot_id}-s{session_key}",
             "robot_id": robot_id,
@@ -458,11 +449,7 @@ class FieldSessions:
         """Journal an accepted request before it is answered. If that fails, the session in
         memory is ahead of its journal: it is dropped, and the next request replays it."""
         try:
-            with open(live.journal, "a") as f:
-                f.write(json.dumps(entry) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-                live.journal_size = f.tell()
+            live.journal_size = append_durably(live.journal, (json.dumps(entry) + "\n").encode())
         except OSError as err:
             with self._lock:
                 self._live.pop(live.record["session_id"], None)

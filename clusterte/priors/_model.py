@@ -17,14 +17,14 @@ import hashlib
 import io
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from clusterte._io import atomic_write_bytes
+from clusterte._io import atomic_write_bytes, jsonable
 from clusterte.basis import check_basis
 from clusterte.gp import Kernel
 from clusterte.priors._experience import D_OUT
@@ -137,19 +137,8 @@ def _arrays_equal(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 
 
 def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
+    """:func:`clusterte._io.jsonable` keeping NaN and inf (``model.json`` writes them)."""
+    return jsonable(obj, keep_non_finite=True)
 
 
 @dataclass(eq=False)

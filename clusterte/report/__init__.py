@@ -30,7 +30,7 @@ Rules decided here (and relied on by the tests):
   when the case has no reference or the reference's progress is not positive (the ratio would
   be meaningless).  Not clipped: it can exceed 1 or be negative.  Reference rows themselves get
   NaN (not a comparison).
-* **Positive controls**: each oracle (:data:`clusterte.methods.ORACLES`) is paired against
+* **Positive controls**: each oracle (a registered method with an ``oracle`` table) is paired against
   ``rte``; a comparison of priors means something only where the oracle significantly beats
   ``rte``.  ``detectable_difference`` in every paired test says what the study could resolve.
 * **Main comparison**: only rows whose ``fleet_fraction`` equals the largest fraction present
@@ -52,6 +52,8 @@ Layout (private modules; use ``from clusterte import report`` and ``report.<name
 * ``_stats``: :func:`bootstrap_ci`, :func:`detectable_difference`, :func:`paired_test`,
   :func:`summarize`.
 * ``_tables``: :func:`markdown_table`.
+* ``_robustness``: :func:`robustness_results_markdown` (the robustness study's results.md:
+  :func:`robustness_markdown` and :func:`robustness_diagnostics_markdown`; issue #31).
 * ``_plots``: ``plot_*``.
 * ``_diagnostics``: :func:`situation_diagnostics` (why a fleet prior falls short of the oracle,
   per situation: fleet coverage, gap closure, prior error, mixture weights; issue #23).
@@ -75,18 +77,28 @@ from clusterte.report._metrics import (
     main_fraction,
     prediction_error_by_index,
     probe_columns,
+    robot_metrics,
 )
 from clusterte.report._plots import (
     plot_by_condition,
     plot_cluster_weights,
     plot_collab_curve,
+    plot_contingency,
     plot_forest,
     plot_gap_closure,
+    plot_gibbs_trace,
     plot_learning_curves,
     plot_method_means,
     plot_paths,
     plot_prediction_error,
+    plot_subclusters,
     plot_wave_curve,
+)
+from clusterte.report._robustness import (
+    ROBOT_BINS,
+    robustness_diagnostics_markdown,
+    robustness_markdown,
+    robustness_results_markdown,
 )
 from clusterte.report._stats import (
     ATTRIBUTION_REFERENCES,
@@ -135,6 +147,9 @@ __all__ = [
     "plot_by_condition",
     "plot_cluster_weights",
     "plot_collab_curve",
+    "plot_contingency",
+    "plot_gibbs_trace",
+    "plot_subclusters",
     "plot_learning_curves",
     "plot_forest",
     "plot_gap_closure",
@@ -144,6 +159,11 @@ __all__ = [
     "plot_wave_curve",
     "prediction_error_by_index",
     "probe_columns",
+    "robot_metrics",
+    "ROBOT_BINS",
+    "robustness_diagnostics_markdown",
+    "robustness_markdown",
+    "robustness_results_markdown",
     "situation_diagnostics",
     "summarize",
 ]

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from clusterte.methods import CONTROL, REFERENCE, methods_where
+
 __all__ = ["WEIGHT_STEPS", "situation_diagnostics"]
 
 #: Steps at which the mixture's top weight is read (``top_weight`` after that many actions).
@@ -23,9 +25,9 @@ def situation_diagnostics(
     actions: pd.DataFrame,
     fleet_steps: pd.DataFrame,
     fleet_situations: pd.DataFrame,
-    methods: tuple[str, ...] = ("proposed", "proposed_sub"),
-    reference: str = "rte",
-    oracle: str = "oracle",
+    methods: tuple[str, ...] | None = None,
+    reference: str = REFERENCE,
+    oracle: str = CONTROL,
     test_set: str = "seen",
 ) -> pd.DataFrame:
     """One row per (situation, method) of ``test_set``.
@@ -43,8 +45,9 @@ def situation_diagnostics(
         The fleet's step log: ``robot_id, experience_id, policy_id``.
     fleet_situations : DataFrame
         ``robot_id, situation`` of every fleet robot (ground truth, scoring only).
-    methods : tuple of str
-        The methods diagnosed (each needs ``reference`` and ``oracle`` on the same cases).
+    methods : tuple of str, optional
+        The methods diagnosed (each needs ``reference`` and ``oracle`` on the same cases);
+        default: the registry's ``diagnosed`` methods.
 
     Returns
     -------
@@ -55,6 +58,8 @@ def situation_diagnostics(
         ``error_after_10`` and ``top_weight_<n>`` for ``n`` in :data:`WEIGHT_STEPS`. Situations
         the fleet never met have ``fleet_robots`` 0.
     """
+    if methods is None:
+        methods = methods_where(lambda s: s.diagnosed)
     c = cases[cases["test_set"] == test_set]
     if c.empty:
         return pd.DataFrame()

@@ -14,7 +14,8 @@ import numpy as np
 import pandas as pd
 
 from clusterte._angles import wrap_angle
-from clusterte.methods import LEFT_OUT, METHODS
+from clusterte.methods import method_names
+from clusterte.test_sets import LEFT_OUT, NOVEL, SEEN
 
 __all__ = [
     "CALIBRATION_COLUMNS",
@@ -33,6 +34,7 @@ __all__ = [
     "main_fraction",
     "prediction_error_by_index",
     "probe_columns",
+    "robot_metrics",
 ]
 
 #: One test case under one method and fleet fraction (replicates averaged).
@@ -40,8 +42,8 @@ CASE_KEYS = ("test_set", "method", "case", "fleet_fraction")
 #: One episode: a case run once with one planner seed (``replicate``).
 EPISODE_KEYS = (*CASE_KEYS, "replicate")
 REFERENCE = "reference"
-#: Display order of the methods: the library's one list, :data:`clusterte.methods.METHODS`.
-METHOD_ORDER = METHODS
+#: Display order of the methods: the registry's (:func:`clusterte.methods.method_names`).
+METHOD_ORDER = method_names()
 EPISODE_COLUMNS = (
     "method",
     "case",
@@ -80,7 +82,7 @@ def _order_methods(methods: Iterable[str]) -> list[str]:
 
 
 def _order_test_sets(test_sets: Iterable[str]) -> list[str]:
-    preferred = ("seen", "novel", REFERENCE)
+    preferred = (SEEN, NOVEL, REFERENCE)
     test_sets = list(dict.fromkeys(test_sets))
     rest = sorted(t for t in test_sets if t not in preferred and t != LEFT_OUT)
     # left_out last: enabling it leaves every other test set's numbers as they were
@@ -246,6 +248,37 @@ def episode_metrics(actions: pd.DataFrame, n_targets: int, max_actions: int) -> 
     probes = probe_columns({k for r in rows for k in r})
     out = pd.DataFrame(rows, columns=[*EPISODE_COLUMNS, *probes])
     return out.reset_index(drop=True)
+
+
+#: The per-robot columns of a fleet's ``robots.parquet`` (:func:`robot_metrics`).
+ROBOT_COLUMNS = ("actions_per_target", "success_rate", "collisions", "n_actions")
+
+
+def robot_metrics(steps: pd.DataFrame, n_targets: int, max_actions: int) -> pd.DataFrame:
+    """One row per fleet robot of a step log: ``robot_id``, :data:`ROBOT_COLUMNS` and
+    ``progress_per_action``, the same definitions as :func:`episode_metrics` (a missed target
+    costs ``max_actions``).
+
+    Parameters
+    ----------
+    steps : DataFrame
+        A fleet's step log (``robot_id`` plus the columns :func:`episode_metrics` reads).
+    n_targets, max_actions : int
+        As in :func:`episode_metrics`.
+
+    Returns
+    -------
+    DataFrame
+        Sorted by ``robot_id``.
+    """
+    rows = []
+    for robot, g in steps.groupby("robot_id", sort=True):
+        m = _one_episode(g.sort_values("step"), n_targets, max_actions, robot)
+        rows.append(
+            {"robot_id": robot, **{c: m[c] for c in ROBOT_COLUMNS}}
+            | {"progress_per_action": m["progress_per_action"]}
+        )
+    return pd.DataFrame(rows, columns=["robot_id", *ROBOT_COLUMNS, "progress_per_action"])
 
 
 def case_metrics(episodes: pd.DataFrame) -> pd.DataFrame:

@@ -11,6 +11,8 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
+from clusterte.methods import HEADLINE
+from clusterte.methods import REFERENCE as REFERENCE_METHOD
 from clusterte.plotting import plt
 from clusterte.report._metrics import (
     EPISODE_KEYS,
@@ -158,14 +160,14 @@ def plot_prediction_error(actions: pd.DataFrame) -> Figure:
     return fig
 
 
-def plot_cluster_weights(actions: pd.DataFrame, method: str = "proposed") -> Figure:
+def plot_cluster_weights(actions: pd.DataFrame, method: str = HEADLINE) -> Figure:
     """``top_weight`` vs step for each case (thin lines) plus the mean, per test set.
 
     Parameters
     ----------
     actions : DataFrame
         The actions frame (largest fleet fraction used), with ``top_weight``.
-    method : str, default="proposed"
+    method : str, default: :data:`clusterte.methods.HEADLINE`
 
     Returns
     -------
@@ -297,8 +299,8 @@ def plot_paths(
 
 def plot_collab_curve(
     episodes: pd.DataFrame,
-    proposed: str = "proposed",
-    reference_method: str = "rte",
+    proposed: str = HEADLINE,
+    reference_method: str = REFERENCE_METHOD,
     n_boot: int = 2000,
     seed: int = 0,
 ) -> Figure:
@@ -310,8 +312,8 @@ def plot_collab_curve(
     episodes : DataFrame
         Output of :func:`~clusterte.report.case_metrics`, all fleet fractions (episode rows
         are averaged over replicates first: the intervals are over cases).
-    proposed : str, default="proposed"
-    reference_method : str, default="rte"
+    proposed : str, default: :data:`clusterte.methods.HEADLINE`
+    reference_method : str, default: :data:`clusterte.methods.REFERENCE`
     n_boot : int, default=2000
     seed : int, default=0
 
@@ -527,7 +529,7 @@ def plot_method_means(summary: dict, metric: str = "actions_per_target") -> Figu
             lo, hi = e.get(f"{metric}_ci") or (None, None)
             err = None if lo is None or hi is None else [[e[metric] - lo], [hi - e[metric]]]
             ax.errorbar(e[metric], i, xerr=err, fmt="o", color=colors[m], capsize=3)
-        rte = (per.get("rte") or {}).get(metric)
+        rte = (per.get(REFERENCE_METHOD) or {}).get(metric)
         if rte is not None:
             ax.axvline(rte, color="0.5", ls="--", lw=0.8)
         ax.set_yticks(y)
@@ -583,5 +585,56 @@ def plot_wave_curve(robots: pd.DataFrame) -> Figure:
         title="collaborative learning over time",
     )
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_contingency(table: pd.DataFrame) -> Figure:
+    """Heat map of a hidden situation x cluster count table (its values written in)."""
+    fig, ax = plt.subplots(figsize=(1.2 + 0.5 * table.shape[1], 0.6 + 0.4 * table.shape[0]))
+    ax.imshow(table.to_numpy(), cmap="Blues")
+    for (i, j), v in np.ndenumerate(table.to_numpy()):
+        ax.text(j, i, str(v), ha="center", va="center", fontsize=8)
+    ax.set(
+        xticks=range(table.shape[1]),
+        xticklabels=table.columns,
+        yticks=range(table.shape[0]),
+        yticklabels=table.index,
+        xlabel="cluster",
+        title="hidden situation x cluster",
+    )
+    return fig
+
+
+def plot_subclusters(subs: pd.DataFrame) -> Figure:
+    """Stacked bars: each sub-cluster's members by hidden situation, grouped by cluster
+    (``subs``: :func:`clusterte.reclustering.subcluster_table`)."""
+    wide = subs.pivot_table(
+        index=["cluster", "subcluster"], columns="situation", values="n", fill_value=0
+    )
+    fig, ax = plt.subplots(figsize=(1.5 + 0.35 * len(wide), 3.6))
+    bottom = np.zeros(len(wide))
+    for k, situation in enumerate(wide.columns):
+        ax.bar(
+            range(len(wide)), wide[situation], bottom=bottom, label=situation, color=f"C{k % 10}"
+        )
+        bottom += wide[situation].to_numpy()
+    ax.set_xticks(range(len(wide)), [f"{c}.{j}" for c, j in wide.index], rotation=90, fontsize=7)
+    ax.set(
+        xlabel="cluster.sub-cluster", ylabel="experiences", title="sub-clusters by hidden situation"
+    )
+    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_gibbs_trace(trace: list[dict]) -> Figure:
+    """The Gibbs sampler's joint log probability and cluster count per sweep."""
+    t = pd.DataFrame(trace)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax[0].plot(t["sweep"], t["log_prob"], marker="o")
+    ax[0].set(xlabel="sweep", ylabel="joint log probability")
+    ax[1].plot(t["sweep"], t["n_clusters"], marker="o", color="C1")
+    ax[1].set(xlabel="sweep", ylabel="clusters")
     fig.tight_layout()
     return fig

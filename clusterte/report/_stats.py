@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from clusterte.methods import ORACLES, VARIANTS
+from clusterte._io import jsonable as _jsonable
+from clusterte.methods import FAMILY_REFERENCES, HEADLINE, REFERENCE, Row, methods_where
 from clusterte.report._metrics import (
     _duplicated_cases,
     _fractions,
@@ -67,35 +69,15 @@ SUMMARY_METRICS = (
 TEST_METRICS = ("actions_per_target", "success_rate", "capability_recovered")
 #: Metrics of the positive controls (each oracle against ``rte``).
 CONTROL_METRICS = (*TEST_METRICS, "prediction_error")
-CONTROL_BASELINE = "rte"
+CONTROL_BASELINE = REFERENCE
 #: Metrics of each ``proposed`` variant against ``proposed`` and ``rte`` (seed §5).
 VARIANT_METRICS = (*TEST_METRICS, "prediction_error_first5", "prediction_error")
-VARIANT_REFERENCES = ("proposed", "rte")
-#: What each attribution row (``clusterte.methods.ATTRIBUTION``) is tested against.
-#: rte too: rte_fleet - rte asks whether fleet-fitted hyperparameters alone help.
-ATTRIBUTION_REFERENCES = ("proposed", "proposed_sub", "sim_mixture", "rte")
+VARIANT_REFERENCES = FAMILY_REFERENCES[Row.VARIANT]
+#: What each attribution row (the registry's ``Row.ATTRIBUTION``) is tested against (rte too:
+#: rte_fleet - rte asks whether fleet-fitted hyperparameters alone help).
+ATTRIBUTION_REFERENCES = FAMILY_REFERENCES[Row.ATTRIBUTION]
 ALPHA = 0.05
 _CASE_HINT = "average the replicates with report.case_metrics first"
-
-
-def _jsonable(obj: Any) -> Any:
-    """Recursively convert to JSON-native types; NaN/inf become None."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if obj is None or isinstance(obj, str):
-        return obj
-    if obj is pd.NA or obj is pd.NaT:
-        return None
-    return obj
 
 
 def holm(p_values: Sequence[float | None]) -> list[float | None]:
@@ -224,6 +206,72 @@ def _better(metric: str, diff: float, method_a: str, method_b: str) -> str | Non
     return method_a if (diff < 0) == lower else method_b
 
 
+def _case_pairs(
+    episodes: pd.DataFrame, metric: str, method_a: str, method_b: str, test_set: str
+) -> pd.DataFrame:
+    """Columns ``a``, ``b``: the methods' finite values on their shared cases, by case."""
+    if metric == "capability_recovered" and metric not in episodes.columns:
+        episodes = capability_recovered(episodes)
+    df = main_fraction(episodes[episodes["test_set"] == test_set])
+    vals = {}
+    for m in (method_a, method_b):
+        sub = df[df["method"] == m]
+        if sub["case"].duplicated().any():
+            raise ValueError(f"several episodes per case for {m!r} in {test_set!r}; {_CASE_HINT}")
+        vals[m] = sub.set_index("case")[metric].astype(float)
+    pair = pd.concat([vals[method_a].rename("a"), vals[method_b].rename("b")], axis=1, join="inner")
+    return pair[np.isfinite(pair["a"]) & np.isfinite(pair["b"])].sort_index()
+
+
+def _difference_stats(
+    pair: pd.DataFrame,
+    d: np.ndarray,
+    n_boot: int,
+    rng: np.random.Generator,
+    level: float,
+    power_level: float,
+) -> dict[str, Any]:
+    """Means, bootstrap interval, spread and detectable size of the differences ``d``."""
+    out: dict[str, Any] = {
+        "n_pairs": int(d.size),
+        "mean_a": _mean(pair["a"]),
+        "mean_b": _mean(pair["b"]),
+        "mean_difference": _mean(d),
+        "ci": list(bootstrap_ci(d, n_boot, rng, level)),
+        "ci_level": level,
+        "sd_difference": float(np.std(d, ddof=1)) if d.size >= 2 else None,
+        "detectable_difference": None,
+        "power_level": power_level,
+    }
+    if d.size >= 2:
+        out["detectable_difference"] = detectable_difference(
+            out["sd_difference"], d.size, ALPHA, power_level
+        )
+    return out
+
+
+def _signed_rank_test(d: np.ndarray) -> dict[str, Any]:
+    """``statistic``, ``p_value``, ``test`` and ``all_zero`` of the Wilcoxon test of ``d``."""
+    out: dict[str, Any] = {
+        "statistic": None,
+        "p_value": None,
+        "test": "wilcoxon",
+        "all_zero": False,
+    }
+    if d.size == 0:
+        out["test"] = "no pairs"
+    elif np.all(d == 0):
+        out.update(p_value=1.0, all_zero=True, test="all differences zero")
+    else:
+        try:
+            res = stats.wilcoxon(d, alternative="two-sided")
+            out["statistic"] = float(res.statistic)
+            out["p_value"] = float(res.pvalue)
+        except ValueError as exc:  # pragma: no cover - scipy edge cases
+            out["test"] = f"wilcoxon failed: {exc}"
+    return out
+
+
 def paired_test(
     episodes: pd.DataFrame,
     metric: str,
@@ -280,53 +328,17 @@ def paired_test(
     if metric not in LOWER_IS_BETTER and metric not in HIGHER_IS_BETTER:
         raise ValueError(f"no direction known for metric {metric!r}")
     rng = np.random.default_rng(0) if rng is None else rng
-    if metric == "capability_recovered" and metric not in episodes.columns:
-        episodes = capability_recovered(episodes)
-    df = main_fraction(episodes[episodes["test_set"] == test_set])
-    vals = {}
-    for m in (method_a, method_b):
-        sub = df[df["method"] == m]
-        if sub["case"].duplicated().any():
-            raise ValueError(f"several episodes per case for {m!r} in {test_set!r}; {_CASE_HINT}")
-        vals[m] = sub.set_index("case")[metric].astype(float)
-    pair = pd.concat([vals[method_a].rename("a"), vals[method_b].rename("b")], axis=1, join="inner")
-    pair = pair[np.isfinite(pair["a"]) & np.isfinite(pair["b"])].sort_index()
+    pair = _case_pairs(episodes, metric, method_a, method_b, test_set)
     d = (pair["a"] - pair["b"]).to_numpy()
     out: dict[str, Any] = {
         "metric": metric,
         "test_set": test_set,
         "method_a": method_a,
         "method_b": method_b,
-        "n_pairs": int(d.size),
-        "mean_a": _mean(pair["a"]),
-        "mean_b": _mean(pair["b"]),
-        "mean_difference": _mean(d),
-        "ci": list(bootstrap_ci(d, n_boot, rng, level)),
-        "ci_level": level,
-        "sd_difference": float(np.std(d, ddof=1)) if d.size >= 2 else None,
-        "detectable_difference": None,
-        "power_level": power_level,
-        "statistic": None,
-        "p_value": None,
-        "test": "wilcoxon",
-        "all_zero": False,
+        **_difference_stats(pair, d, n_boot, rng, level, power_level),
+        **_signed_rank_test(d),
         "lower_is_better": metric in LOWER_IS_BETTER,
     }
-    if d.size >= 2:
-        out["detectable_difference"] = detectable_difference(
-            out["sd_difference"], d.size, ALPHA, power_level
-        )
-    if d.size == 0:
-        out["test"] = "no pairs"
-    elif np.all(d == 0):
-        out.update(p_value=1.0, all_zero=True, test="all differences zero")
-    else:
-        try:
-            res = stats.wilcoxon(d, alternative="two-sided")
-            out["statistic"] = float(res.statistic)
-            out["p_value"] = float(res.pvalue)
-        except ValueError as exc:  # pragma: no cover - scipy edge cases
-            out["test"] = f"wilcoxon failed: {exc}"
     out["better"] = _better(metric, out["mean_difference"], method_a, method_b)
     p = out["p_value"]
     out["significant"] = bool(p is not None and math.isfinite(p) and p < ALPHA)
@@ -336,7 +348,7 @@ def paired_test(
 def summarize(
     episodes: pd.DataFrame,
     baseline_methods: Sequence[str],
-    proposed: str = "proposed",
+    proposed: str = HEADLINE,
     n_boot: int = 2000,
     seed: int = 0,
     *,
@@ -353,14 +365,15 @@ def summarize(
     "by_condition": by_condition(...), "calibration": {test_set: {method: {dim: rms_z}}}, ...}``.
     Means skip NaN; ``n`` counts cases.  Tests are made for every test set holding ``proposed``
     and each baseline present there (the reference set has neither) on :data:`TEST_METRICS`.
-    The positive controls pair each oracle (:data:`clusterte.methods.ORACLES`) present together
+    The positive controls pair each oracle (a method with an ``oracle`` table) present together
     with ``rte`` in a test set against ``rte`` on :data:`CONTROL_METRICS`; a test set without
     such a pair has no ``controls`` entry.  A comparison of priors means something only where
     the oracle significantly beats ``rte``.  ``capability_recovered`` is computed if absent.
-    ``variants`` (default: those of :data:`clusterte.methods.VARIANTS` present) are each tested against :data:`VARIANT_REFERENCES` on
+    ``variants`` (default: the registry's ``Row.VARIANT`` methods present) are each tested
+    against :data:`VARIANT_REFERENCES` on
     :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``
     (their intervals and tests are drawn after everything else, so adding variants leaves every
-    other number as it was). ``attribution`` rows (``clusterte.methods.ATTRIBUTION``) come after
+    other number as it was). ``attribution`` rows (the registry's ``Row.ATTRIBUTION``) come after
     the variants, in the same way: each tested against :data:`ATTRIBUTION_REFERENCES` under
     ``summary["attribution"][test_set]["<row>_vs_<ref>"]``. ``primary``: the declared primary
     comparisons ``(a, b)``, tested last on ``actions_per_target`` with Holm-adjusted p-values
@@ -377,7 +390,7 @@ def summarize(
         work too.
     baseline_methods : sequence of str
         Methods ``proposed`` is tested against.
-    proposed : str, default="proposed"
+    proposed : str, default: :data:`clusterte.methods.HEADLINE`
     n_boot : int, default=2000
     seed : int, default=0
         Seed of the one Generator shared by every interval and test, in order (methods, then
@@ -403,8 +416,9 @@ def summarize(
     if _duplicated_cases(main):
         raise ValueError(f"several rows per (test_set, method, case); {_CASE_HINT}")
     if variants is None:
-        variants = [v for v in VARIANTS if v in set(main["method"])]
-    rng = np.random.default_rng(seed)
+        variants = list(methods_where(lambda s: s.row is Row.VARIANT))
+        variants = [v for v in variants if v in set(main["method"])]
+    draws = _Draws(main, n_boot, np.random.default_rng(seed))
     fractions = _fractions(main) if len(main) else pd.Series(dtype=float)
     summary: dict[str, Any] = {
         "methods": {},
@@ -418,116 +432,152 @@ def summarize(
         "proposed": proposed,
         "baselines": list(baseline_methods),
     }
+    # The order below is the order of the draws from the one Generator: every family after
+    # the main table is drawn later, so adding one leaves every number before it as it was.
+    for ts in draws.test_sets():
+        _main_family(draws, summary, ts, baseline_methods, proposed, {*variants, *attribution})
+    summary["variants"] = _extra_rows(draws, summary, variants, VARIANT_REFERENCES)
+    if attribution:
+        summary["attribution"] = _extra_rows(draws, summary, attribution, ATTRIBUTION_REFERENCES)
+    if primary:
+        summary["primary"] = _primary_family(draws, primary)
+    probes = probe_columns(main.columns)
+    if probes:
+        summary["probe"] = _probe_table(draws, probes)
+    return _jsonable(summary)
 
-    def method_entry(ep: pd.DataFrame) -> dict[str, Any]:
+
+@dataclass
+class _Draws:
+    """The main fraction's case rows and the one Generator every interval and test draws from."""
+
+    main: pd.DataFrame
+    n_boot: int
+    rng: np.random.Generator
+
+    def test_sets(self) -> list[str]:
+        return _order_test_sets(self.main["test_set"].unique())
+
+    def rows(self, test_set: str) -> pd.DataFrame:
+        return self.main[self.main["test_set"] == test_set]
+
+    def method_entry(self, ep: pd.DataFrame) -> dict[str, Any]:
+        """Mean, bootstrap CI and count of every summary metric of one method's cases."""
         entry: dict[str, Any] = {"n": len(ep), "n_cases": int(ep["case"].nunique())}
         for metric in SUMMARY_METRICS:
             if metric not in ep.columns:
                 continue
             v = ep[metric].astype(float).to_numpy()
             entry[metric] = _mean(v)
-            entry[f"{metric}_ci"] = list(bootstrap_ci(v, n_boot, rng))
+            entry[f"{metric}_ci"] = list(bootstrap_ci(v, self.n_boot, self.rng))
             entry[f"{metric}_n"] = int(np.isfinite(v).sum())
         return entry
 
-    for ts in _order_test_sets(main["test_set"].unique()):
-        sub = main[main["test_set"] == ts]
-        summary["methods"][ts] = {
-            m: method_entry(sub[sub["method"] == m])
-            for m in _order_methods(sub["method"].unique())
-            if m not in variants and m not in attribution
+    def test(self, metric: str, a: str, b: str, test_set: str) -> dict:
+        return paired_test(self.main, metric, a, b, test_set, n_boot=self.n_boot, rng=self.rng)
+
+
+def _main_family(
+    draws: _Draws, summary: dict, ts: str, baselines, proposed: str, later: set[str]
+) -> None:
+    """One test set's method entries (all but the ``later`` rows), the headline method's tests
+    against each baseline and the positive controls, into ``summary``."""
+    sub = draws.rows(ts)
+    summary["methods"][ts] = {
+        m: draws.method_entry(sub[sub["method"] == m])
+        for m in _order_methods(sub["method"].unique())
+        if m not in later
+    }
+    present = set(sub["method"])
+    if proposed in present:
+        summary["tests"][ts] = {
+            f"{proposed}_vs_{b}": {
+                metric: draws.test(metric, proposed, b, ts) for metric in TEST_METRICS
+            }
+            for b in baselines
+            if b != proposed and b in present
         }
+    if CONTROL_BASELINE in present:
+        controls = {
+            f"{o}_vs_{CONTROL_BASELINE}": {
+                metric: draws.test(metric, o, CONTROL_BASELINE, ts)
+                for metric in CONTROL_METRICS
+                if metric in draws.main.columns
+            }
+            for o in methods_where(lambda s: s.oracle is not None)
+            if o in present
+        }
+        if controls:
+            summary["controls"][ts] = controls
+
+
+def _extra_rows(
+    draws: _Draws, summary: dict, rows: Sequence[str], references: Sequence[str]
+) -> dict[str, Any]:
+    """Method entries (into ``summary["methods"]``) and tests of rows drawn after the main
+    table (variants, then attribution rows), so that adding them leaves every other number."""
+    out: dict[str, Any] = {}
+    for ts in draws.test_sets():
+        sub = draws.rows(ts)
         present = set(sub["method"])
-        if proposed in present:
-            tests: dict[str, Any] = {}
-            for b in baseline_methods:
-                if b == proposed or b not in present:
-                    continue
-                tests[f"{proposed}_vs_{b}"] = {
-                    metric: paired_test(main, metric, proposed, b, ts, n_boot=n_boot, rng=rng)
-                    for metric in TEST_METRICS
-                }
-            summary["tests"][ts] = tests
-        if CONTROL_BASELINE in present:
-            controls = {
-                f"{o}_vs_{CONTROL_BASELINE}": {
-                    metric: paired_test(
-                        main, metric, o, CONTROL_BASELINE, ts, n_boot=n_boot, rng=rng
-                    )
-                    for metric in CONTROL_METRICS
-                    if metric in main.columns
-                }
-                for o in ORACLES
-                if o in present
+        entries = {**summary["methods"].get(ts, {})}
+        for r in rows:
+            if r in present:
+                entries[r] = draws.method_entry(sub[sub["method"] == r])
+        summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
+        tests = {
+            f"{r}_vs_{ref}": {
+                metric: draws.test(metric, r, ref, ts)
+                for metric in VARIANT_METRICS
+                if metric in draws.main.columns
             }
-            if controls:
-                summary["controls"][ts] = controls
+            for r in rows
+            if r in present
+            for ref in references
+            if ref in present and ref != r
+        }
+        if tests:
+            out[ts] = tests
+    return out
 
-    def extra_rows(rows: Sequence[str], references: Sequence[str]) -> dict[str, Any]:
-        """Method entries and tests of rows drawn after everything else (variants, then
-        attribution rows), so that adding them leaves every other number as it was."""
-        out: dict[str, Any] = {}
-        for ts in _order_test_sets(main["test_set"].unique()):
-            sub = main[main["test_set"] == ts]
-            present = set(sub["method"])
-            entries = {**summary["methods"].get(ts, {})}
-            for r in rows:
-                if r in present:
-                    entries[r] = method_entry(sub[sub["method"] == r])
-            summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
-            tests = {
-                f"{r}_vs_{ref}": {
-                    metric: paired_test(main, metric, r, ref, ts, n_boot=n_boot, rng=rng)
-                    for metric in VARIANT_METRICS
-                    if metric in main.columns
-                }
-                for r in rows
-                if r in present
-                for ref in references
-                if ref in present and ref != r
-            }
-            if tests:
-                out[ts] = tests
-        return out
 
-    summary["variants"] = extra_rows(variants, VARIANT_REFERENCES)
-    if attribution:
-        summary["attribution"] = extra_rows(attribution, ATTRIBUTION_REFERENCES)
-    if primary:
-        summary["primary"] = {}
-        for ts in _order_test_sets(main["test_set"].unique()):
-            present = set(main.loc[main["test_set"] == ts, "method"])
-            family = {
-                f"{a}_vs_{b}": paired_test(
-                    main, "actions_per_target", a, b, ts, n_boot=n_boot, rng=rng
-                )
-                for a, b in primary
-                if a in present and b in present
-            }
-            adjusted = holm([t.get("p_value") for t in family.values()])
-            for t, p in zip(family.values(), adjusted, strict=True):
-                t["p_holm"] = p
-                t["significant_holm"] = p is not None and p < ALPHA
-            if family:
-                summary["primary"][ts] = family
-    probes = probe_columns(main.columns)
-    if probes:
-        # drawn last: a probe set leaves every other number as it was
-        summary["probe"] = {}
-        for ts in _order_test_sets(main["test_set"].unique()):
-            sub = main[main["test_set"] == ts]
-            table = {}
-            for m in _order_methods(sub["method"].unique()):
-                rows = sub[sub["method"] == m]
-                table[m] = {}
-                for col in probes:
-                    v = rows[col].astype(float).to_numpy()
-                    if np.isfinite(v).any():
-                        table[m][col] = {
-                            "mean": _mean(v),
-                            "ci": list(bootstrap_ci(v, n_boot, rng)),
-                            "n": int(np.isfinite(v).sum()),
-                        }
-            if any(table.values()):
-                summary["probe"][ts] = {m: t for m, t in table.items() if t}
-    return _jsonable(summary)
+def _primary_family(draws: _Draws, primary: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """The declared primary comparisons per test set, Holm-adjusted over each set's family."""
+    out: dict[str, Any] = {}
+    for ts in draws.test_sets():
+        present = set(draws.rows(ts)["method"])
+        family = {
+            f"{a}_vs_{b}": draws.test("actions_per_target", a, b, ts)
+            for a, b in primary
+            if a in present and b in present
+        }
+        adjusted = holm([t.get("p_value") for t in family.values()])
+        for t, p in zip(family.values(), adjusted, strict=True):
+            t["p_holm"] = p
+            t["significant_holm"] = p is not None and p < ALPHA
+        if family:
+            out[ts] = family
+    return out
+
+
+def _probe_table(draws: _Draws, probes: Sequence[str]) -> dict[str, Any]:
+    """Mean, CI and count of each probe-set column per test set and method (drawn last: a
+    probe set leaves every other number as it was)."""
+    out: dict[str, Any] = {}
+    for ts in draws.test_sets():
+        sub = draws.rows(ts)
+        table = {}
+        for m in _order_methods(sub["method"].unique()):
+            rows = sub[sub["method"] == m]
+            table[m] = {}
+            for col in probes:
+                v = rows[col].astype(float).to_numpy()
+                if np.isfinite(v).any():
+                    table[m][col] = {
+                        "mean": _mean(v),
+                        "ci": list(bootstrap_ci(v, draws.n_boot, draws.rng)),
+                        "n": int(np.isfinite(v).sum()),
+                    }
+        if any(table.values()):
+            out[ts] = {m: t for m, t in table.items() if t}
+    return out

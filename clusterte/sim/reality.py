@@ -24,7 +24,7 @@ factor                    deployed robot's setting                              
 ========================  =====================================================  ==============
 
 A systematic value outside its range is an error; a jittered draw is clipped to it (and
-``joint_damping`` to its stability bound, ``JOINT_DAMPING_LIMIT * mass_scale / timestep``);
+``joint_damping`` to its stability bound, :func:`~clusterte.sim.world.stable_joint_damping`);
 integer factors are rounded. :meth:`RealityModel.none` is the identity: the deployed robot is
 the design's and measures exactly.
 
@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from clusterte._angles import wrap_angle
-from clusterte.sim.world import JOINT_DAMPING_LIMIT, SimSettings
+from clusterte.sim.world import SimSettings, stable_joint_damping
 
 __all__ = ["FACTORS", "FACTOR_RANGES", "RealityModel"]
 
@@ -254,7 +254,7 @@ class RealityModel:
         if "joint_damping" in fields and jittered:  # a draw may cross the stability bound
             timestep = fields.get("timestep", design.timestep)
             mass = fields.get("mass_scale", design.mass_scale)
-            fields["joint_damping"] = _stable_damping(fields["joint_damping"], timestep, mass)
+            fields["joint_damping"] = stable_joint_damping(fields["joint_damping"], timestep, mass)
         return dataclasses.replace(design, **fields)
 
     def measure(self, outcome: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -288,15 +288,3 @@ def _design_value(design: SimSettings, name: str) -> float:
     if name in _SCALES:
         return 1.0
     return float(getattr(design, name))
-
-
-def _stable_damping(damping: float, timestep: float, mass_scale: float) -> float:
-    """``damping`` clipped to the stability bound that :class:`SimSettings` checks,
-    ``damping * timestep <= JOINT_DAMPING_LIMIT * mass_scale``; the bound computed as
-    ``LIMIT * mass_scale / timestep`` can round one ulp above it, so it steps down until the
-    check holds (values below the bound are returned unchanged)."""
-    limit = JOINT_DAMPING_LIMIT * mass_scale
-    damping = min(damping, limit / timestep)
-    while damping * timestep > limit:
-        damping = math.nextafter(damping, 0.0)
-    return damping

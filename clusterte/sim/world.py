@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 import pybullet as pb
 
+from clusterte._angles import wrap_angle
 from clusterte.sim.conditions import ConditionSpec
 from clusterte.sim.controller import N_SAMPLES, SMOOTHINGS, Smoothing, joint_table
 from clusterte.sim.urdf import GEOMETRIES, Geometry, HexapodGeometry, hexapod_urdf, joint_name
@@ -48,6 +49,39 @@ ANCHOR_SERVO_GAIN = 1 / (math.pi * 0.01)
 # cap) above joint_damping * timestep ~ 4e-4 N m s^2/rad at unit mass_scale; the bound keeps a
 # margin (measured at 1/120 and 1/480 s on intact, shortened and weak-motor legs).
 JOINT_DAMPING_LIMIT = 2.5e-4
+
+
+def joint_damping_is_stable(damping: float, timestep: float, mass_scale: float) -> bool:
+    """The simulator's stability check of a joint damping (N m s/rad), what
+    :class:`SimSettings` refuses otherwise: ``damping * timestep <= JOINT_DAMPING_LIMIT *
+    mass_scale``."""
+    return not damping * timestep > JOINT_DAMPING_LIMIT * mass_scale
+
+
+def stable_joint_damping(
+    damping: float, timestep: float, mass_scale: float, *, decimals: int | None = None
+) -> float:
+    """``damping`` clipped to the stability bound, ``JOINT_DAMPING_LIMIT * mass_scale /
+    timestep``, so that it passes :func:`joint_damping_is_stable` (values below the bound are
+    returned unchanged).
+
+    The bound as computed can round above what the check accepts, so the clipped value steps
+    down until the check holds: by one ulp (``decimals`` None: the largest float that passes,
+    what a deployed robot's jittered damping is clipped to), or with the bound rounded down to
+    ``decimals`` decimals and steps of ``10**-decimals`` (what a robustness draw records, whose
+    dampings have 6 decimals).
+    """
+    limit = JOINT_DAMPING_LIMIT * mass_scale
+    if decimals is None:
+        damping = min(damping, limit / timestep)
+        while not joint_damping_is_stable(damping, timestep, mass_scale):
+            damping = math.nextafter(damping, 0.0)
+        return damping
+    scale = 10**decimals
+    damping = min(damping, math.floor(limit / timestep * scale) / scale)
+    while not joint_damping_is_stable(damping, timestep, mass_scale):
+        damping = round(damping - 1 / scale, decimals)
+    return damping
 
 
 @dataclass(frozen=True)
@@ -114,7 +148,7 @@ class SimSettings:
             raise ValueError(
                 f"joint_damping must be finite and >= 0 (N m s/rad), got {self.joint_damping}"
             )
-        if self.joint_damping * self.timestep > JOINT_DAMPING_LIMIT * self.mass_scale:
+        if not joint_damping_is_stable(self.joint_damping, self.timestep, self.mass_scale):
             raise ValueError(
                 f"joint_damping {self.joint_damping} N m s/rad at timestep {self.timestep:.6g} s "
                 "is unstable: pybullet applies it explicitly, so joint_damping * timestep must "
@@ -236,10 +270,6 @@ class _Flags:
     flipped: bool = False
     body_contact: bool = False
     collision: bool = False
-
-
-def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
