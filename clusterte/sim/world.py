@@ -559,22 +559,7 @@ class HexapodWorld:
         powered = [j for j, on in zip(self._joints, self._powered, strict=True) if on]
         forces = list(self._forces[self._powered])
         gains = [s.servo_gain * s.timestep] * len(powered)
-        extra = {}
-        if s.servo == "velocity" and powered:
-            extra = {"velocityGains": [1.0] * len(powered)}
-            for j, f in zip(powered, forces, strict=True):
-                # The clamp persists in the motor; later array calls keep it.
-                pb.setJointMotorControl2(
-                    robot,
-                    j,
-                    pb.POSITION_CONTROL,
-                    targetPosition=0.0,
-                    force=f,
-                    positionGain=gains[0],
-                    velocityGain=1.0,
-                    maxVelocity=s.servo_max_velocity,
-                    physicsClientId=c,
-                )
+        extra = self._clamp_velocities(powered, forces, gains[0]) if powered else {}
         last_col = last_tick = -1
         delayed = s.actuation_delay > 0
         unpowered = [j for j, on in zip(self._joints, self._powered, strict=True) if not on]
@@ -618,16 +603,41 @@ class HexapodWorld:
             if on_step is not None:
                 on_step(step0 + k)
             if (step0 + k) % s.check_every == 0:
-                if self._up_z() < 0.0:
-                    flags.flipped = True
-                if not flags.body_contact and pb.getContactPoints(
-                    robot, self._ground, -1, -1, physicsClientId=c
-                ):
-                    flags.body_contact = True
-                if self._wall_ids and not flags.collision:
-                    flags.collision = any(
-                        pb.getContactPoints(robot, w, physicsClientId=c) for w in self._wall_ids
-                    )
+                self._check(flags)
+
+    def _clamp_velocities(self, powered: list[int], forces: list, gain: float) -> dict:
+        """The "velocity" servo's clamp on every powered joint (it persists in the motor; later
+        array calls keep it) and the extra arguments of those calls; ``{}`` for "position"."""
+        s = self.settings
+        if s.servo != "velocity":
+            return {}
+        for j, f in zip(powered, forces, strict=True):
+            pb.setJointMotorControl2(
+                self._robot,
+                j,
+                pb.POSITION_CONTROL,
+                targetPosition=0.0,
+                force=f,
+                positionGain=gain,
+                velocityGain=1.0,
+                maxVelocity=s.servo_max_velocity,
+                physicsClientId=self.client,
+            )
+        return {"velocityGains": [1.0] * len(powered)}
+
+    def _check(self, flags: _Flags) -> None:
+        """Flip, body-contact and wall checks of the current physics step into ``flags``."""
+        c, robot = self.client, self._robot
+        if self._up_z() < 0.0:
+            flags.flipped = True
+        if not flags.body_contact and pb.getContactPoints(
+            robot, self._ground, -1, -1, physicsClientId=c
+        ):
+            flags.body_contact = True
+        if self._wall_ids and not flags.collision:
+            flags.collision = any(
+                pb.getContactPoints(robot, w, physicsClientId=c) for w in self._wall_ids
+            )
 
     def _send_targets(
         self, joints: list[int], target: np.ndarray, forces: list, gains: list, extra: dict
