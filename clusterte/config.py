@@ -157,8 +157,36 @@ class RepertoireConfig(_Section):
     random_search: bool = False
 
 
+class LibraryConfig(_Section):
+    """The simulated library sampled from the deployment families (issue #30,
+    :func:`clusterte.sim.families.library_distribution`): each of ``damages`` that happens to a
+    leg on each of ``legs``, weak motors, each of ``environments``, and (``compounds``) each
+    damage kind with each environment on a drawn leg; magnitudes drawn from the families'
+    ranges with the design-time seed."""
+
+    damages: tuple[Literal["missing", "blocked", "shortened", "weak_motors"], ...] = (
+        "missing",
+        "blocked",
+        "shortened",
+        "weak_motors",
+    )
+    environments: tuple[Literal["ice", "payload"], ...] = ("ice", "payload")
+    legs: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    compounds: bool = True
+
+    def distribution(self, seed: int) -> ConditionDistribution:
+        from clusterte.sim.families import library_distribution
+
+        return library_distribution(
+            seed, self.damages, self.environments, self.legs, self.compounds
+        )
+
+
 class ConditionsConfig(_Section):
-    distribution: str = "conditions/evaluation.yaml"
+    # The simulated conditions are drawn from `distribution` (a file of hand-typed entries),
+    # from `library` (sampled from the deployment families), or from both (library first).
+    distribution: str | None = "conditions/evaluation.yaml"
+    library: LibraryConfig | None = None
     n_conditions: int = Field(16, ge=1, le=1000)
     n_heldout: int = Field(4, ge=0, le=200)
     sampling: Literal["stratified", "random"] = "stratified"
@@ -172,6 +200,15 @@ class ConditionsConfig(_Section):
     def _chains(self) -> ConditionsConfig:
         if self.noise_chains == 1:
             raise ValueError("conditions.noise_chains: a spread needs >= 2 chains (0 = off)")
+        if self.distribution is None and self.library is None:
+            raise ValueError("conditions: name a distribution file, a library, or both")
+        if self.library is not None and self.sampling == "stratified":
+            n = len(self.library.distribution(0).conditions)
+            if self.n_conditions < n:
+                raise ValueError(
+                    f"conditions.n_conditions {self.n_conditions} < the library's {n} entries: "
+                    f"some families would have no simulated condition; set n_conditions >= {n}"
+                )
         return self
 
 
@@ -358,7 +395,11 @@ class EvaluationConfig(_Section):
 
 #: Optional keys added after results were keyed on their configs: hashed only when set
 #: (:meth:`ExperimentConfig.section_hash`), so a config without them keeps every stage key.
-KEYED_WHEN_SET = (("deployment_seed",), ("fleet", "robots_per_situation"))
+KEYED_WHEN_SET = (
+    ("deployment_seed",),
+    ("fleet", "robots_per_situation"),
+    ("conditions", "library"),
+)
 
 
 class ExperimentConfig(_Section):
@@ -383,6 +424,22 @@ class ExperimentConfig(_Section):
     evaluation: EvaluationConfig = EvaluationConfig()
     output_dir: str = "outputs"
     source: str = Field("", exclude=True, description="the file this config was read from")
+
+    @model_validator(mode="after")
+    def _library_is_covered(self) -> ExperimentConfig:
+        c = self.conditions
+        if c.library is None or c.distribution is None or c.sampling != "stratified":
+            return self
+        path = self.resolve(c.distribution)
+        if not path.is_file():
+            return self  # load_config names the missing file
+        n = len(self.evaluation_distribution().conditions)
+        if c.n_conditions < n:
+            raise ValueError(
+                f"conditions.n_conditions {c.n_conditions} < the {n} entries of the library and "
+                f"{c.distribution}: stratified draws would skip some; set n_conditions >= {n}"
+            )
+        return self
 
     @model_validator(mode="after")
     def _variants_have_models(self) -> ExperimentConfig:
@@ -433,7 +490,15 @@ class ExperimentConfig(_Section):
         return (Path(self.source).parent / relative).resolve() if self.source else Path(relative)
 
     def evaluation_distribution(self) -> ConditionDistribution:
-        return load_distribution(self.resolve(self.conditions.distribution))
+        """The distribution the simulated conditions are drawn from: the library's entries
+        (drawn with the design-time seed), then the distribution file's."""
+        c = self.conditions
+        entries: tuple = ()
+        if c.library is not None:
+            entries += c.library.distribution(self.seed).conditions
+        if c.distribution is not None:
+            entries += load_distribution(self.resolve(c.distribution)).conditions
+        return ConditionDistribution(conditions=entries)
 
     def world_distribution(self) -> ConditionDistribution:
         return load_distribution(self.resolve(self.fleet.world))

@@ -27,8 +27,9 @@ import pandas as pd
 from scipy import optimize, stats
 
 from clusterte.report import holm, main_fraction
-from clusterte.sim.conditions import ConditionDistribution, Jitter, Payload, WeightedCondition
+from clusterte.sim.conditions import N_LEGS, ConditionDistribution, Jitter, WeightedCondition
 from clusterte.sim.conditions import ConditionSpec as Spec
+from clusterte.sim.families import DAMAGES, ENVIRONMENTS, damage, environment
 from clusterte.sim.world import SimSettings, stable_joint_damping
 
 __all__ = [
@@ -50,11 +51,6 @@ __all__ = [
     "random_effects",
 ]
 
-#: The damage family: what breaks on a leg.
-DAMAGES = ("missing", "blocked", "shortened", "weak_motors")
-#: The environment families a compound adds to a damage.
-ENVIRONMENTS = ("ice", "payload")
-N_LEGS = 6
 #: The spawn key of the draws' deployment seeds (:func:`deployment_seed`).
 DEPLOYMENT_SEEDS = 30
 
@@ -163,32 +159,6 @@ class Deployment:
         }
 
 
-def _damage(kind: str, leg: int, rng: np.random.Generator) -> tuple[dict, dict, str]:
-    """Spec fields, jitter and a name of one damage on ``leg``."""
-    if kind == "missing":
-        return {"missing_legs": (leg,)}, {}, f"missing_{leg}"
-    if kind == "blocked":
-        return {"blocked_legs": (leg,)}, {}, f"blocked_{leg}"
-    if kind == "shortened":
-        scale = round(float(rng.uniform(0.4, 0.7)), 2)
-        return {"shortened_legs": {leg: scale}}, {"tibia_scale": 0.03}, f"short_{leg}"
-    strength = round(float(rng.uniform(0.1, 0.4)), 2)
-    return {"motor_strength": strength}, {"motor_strength": 0.02}, "weak_motors"
-
-
-def _environment(kind: str, rng: np.random.Generator) -> tuple[dict, dict, str]:
-    if kind == "ice":
-        friction = round(float(rng.uniform(0.15, 0.4)), 2)
-        return {"friction": friction}, {"friction": 0.04}, "ice"
-    mass = round(float(rng.uniform(0.8, 2.0)), 2)
-    offset = tuple(round(float(v), 3) for v in rng.uniform(-0.08, 0.08, size=2))
-    return (
-        {"payload": Payload(mass=mass, offset=offset)},
-        {"payload_mass": 0.2, "payload_offset": 0.01},
-        "payload",
-    )
-
-
 def draw_world(rng: np.random.Generator, ranges: DrawRanges) -> ConditionDistribution:
     """A fleet world: the intact robot and ``n_situations - 1`` distinct drawn situations.
 
@@ -212,7 +182,7 @@ def draw_world(rng: np.random.Generator, ranges: DrawRanges) -> ConditionDistrib
         single = None if compound else rng.integers(len(DAMAGES) + len(ENVIRONMENTS))
         if compound or single < len(DAMAGES):
             kind = DAMAGES[int(rng.integers(len(DAMAGES))) if compound else int(single)]
-            f, j, name = _damage(kind, int(rng.integers(N_LEGS)), rng)
+            f, j, name = damage(kind, int(rng.integers(N_LEGS)), rng)
             fields.update(f), jitter.update(j), parts.append(name)
         if compound or single >= len(DAMAGES):
             kind = (
@@ -220,7 +190,7 @@ def draw_world(rng: np.random.Generator, ranges: DrawRanges) -> ConditionDistrib
                 if compound
                 else ENVIRONMENTS[int(single) - len(DAMAGES)]
             )
-            f, j, name = _environment(kind, rng)
+            f, j, name = environment(kind, rng)
             fields.update(f), jitter.update(j), parts.append(name)
         what = "_".join(parts)
         if what in seen:

@@ -37,6 +37,13 @@ _CHAIN = 17
 _REALITY = 19
 #: The probe policies of a test case (prediction error on a fixed set, issue #22).
 _PROBE = 23
+#: The simulated library's magnitudes and compound legs (clusterte.sim.families, issue #30).
+_LIBRARY = 29
+
+
+def library_rng(seed: int) -> np.random.Generator:
+    """The generator of the simulated library's magnitudes and compound legs."""
+    return np.random.default_rng([seed, _LIBRARY])
 
 
 def map_elites_rng(seed: int) -> np.random.Generator:

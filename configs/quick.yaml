@@ -15,8 +15,12 @@ repertoire:
   # archive kept 54 elites, 13.5 % coverage); the anchor robot's full repertoire reaches 1.23 m.
   descriptor_bounds: [[-0.5, 0.5], [-0.5, 0.5]]
   checkpoint_every: 4
-# Every prior's noise: the reset-free spread of 12 policies over 3 chains per condition.
-conditions: {distribution: conditions/evaluation.yaml, n_conditions: 15, n_heldout: 4, noise_chains: 3, noise_policies: 12}
+# The simulated library (issue #30): sampled from the deployment families, not typed by hand
+# (clusterte.sim.families): missing, blocked and shortened on each of the six legs, weak motors,
+# ice, a payload, and each damage kind with ice and with a payload (on drawn legs), 29 entries,
+# each drawn once (jittered) with the design-time seed. Every prior's noise: the reset-free
+# spread of 12 policies over 3 chains per condition.
+conditions: {distribution: null, library: {}, n_conditions: 29, n_heldout: 4, noise_chains: 3, noise_policies: 12}
 basis: {explained_variance: 0.9}
 arena: {bounds: [-1.5, 1.5, -1.5, 1.5], n_targets: 4, max_actions_per_target: 8}
 mcts: {iterations: 200, max_depth: 5}

@@ -26,11 +26,13 @@ ranges:
   factor_spread: 0.5
   robots_per_situation: [3, 4, 6, 8]
 fleet: {waves: 1, batch_size: 8}
+# One planner seed per case (issue #30's <= 100 min for 12 draws): the power analysis above
+# counts cases, not planner draws, and a second seed was half of a draw's time.
 evaluation:
   n_seen: 16
   novel: null
   collab_fractions: [1.0]
-  planner_seeds: 2
+  planner_seeds: 1
   # proposed_hybrid: the method change of issue #23 (proposed_sub falling back to the simulated
   # mixture instead of the intact prior), judged on every draw against proposed_sub.
   # proposed_temper, proposed_cal: the mixture that earns its confidence (issue #30), its
@@ -39,11 +41,12 @@ evaluation:
 # The within-world dose-response (issue #30, clusterte.density): per draw the fleet methods
 # re-fitted on the first n fleet robots of each situation (nested; a situation with fewer keeps
 # all) and run on the draw's seen cases with its test robots, targets and planner seeds. Each
-# level costs a model fit (about 70 s) and 32 episodes (about 50 s) per draw on 2 cores; the
-# issue's 1, 2, 3, 4, 6 would add about 10 min to a draw, so three levels for now.
+# level costs a model fit (about 70 s) and 16 episodes (about 25 s) per method and draw on 2
+# cores; the issue's 1, 2, 3, 4, 6 would add about 10 min to a draw, so three levels, and the
+# default fleet method only (proposed_cal tied it at every level over 9 draws at 6e80380).
 density:
   levels: [1, 2, 4]
-  methods: [proposed_sub, proposed_cal]
+  methods: [proposed_sub]
   planner_seeds: 1
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:

@@ -415,6 +415,8 @@ def _old_section_hash(cfg, *sections):
     dumped = cfg.model_dump(mode="json")
     dumped.pop("deployment_seed")
     dumped["fleet"].pop("robots_per_situation")
+    if dumped["conditions"].get("library") is None:
+        dumped["conditions"].pop("library", None)
     data = {s: dumped[s] for s in sections}
     for s, key in (("conditions", "distribution"), ("fleet", "world"), ("evaluation", "novel")):
         if s in sections and data[s].get(key):
