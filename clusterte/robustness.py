@@ -26,11 +26,13 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
+from clusterte.methods import CONTROL, REFERENCE
 from clusterte.report import holm, main_fraction
 from clusterte.sim.conditions import N_LEGS, ConditionDistribution, Jitter, WeightedCondition
 from clusterte.sim.conditions import ConditionSpec as Spec
 from clusterte.sim.families import DAMAGES, ENVIRONMENTS, damage, environment
 from clusterte.sim.world import SimSettings, stable_joint_damping
+from clusterte.test_sets import SEEN
 
 __all__ = [
     "stable_gap",
@@ -510,9 +512,9 @@ class ClosureData:
 def closure_data(
     cases: pd.DataFrame,
     method: str,
-    reference: str = "rte",
-    oracle: str = "oracle",
-    test_set: str = "seen",
+    reference: str = REFERENCE,
+    oracle: str = CONTROL,
+    test_set: str = SEEN,
 ) -> ClosureData | None:
     """One draw's :class:`ClosureData` of ``method`` from its case rows.
 
@@ -733,7 +735,7 @@ def pooled_gap_closure(draws: Sequence[ClosureData | None], level: float = 0.95)
 def pool_draws(
     draws: Sequence[Mapping],
     pairs: Sequence[tuple[str, str]],
-    test_set: str = "seen",
+    test_set: str = SEEN,
     closures: Sequence[Mapping[str, ClosureData | None]] | None = None,
 ) -> dict:
     """Per comparison ``a_vs_b``: the random-effects estimate over the draws, its Holm-adjusted
@@ -746,7 +748,7 @@ def pool_draws(
         the paired tests of ``pairs`` (actions per target, ``a - b``).
     pairs : sequence of (str, str)
         The declared family (the robustness config's ``comparisons``); must include
-        ``("oracle", "rte")``.
+        the positive control ``(CONTROL, REFERENCE)``.
     test_set : str, default="seen"
     closures : sequence of mapping method -> ClosureData or None, optional
         Per draw (the order of ``draws``), each method's paired cases (:func:`closure_data`).
@@ -775,13 +777,13 @@ def pool_draws(
     names = [f"{a}_vs_{b}" for a, b in pairs]
     for name, p in zip(names, holm([out[n].get("p_value") for n in names]), strict=True):
         out[name]["p_holm"] = p
-    control = out.get("oracle_vs_rte", {}).get("estimate")
+    control = out.get(f"{CONTROL}_vs_{REFERENCE}", {}).get("estimate")
     has_control = control is not None and control < 0
     for a, b in pairs:
         entry = out[f"{a}_vs_{b}"]
-        if b != "rte" or "estimate" not in entry:
+        if b != REFERENCE or "estimate" not in entry:
             entry |= GapClosure(None, None, 0).to_json()
-        elif a == "oracle":
+        elif a == CONTROL:
             closes = GapClosure(1.0, (1.0, 1.0), 0) if has_control else GapClosure(None, None, 0)
             entry |= closes.to_json()
         elif closures is None:
@@ -800,8 +802,8 @@ def gap_closure(methods: Mapping, method: str) -> float | None:
     """``(rte - method) / (rte - oracle)`` from one test set's method means (actions per
     target); None without a positive control (oracle not below rte)."""
     try:
-        rte = methods["rte"]["actions_per_target"]
-        oracle = methods["oracle"]["actions_per_target"]
+        rte = methods[REFERENCE]["actions_per_target"]
+        oracle = methods[CONTROL]["actions_per_target"]
         value = methods[method]["actions_per_target"]
     except (KeyError, TypeError):
         return None
