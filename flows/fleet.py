@@ -27,6 +27,9 @@ from tasks.artifacts import (
 from tasks.caching import code_hash, content_key, task_key
 from tasks.common import save_figure, write_parquet
 
+#: Each wave's per-robot metrics (report.robot_metrics), beside its steps.
+ROBOTS_FILE = "robots.parquet"
+
 
 def adaptation_context(
     cfg: ExperimentConfig,
@@ -79,18 +82,13 @@ def fleet_situations(cfg: ExperimentConfig, n: int) -> pd.DataFrame:
 
 def wave_actions_per_target(fleet: FleetArtifact) -> float:
     """The mean actions per target of the robots of one deployment wave."""
-    return float(
-        pd.read_parquet(fleet.steps.parent / "robots.parquet")["actions_per_target"].mean()
-    )
+    return float(pd.read_parquet(fleet.steps.parent / ROBOTS_FILE)["actions_per_target"].mean())
 
 
 def wave_curve(waves: list[FleetArtifact], out: Path) -> Path:
     """Plot (and table, ``.parquet`` beside it) every wave's robots: the curve over time."""
     robots = pd.concat(
-        [
-            pd.read_parquet(f.steps.parent / "robots.parquet").assign(wave=w)
-            for w, f in enumerate(waves)
-        ],
+        [pd.read_parquet(f.steps.parent / ROBOTS_FILE).assign(wave=w) for w, f in enumerate(waves)],
         ignore_index=True,
     )
     write_parquet(robots, out.with_suffix(".parquet"))
@@ -176,9 +174,9 @@ def deploy_fleet(
         per_robot = report.robot_metrics(
             steps, cfg.arena.n_targets, cfg.arena.max_actions_per_target
         ).merge(truth[["robot_id", "situation"]], on="robot_id")
-        write_parquet(per_robot, base / "robots.parquet")
+        write_parquet(per_robot, base / ROBOTS_FILE)
         log_wave(run, per_robot, truth, result, archive.n_experiences, wave, agent)
-        run.artifact(base / "robots.parquet")
+        run.artifact(base / ROBOTS_FILE)
         run.artifact(result.steps)
     print(per_robot.groupby("situation")[["actions_per_target", "success_rate"]].mean().to_string())
     return result
