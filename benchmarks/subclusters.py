@@ -31,6 +31,10 @@ from clusterte.dp import (
     synthetic_problem,
 )
 
+#: The two agents' labels in the table and the JSON.
+CLUSTERS = "clusters"
+SUBCLUSTERS = "clusters_x_subclusters"
+
 
 def time_agent(make, steps: int, outcomes: np.ndarray, repeats: int) -> dict:
     best_build, best_steps = np.inf, np.inf
@@ -89,26 +93,28 @@ def main(argv: list[str] | None = None) -> int:
     tail = (prob.intact, kernels[0], 0.05)
     outcomes = prob.sub_outcomes[0, 0, : args.steps] + 0.01
 
-    def proposed() -> MixtureAgent:
-        return MixtureAgent("proposed", proposed_components(*common, *tail), prob.features)
+    # The component structures of the cluster mixture and of the sub-cluster mixture (the
+    # methods proposed and proposed_sub), built by hand on the synthetic fleet.
+    def clusters() -> MixtureAgent:
+        return MixtureAgent(CLUSTERS, proposed_components(*common, *tail), prob.features)
 
-    def proposed_sub() -> MixtureAgent:
+    def subclusters() -> MixtureAgent:
         comps = subcluster_components(*common, subs, 1.0, *tail)
-        return MixtureAgent("proposed_sub", comps, prob.features)
+        return MixtureAgent(SUBCLUSTERS, comps, prob.features)
 
     rows = {
         name: time_agent(make, args.steps, outcomes, args.repeats)
-        for name, make in (("proposed", proposed), ("proposed_sub", proposed_sub))
+        for name, make in ((CLUSTERS, clusters), (SUBCLUSTERS, subclusters))
     }
-    ref = rows["proposed"]
+    ref = rows[CLUSTERS]
     print(f"{model.n_clusters} clusters, {len(subs)} sub-clusters ({seconds_subclusters:.2f} s)")
-    print(f"{'agent':>13} {'components':>10} {'build ms':>9} {'steps ms':>9} {'ratio':>6}")
+    print(f"{'agent':>22} {'components':>10} {'build ms':>9} {'steps ms':>9} {'ratio':>6}")
     for name, r in rows.items():
         r["ratio_total"] = (r["seconds_build"] + r["seconds_steps"]) / (
             ref["seconds_build"] + ref["seconds_steps"]
         )
         print(
-            f"{name:>13} {r['components']:>10d} {1e3 * r['seconds_build']:>9.1f} "
+            f"{name:>22} {r['components']:>10d} {1e3 * r['seconds_build']:>9.1f} "
             f"{1e3 * r['seconds_steps']:>9.1f} {r['ratio_total']:>5.2f}x"
         )
     write_json_atomic(

@@ -2,10 +2,12 @@
 
 The code of a task is the source of its own module and of every module of this repository
 (``clusterte``, ``tasks``) that it imports, transitively, found by reading the import
-statements (imports under ``if TYPE_CHECKING:`` are types only and do not count). Docstrings
-and comments are not code: the hash is taken over the syntax tree without them. So a planner
-fix re-runs the stages that plan, a docstring edit re-runs nothing, and no date has to be bumped
-by hand.
+statements (imports under ``if TYPE_CHECKING:`` are types only and do not count) and the
+modules a module names in a module-level ``__lazy_imports__`` tuple (imported later by name,
+e.g. the method registry's builders: :mod:`clusterte.methods._builtin`). Docstrings and
+comments are not code: the hash is taken over the syntax tree without them. So a planner fix
+re-runs the stages that plan, a docstring edit re-runs nothing, and no date has to be bumped by
+hand.
 """
 
 from __future__ import annotations
@@ -24,7 +26,10 @@ from prefect.cache_policies import CachePolicy
 from pydantic import BaseModel
 
 from clusterte import numerics
-from clusterte.methods import plugin_fingerprint
+
+# The registry's module, not the package: the table and its builders are code of the stages that
+# build agents (they import it), not of every stage.
+from clusterte.methods._registry import plugin_fingerprint
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("clusterte", "tasks")
@@ -47,9 +52,31 @@ def _is_type_checking(test: ast.expr) -> bool:
     )
 
 
-def _imports(tree: ast.Module, module: str, is_package: bool) -> set[str]:
-    """Dotted names of the modules ``tree`` imports at run time (absolute and relative)."""
+#: A module-level tuple of dotted module names that a module imports by name at run time.
+LAZY_IMPORTS = "__lazy_imports__"
+
+
+def _lazy_imports(tree: ast.Module) -> set[str]:
+    """The string constants of a module-level ``__lazy_imports__ = (...)``."""
     found: set[str] = set()
+    for node in tree.body:
+        if not isinstance(node, ast.Assign | ast.AnnAssign):
+            continue
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+        if not any(isinstance(t, ast.Name) and t.id == LAZY_IMPORTS for t in targets):
+            continue
+        if not isinstance(node.value, ast.Tuple | ast.List) or not all(
+            isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.value.elts
+        ):
+            raise ValueError(f"{LAZY_IMPORTS} must be a tuple of module names (string literals)")
+        found.update(e.value for e in node.value.elts)
+    return found
+
+
+def _imports(tree: ast.Module, module: str, is_package: bool) -> set[str]:
+    """Dotted names of the modules ``tree`` imports at run time (absolute and relative, and its
+    ``__lazy_imports__``)."""
+    found: set[str] = _lazy_imports(tree)
     package = module if is_package else module.rpartition(".")[0]
 
     def visit(nodes: list[ast.stmt]) -> None:

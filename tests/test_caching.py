@@ -113,6 +113,38 @@ def test_type_only_import_does_not_count(tree):
     assert hashes(tree) == before
 
 
+def test_lazy_imports_are_code_of_the_module_that_names_them(tree):
+    """A module imported by name at run time (``__lazy_imports__``) is in the closure of
+    every stage that reads the module naming it, and editing it re-keys those stages."""
+    write(tree, "clusterte/table.py", '__lazy_imports__ = ("clusterte.builders",)\n')
+    write(tree, "clusterte/builders.py", "def build(x):\n    return x\n")
+    write(tree, "tasks/evaluate.py", "from clusterte import table\n")
+    assert "clusterte.builders" in module_closure("tasks.evaluate", tree)
+    before = hashes(tree)
+    write(tree, "clusterte/builders.py", "def build(x):\n    return 2 * x\n")
+    after = hashes(tree)
+    assert after["tasks.evaluate"] != before["tasks.evaluate"]
+    assert after["tasks.evolve"] == before["tasks.evolve"]
+
+
+def test_lazy_imports_must_be_literal_names(tree):
+    write(tree, "clusterte/table.py", "NAME = 'clusterte.builders'\n__lazy_imports__ = (NAME,)\n")
+    write(tree, "tasks/evaluate.py", "from clusterte import table\n")
+    with pytest.raises(ValueError, match="__lazy_imports__"):
+        module_closure("tasks.evaluate", tree)
+
+
+def test_every_method_builder_is_in_the_stage_keys_that_build_agents():
+    """The registry names its builders lazily (by module and attribute); the code of each
+    module a registered builder lives in is part of the keys of the stages that run robots."""
+    from clusterte.methods import LazyBuilder, specs
+
+    modules = {s.build.module for s in specs() if isinstance(s.build, LazyBuilder)}
+    assert modules
+    for stage in ("tasks.adapt", "tasks.evaluate", "tasks.recluster", "tasks.density"):
+        assert modules <= set(module_closure(stage)), stage
+
+
 def test_real_stages_have_disjoint_concerns():
     """On this repository: MAP-Elites does not run the report or the Gibbs sampler."""
     evolve = module_closure("tasks.evolve")

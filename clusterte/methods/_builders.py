@@ -96,34 +96,31 @@ def _fitted_model(name: str, inputs: MethodInputs) -> ClusterModel:
     return inputs.model
 
 
-def build_fleet_baseline(ctx: AdaptationContext, name: str, inputs: MethodInputs) -> MixtureAgent:
-    """A fleet-fitted cluster model (pooled, or on the hidden labels) mixed as ``proposed``."""
+def _fleet_fitted(ctx: AdaptationContext, name: str, inputs: MethodInputs, components, part):
+    """A fleet-fitted model's components (``components(means, kernels, part(model), intact,
+    intact_kernels, w0)``) as a mixture."""
     model = _fitted_model(name, inputs)
     feats = ctx.features()
-    comps = proposed_components(
+    comps = components(
         *ctx.cluster_priors(model),
-        model.weights,
+        part(model),
         ctx.intact,
         ctx.cluster_kernels(feats.shape[1], ctx.intact_noise),
         ctx.intact_prior_weight,
     )
     return MixtureAgent(name, comps, feats)
+
+
+def build_fleet_baseline(ctx: AdaptationContext, name: str, inputs: MethodInputs) -> MixtureAgent:
+    """A fleet-fitted cluster model (pooled, or on the hidden labels) mixed as ``proposed``."""
+    return _fleet_fitted(ctx, name, inputs, proposed_components, lambda m: m.weights)
 
 
 def build_fleet_experiences(
     ctx: AdaptationContext, name: str, inputs: MethodInputs
 ) -> MixtureAgent:
     """Every fleet experience's own posterior, weighted by likelihood."""
-    model = _fitted_model(name, inputs)
-    feats = ctx.features()
-    comps = experience_components(
-        *ctx.cluster_priors(model),
-        model.subclusters,
-        ctx.intact,
-        ctx.cluster_kernels(feats.shape[1], ctx.intact_noise),
-        ctx.intact_prior_weight,
-    )
-    return MixtureAgent(name, comps, feats)
+    return _fleet_fitted(ctx, name, inputs, experience_components, lambda m: m.subclusters)
 
 
 def _calibration(name: str, model: ClusterModel) -> MixtureCalibration:

@@ -13,7 +13,10 @@ from clusterte.methods._spec import FleetPrior, LazyBuilder, MethodSpec, ModelPa
 
 __all__ = ["BUILTIN", "lazy", "made"]
 
-_BUILDERS = "clusterte.methods._builders"
+# Imported by name on a builder's first call; listed so that every stage key that reads this
+# table hashes the builders' code too (tasks.caching reads ``__lazy_imports__`` as imports).
+__lazy_imports__ = ("clusterte.methods._builders",)
+_BUILDERS = __lazy_imports__[0]
 
 
 def lazy(name: str) -> LazyBuilder:

@@ -62,15 +62,23 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(name, None)
 
 
+_SEEN_ENV: list[str] = [""]  # the value of PLUGINS_ENV whose modules are all loaded
+
+
 def _load_plugins() -> None:
-    for module in filter(None, (m.strip() for m in os.environ.get(PLUGINS_ENV, "").split(","))):
+    value = os.environ.get(PLUGINS_ENV, "")
+    if value == _SEEN_ENV[0]:
+        return  # the common case, called for every lookup: one environment read
+    for module in filter(None, (m.strip() for m in value.split(","))):
         if module in _LOADED_PLUGINS:
             continue
         spec = importlib.util.find_spec(module)
         if spec is None or spec.origin is None:
             raise ImportError(f"{PLUGINS_ENV} names {module!r}, which cannot be imported")
-        _LOADED_PLUGINS[module] = hashlib.sha256(Path(spec.origin).read_bytes()).hexdigest()
+        digest = hashlib.sha256(Path(spec.origin).read_bytes()).hexdigest()
         importlib.import_module(module)
+        _LOADED_PLUGINS[module] = digest  # only once it imported: a failed one is retried
+    _SEEN_ENV[0] = value
 
 
 def specs() -> Iterator[MethodSpec]:

@@ -6,6 +6,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cache
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 if TYPE_CHECKING:
@@ -80,6 +81,12 @@ class MethodInputs(NamedTuple):
 Builder = Callable[["AdaptationContext", str, MethodInputs], "MixtureAgent"]
 
 
+@cache
+def _resolve(module: str, name: str, kwargs: tuple[tuple[str, Any], ...], factory: bool) -> Builder:
+    target = getattr(importlib.import_module(module), name)
+    return target(**dict(kwargs)) if factory else target
+
+
 @dataclass(frozen=True)
 class LazyBuilder:
     """A builder named by module and attribute, imported on its first call (so that reading
@@ -92,8 +99,8 @@ class LazyBuilder:
     factory: bool = False
 
     def resolve(self) -> Builder:
-        target = getattr(importlib.import_module(self.module), self.name)
-        return target(**dict(self.kwargs)) if self.factory else target
+        """The builder (imported, and made by the factory, once per process)."""
+        return _resolve(self.module, self.name, self.kwargs, self.factory)
 
     def __call__(self, ctx: AdaptationContext, name: str, inputs: MethodInputs) -> MixtureAgent:
         return self.resolve()(ctx, name, inputs)
