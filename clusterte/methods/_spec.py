@@ -91,7 +91,8 @@ def _resolve(module: str, name: str, kwargs: tuple[tuple[str, Any], ...], factor
 class LazyBuilder:
     """A builder named by module and attribute, imported on its first call (so that reading
     the registry imports no numerics); ``factory``: the attribute is called with ``kwargs``
-    and returns the builder."""
+    and returns the builder. Resolved once per process and (module, name, kwargs), so the
+    ``kwargs`` values must be hashable (bools, numbers, strings, tuples)."""
 
     module: str
     name: str
