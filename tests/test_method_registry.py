@@ -3,6 +3,7 @@ from outside the package runs through smoke's evaluation and is served by the fi
 
 from __future__ import annotations
 
+import importlib
 import json
 import sys
 import textwrap
@@ -114,7 +115,41 @@ def toy_plugin(tmp_path, monkeypatch):
     from clusterte.methods import _registry
 
     _registry._LOADED_PLUGINS.pop(TOY_MODULE, None)
+    _registry._SEEN_ENV[0] = ""  # the next lookup reads the variable again
     sys.modules.pop(TOY_MODULE, None)
+
+
+def test_a_plugin_that_failed_to_import_is_retried(tmp_path, monkeypatch):
+    """A plugin whose import raised is not recorded as loaded: once it imports, its methods
+    are there (and its source is in the fingerprint)."""
+    from clusterte.methods import (
+        PLUGINS_ENV,
+        _registry,
+        method_names,
+        plugin_fingerprint,
+        unregister,
+    )
+
+    module = "flaky_method_plugin"
+    (tmp_path / f"{module}.py").write_text(
+        "raise RuntimeError('not yet')\n" + textwrap.dedent(TOY_SOURCE)
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv(PLUGINS_ENV, module)
+    try:
+        with pytest.raises(RuntimeError, match="not yet"):
+            method_names()
+        assert module not in _registry._LOADED_PLUGINS
+        (tmp_path / f"{module}.py").write_text(textwrap.dedent(TOY_SOURCE))
+        sys.modules.pop(module, None)
+        importlib.invalidate_caches()
+        assert TOY in method_names()
+        assert module in dict(plugin_fingerprint())
+    finally:
+        unregister(TOY)
+        _registry._LOADED_PLUGINS.pop(module, None)
+        _registry._SEEN_ENV[0] = ""
+        sys.modules.pop(module, None)
 
 
 @pytest.mark.slow
