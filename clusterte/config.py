@@ -294,9 +294,10 @@ class FleetConfig(_Section):
 
 
 class SubclustersConfig(_Section):
-    """The second DP within each cluster (seed §5, :mod:`clusterte.dp`): ``proposed_sub``."""
+    """The second DP within each cluster (seed §5, :mod:`clusterte.dp`): ``proposed_sub``, the
+    headline fleet method (on by default, issue #30)."""
 
-    enabled: bool = False
+    enabled: bool = True
     alpha: float = Field(1.0, gt=0, description="CRP concentration within a cluster")
     sweeps: int = Field(5, ge=0)
     # A sub-cluster's posterior conditions on this many members: linear-time sweeps.

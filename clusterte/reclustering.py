@@ -7,7 +7,7 @@ and its Gibbs trace out. Versioning is :class:`clusterte.model_store.ModelStore`
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,6 +25,7 @@ from clusterte.dp import (
     gibbs_cluster,
 )
 from clusterte.gp import default_bounds
+from clusterte.methods._spec import ModelPart
 from clusterte.priors import (
     ClusterModel,
     PooledData,
@@ -165,8 +166,11 @@ def extend_model(
     init: ClusterModel | None = None,
     progress: Callable[[dict], None] | None = None,
     seed_keys: Mapping[str, int] | None = None,
+    parts: Collection[ModelPart] | None = None,
 ) -> ClusterModel:
-    """The seed's §5 extensions that ``clustering`` enables, added to ``model`` (in place).
+    """The seed's §5 extensions that ``clustering`` enables, added to ``model`` (in place);
+    ``parts`` (e.g. :func:`clusterte.methods.model_parts_of` the methods that will read the
+    model): only those of them (None: all).
 
     ``clustering.finetune``: the basis fine-tuned on the experiences
     (:func:`clusterte.basis_finetune.finetune_basis`), the experiences clustered again on it
@@ -177,7 +181,8 @@ def extend_model(
     (:func:`clusterte.adapt.calibration.calibrate`, on these experiences only). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
     per experience; without them the experience ids do.
     """
-    if clustering.finetune.enabled:
+    wanted = set(ModelPart) if parts is None else set(parts)
+    if clustering.finetune.enabled and ModelPart.FINETUNED in wanted:
         ft = clustering.finetune
         try:
             fit = finetune_basis(
@@ -209,10 +214,11 @@ def extend_model(
         )
         finetuned.basis_fit = basis_fit
         model.finetuned = finetuned
-    if clustering.subclusters.enabled:
+    if clustering.subclusters.enabled and wanted & {ModelPart.SUBCLUSTERS, ModelPart.CALIBRATION}:
         add_subclusters(model, experiences, ctx, clustering, seed, seed_keys)
         if model.finetuned is not None:
             add_subclusters(model.finetuned, experiences, ctx, clustering, seed, seed_keys)
+    if clustering.subclusters.enabled and ModelPart.CALIBRATION in wanted:
         model.calibration = calibrate(
             model, experiences, ctx.calibrated_components, ctx.features(), seed=seed
         ).to_json()

@@ -59,4 +59,4 @@ evaluation:
   collab_fractions: [1.0]
   planner_seeds: 2
   methods: [rte, rte_fleet, sim_mixture, sim_mixture_fleet, fleet_pooled, proposed, proposed_sub, oracle]
-  primary: ["proposed_sub:sim_mixture", "proposed:sim_mixture", "proposed:fleet_pooled", "proposed:rte"]
+  primary: ["proposed_sub:sim_mixture", "proposed_sub:rte", "proposed_sub:fleet_pooled", "proposed:sim_mixture"]

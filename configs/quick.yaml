@@ -52,4 +52,5 @@ evaluation:
   planner_seeds: 1
   # fleet_pooled (issue #22): one prior fitted to all fleet experiences, no clustering.
   methods: [rte, sim_mixture, proposed, proposed_sub, oracle, fleet_pooled]
-  primary: ["proposed:rte", "proposed:fleet_pooled", "proposed_sub:sim_mixture"]
+  # The headline fleet method (proposed_sub since issue #30) against each baseline.
+  primary: ["proposed_sub:rte", "proposed_sub:sim_mixture", "proposed_sub:fleet_pooled"]

@@ -35,15 +35,18 @@ evaluation:
   planner_seeds: 1
   # proposed_hybrid: the method change of issue #23 (proposed_sub falling back to the simulated
   # mixture instead of the intact prior), judged on every draw against proposed_sub.
-  # proposed_temper, proposed_cal: the mixture that earns its confidence (issue #30), its
-  # temper and between-robot variance chosen on each draw's own fleet (leave-one-out replay).
-  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, proposed_temper, proposed_cal, fleet_pooled, oracle]
+  # proposed_temper and proposed_cal (issue #30: the calibrated between-robot variance, temper,
+  # CRP weights) left the rows after losing or tying on all 12 draws at 2820fe4 (kept in
+  # docs/results/robustness-variants-2820fe4-*; README "Results on the fair simulated library"):
+  # a draw is then about 1.5 min shorter.
+  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, fleet_pooled, oracle]
 # The within-world dose-response (issue #30, clusterte.density): per draw the fleet methods
 # re-fitted on the first n fleet robots of each situation (nested; a situation with fewer keeps
 # all) and run on the draw's seen cases with its test robots, targets and planner seeds. Each
-# level costs a model fit (about 70 s) and 16 episodes (about 25 s) per method and draw on 2
-# cores; the issue's 1, 2, 3, 4, 6 would add about 10 min to a draw, so three levels, and the
-# default fleet method only (proposed_cal tied it at every level over 9 draws at 6e80380).
+# level costs a model fit with only the parts its methods read (the sub-clusters: 15-60 s) and
+# 16 episodes (about 20 s) per method and draw on 2 cores; the issue's 1, 2, 3, 4, 6 would add
+# about 4 min to a draw, so three levels, and the default fleet method only (proposed_cal tied
+# it at every level over 9 draws at 6e80380).
 density:
   levels: [1, 2, 4]
   methods: [proposed_sub]
@@ -51,18 +54,14 @@ density:
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:
   - "oracle:rte"
-  - "proposed:rte"
   - "proposed_sub:rte"
+  - "proposed_sub:sim_mixture"
+  - "proposed:rte"
   - "fleet_pooled:rte"
   - "proposed:sim_mixture"
-  - "proposed_sub:sim_mixture"
   - "sim_mixture:rte"
+  - "proposed_sub:fleet_pooled"
   - "proposed:fleet_pooled"
   - "proposed_hybrid:rte"
   - "proposed_hybrid:sim_mixture"
   - "proposed_hybrid:proposed_sub"
-  - "proposed_temper:rte"
-  - "proposed_temper:proposed_sub"
-  - "proposed_cal:rte"
-  - "proposed_cal:sim_mixture"
-  - "proposed_cal:proposed_sub"

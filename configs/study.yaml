@@ -60,7 +60,8 @@ evaluation:
   # hard selection (proposed_select) and the fixed-mean priors with fleet-fitted kernels.
   methods: [rte, aprol, sim_mixture, proposed, proposed_sub, proposed_ft, proposed_ft_sub, oracle, rte_fleet, sim_mixture_fleet, fleet_pooled, fleet_experiences, proposed_select, proposed_truth]
   # Declared before the run (issue #22): Holm-adjusted over this family, beside the raw p.
-  primary: ["proposed_sub:sim_mixture", "proposed:sim_mixture", "proposed:fleet_pooled", "proposed_sub:fleet_experiences", "proposed:rte"]
+  # Issue #30 made proposed_sub the headline: its comparisons replace proposed's but one.
+  primary: ["proposed_sub:sim_mixture", "proposed_sub:rte", "proposed_sub:fleet_pooled", "proposed_sub:fleet_experiences", "proposed:sim_mixture"]
   # Per seen situation a model fitted without its experiences: the fleet methods on a situation
   # the fleet never met (test set left_out).
   left_out: true

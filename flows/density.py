@@ -14,6 +14,7 @@ from clusterte.cases import CaseSetup, case_jobs
 from clusterte.config import ExperimentConfig
 from clusterte.density import DENSITY_TEST_SET, density_closures, density_rows
 from clusterte.fleet import TaskSettings
+from clusterte.methods import model_parts_of
 from clusterte.robustness import ClosureData
 from clusterte.test_sets import REFERENCE, SEEN
 from tasks.adapt import run_robot_batch
@@ -77,8 +78,9 @@ def density_response(
     cases = pd.read_parquet(out / "cases.parquet")
     main_cases = pd.read_parquet(out / "cases_metrics.parquet")
     level_cases = {}
+    parts = tuple(sorted(model_parts_of(methods)))
     for level in levels:
-        inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, int(level))
+        inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, int(level), parts)
         model_dir = density_model(
             *inputs, cfg.stage_dir("models", "density", task_key(density_model, *inputs))
         )

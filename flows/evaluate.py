@@ -16,7 +16,7 @@ from prefect import flow
 from clusterte.cases import CaseSetup, case_jobs, left_out_rows, sample_test_cases
 from clusterte.config import ExperimentConfig
 from clusterte.fleet import TaskSettings, robot_reality
-from clusterte.methods import OracleTable, Row, method_spec, methods_where
+from clusterte.methods import OracleTable, Row, method_spec, methods_where, model_parts_of
 from clusterte.sim.conditions import load_condition_list
 from clusterte.sim.world import SimSettings
 from flows.conditions import submit_condition, submit_reset_free
@@ -103,9 +103,11 @@ def oracle_priors(
 def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: ClusterArtifact):
     """Cluster model directory per fleet fraction (1.0: the re-clustering stage's model)."""
     models: dict[float, str | None] = {1.0: str(clusters.model_dir)}
+    curve = methods_where(lambda s: s.fleet_fractions, among=cfg.evaluation.methods)
+    parts = tuple(sorted(model_parts_of(curve)))
     for f in cfg.evaluation.collab_fractions:
         if f < 1.0:
-            inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, f)
+            inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, f, parts)
             out = cfg.stage_dir("models", "fractions", task_key(fraction_model, *inputs))
             path = fraction_model(*inputs, out)
             models[f] = str(path) if path else None

@@ -26,11 +26,14 @@ def density_model(
     clustering: ClusteringConfig,
     seed: int,
     robots_per_situation: int,
+    parts: tuple[str, ...],
     out_dir: Path,
 ) -> Path:
-    """The cluster model (with the §5 extensions the clustering enables) fitted on the
-    experiences of the first ``robots_per_situation`` fleet robots of each hidden situation
-    (:func:`clusterte.density.nested_subset`; the ground truth picks them: evaluation only)."""
+    """The cluster model fitted on the experiences of the first ``robots_per_situation`` fleet
+    robots of each hidden situation (:func:`clusterte.density.nested_subset`; the ground truth
+    picks them: evaluation only), with the §5 extensions among ``parts`` (sorted
+    :class:`~clusterte.methods.ModelPart` values: what the dose-response's methods read) that
+    the clustering enables."""
     experiences, records = read_experiences(fleet)
     truth = pd.read_parquet(fleet.ground_truth).set_index("robot_id")["situation"]
     chosen = set(
@@ -43,7 +46,9 @@ def density_model(
     ctx = AdaptationContext.load(fleet.context.path)
     rep_id = fleet.repertoire.repertoire_id
     model, _ = cluster_experiences(keep, ctx, clustering, seed, repertoire_id=rep_id)
-    extend_model(model, keep, ctx, clustering, seed, seed_keys=robot_seed_keys(records))
+    extend_model(
+        model, keep, ctx, clustering, seed, seed_keys=robot_seed_keys(records), parts=parts
+    )
     model.save(out_dir)
     record = {"experiences_hash": experiences_digest(records), "n_experiences": len(keep)}
     write_json({**record, "robots_per_situation": robots_per_situation}, Path(out_dir) / FIT_RECORD)

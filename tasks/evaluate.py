@@ -63,10 +63,13 @@ def fraction_model(
     clustering: ClusteringConfig,
     seed: int,
     fraction: float,
+    parts: tuple[str, ...],
     out_dir: Path,
 ) -> Path | None:
     """A cluster model fitted on the first ``fraction`` of the fleet's experiences (robot order),
-    with its fit record (``fit.json``: experience count and content hash)."""
+    with the §5 extensions among ``parts`` (sorted :class:`~clusterte.methods.ModelPart`
+    values: what the ``fleet_fractions`` methods read) that the clustering enables, and its fit record (``fit.json``: experience count and
+    content hash)."""
     experiences, records = read_experiences(fleet)
     n = math.ceil(fraction * len(experiences))
     if n == 0:
@@ -75,8 +78,13 @@ def fraction_model(
     model, _ = cluster_experiences(
         experiences[:n], ctx, clustering, seed, repertoire_id=fleet.repertoire.repertoire_id
     )
-    model.save(out_dir)
     used = records[records["experience_id"].isin({e[0] for e in experiences[:n]})]
+    if parts:
+        seed_keys = robot_seed_keys(used)
+        extend_model(
+            model, experiences[:n], ctx, clustering, seed, seed_keys=seed_keys, parts=parts
+        )
+    model.save(out_dir)
     record = {"experiences_hash": experiences_digest(used), "n_experiences": n}
     write_json(record, Path(out_dir) / FIT_RECORD)
     return Path(out_dir)

@@ -62,15 +62,16 @@ def test_one_list_of_methods():
     from clusterte.config import EvaluationConfig
     from clusterte.methods import Row, method_names, methods_where
 
-    # the defaults: every method but the §5 variants (they need clustering options on) and the
-    # attribution rows (they cost a fit each and say why, not whether, the method wins)
+    # the defaults: the main rows (the baselines, the headline fleet method, the oracles), not
+    # the variants or the attribution rows (they cost a fit each and say why, not whether, the
+    # method wins)
     assert EvaluationConfig().methods == methods_where(lambda s: s.row is Row.MAIN and s.default)
     assert EvaluationConfig().methods == (
         "no_adapt",
         "rte",
         "aprol",
         "sim_mixture",
-        "proposed",
+        "proposed_sub",
         "oracle",
         "oracle_rf",
     )
@@ -80,14 +81,13 @@ def test_one_list_of_methods():
 def test_variant_methods_need_their_clustering_options():
     from clusterte.config import ExperimentConfig
 
+    off = {"subclusters": {"enabled": False}}
     with pytest.raises(ValueError, match="clustering.subclusters.enabled"):
-        ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]})
+        ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]}, clustering=off)
+    # the headline fleet method needs the sub-clusters: on by default (issue #30)
+    ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]})
     with pytest.raises(ValueError, match="clustering.finetune.enabled"):
-        ExperimentConfig(
-            name="x",
-            evaluation={"methods": ["proposed_ft_sub"]},
-            clustering={"subclusters": {"enabled": True}},
-        )
+        ExperimentConfig(name="x", evaluation={"methods": ["proposed_ft_sub"]})
     cfg = ExperimentConfig(
         name="x",
         evaluation={"methods": ["proposed_ft_sub"]},
@@ -102,9 +102,10 @@ def test_waves_adapt_with_any_fleet_method_that_has_its_options():
     from clusterte.config import ExperimentConfig
 
     fleet = {"n_robots": 8, "waves": 2, "wave_agent": "proposed_sub"}
+    off = {"subclusters": {"enabled": False}}
     with pytest.raises(ValueError, match="fleet.wave_agent is proposed_sub: set clustering.sub"):
-        ExperimentConfig(name="x", fleet=fleet)
-    cfg = ExperimentConfig(name="x", fleet=fleet, clustering={"subclusters": {"enabled": True}})
+        ExperimentConfig(name="x", fleet=fleet, clustering=off)
+    cfg = ExperimentConfig(name="x", fleet=fleet)
     assert cfg.fleet.wave_agent == "proposed_sub"
     with pytest.raises(ValidationError, match="wave_agent"):
         ExperimentConfig(name="x", fleet={**fleet, "wave_agent": "rte"})

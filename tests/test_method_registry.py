@@ -115,7 +115,6 @@ def toy_plugin(tmp_path, monkeypatch):
     from clusterte.methods import _registry
 
     _registry._LOADED_PLUGINS.pop(TOY_MODULE, None)
-    _registry._SEEN_ENV[0] = ""  # the next lookup reads the variable again
     sys.modules.pop(TOY_MODULE, None)
 
 
@@ -148,7 +147,6 @@ def test_a_plugin_that_failed_to_import_is_retried(tmp_path, monkeypatch):
     finally:
         unregister(TOY)
         _registry._LOADED_PLUGINS.pop(module, None)
-        _registry._SEEN_ENV[0] = ""
         sys.modules.pop(module, None)
 
 

@@ -83,13 +83,18 @@ def test_seed_section5_variants_end_to_end(first_run):
     assert (cal["tau_scale"], cal["temper"]) in {
         (r["tau_scale"], r["temper"]) for r in cal["table"]
     }
+    # the variants are tested against the headline fleet method (proposed_sub) and rte
     tests = summary["variants"]["seen"]
-    assert {"proposed_sub_vs_proposed", "proposed_sub_vs_rte", "proposed_ft_sub_vs_rte"} <= set(
-        tests
-    )
-    assert "prediction_error_first5" in tests["proposed_sub_vs_proposed"]
-    # proposed's own tests do not list the variants as baselines
-    assert not any("vs_proposed_" in name for name in summary["tests"]["seen"])
+    expected = {
+        "proposed_vs_proposed_sub",
+        "proposed_cal_vs_proposed_sub",
+        "proposed_ft_sub_vs_rte",
+    }
+    assert expected <= set(tests)
+    assert "prediction_error_first5" in tests["proposed_vs_proposed_sub"]
+    # the headline's own tests do not list the variants as baselines
+    assert summary["proposed"] == "proposed_sub"
+    assert not any(name.startswith("proposed_sub_vs_proposed") for name in summary["tests"]["seen"])
 
 
 def test_fleet_archive_and_ground_truth_are_separate(first_run):
@@ -326,7 +331,7 @@ def test_smoke_reproduces_the_committed_summary_on_this_machine(first_run):
     assert ev.reproduction == "identical", ev.reproduction_line
 
 
-def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, smoke_config):
+def test_a_second_wave_adapts_with_the_headline_agent_on_new_robots(first_run, smoke_config):
     """Fleet waves: wave 1 deploys the next robots with the model re-clustered after wave 0."""
     from clusterte.config import load_config
     from flows.fleet import deploy_fleet, wave_actions_per_target, wave_curve
@@ -344,7 +349,7 @@ def test_a_second_wave_adapts_with_the_proposed_agent_on_new_robots(first_run, s
         previous=results.fleet,
     )
     steps = pd.read_parquet(second.steps)
-    assert set(steps["method"]) == {"proposed"}
+    assert set(steps["method"]) == {"proposed_sub"}  # fleet.wave_agent's default, the headline
     assert sorted(steps["robot_id"].unique()) == [f"robot-{k:05d}" for k in range(n // 2, n)]
     # The wave names the experiences before it and its own: what the re-clustering reads.
     before = results.fleet.experience_ids

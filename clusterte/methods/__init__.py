@@ -6,7 +6,8 @@ the report family it is tested in, whether the field service serves it, and its 
 The fleet, the evaluation, the field service, config validation and the reports read the
 table; none keeps a list of its own. ``clusterte methods`` prints it.
 
-* :func:`method_spec`, :func:`method_names`, :func:`methods_where`, :func:`specs` -- lookup.
+* :func:`method_spec`, :func:`method_names`, :func:`methods_where`, :func:`specs` -- lookup;
+  :func:`model_parts_of` -- the cluster-model parts some methods read.
 * :func:`register` -- add a method (in process; ``CLUSTERTE_METHOD_PLUGINS`` names modules that
   register theirs in every process, workers and the field service included).
 * :data:`REFERENCE`, :data:`HEADLINE`, :data:`CONTROL`, :data:`INTACT_REFERENCE` -- the roles
@@ -20,6 +21,8 @@ The built-in methods (:mod:`clusterte.methods._builtin`, report order): ``no_ada
 ``proposed_ft_sub``, ``proposed_truth``, ``oracle``, ``oracle_rf``; each entry's ``summary``
 says what it is.
 """
+
+from collections.abc import Iterable
 
 from clusterte.methods import _builtin  # noqa: F401  (registers the built-in methods)
 from clusterte.methods._registry import (
@@ -46,7 +49,7 @@ from clusterte.methods._spec import (
 #: The baseline every comparison is made against (and the positive control's).
 REFERENCE = "rte"
 #: The headline fleet method: tested against every baseline of the main table.
-HEADLINE = "proposed"
+HEADLINE = "proposed_sub"
 #: The positive control: the test robot's own outcomes as the prior.
 CONTROL = "oracle"
 #: The method of each test case's intact reference episode.
@@ -54,7 +57,7 @@ INTACT_REFERENCE = "no_adapt"
 #: What the rows of each later report family are tested against, in order.
 FAMILY_REFERENCES: dict[Row, tuple[str, ...]] = {
     Row.VARIANT: (HEADLINE, REFERENCE),
-    Row.ATTRIBUTION: (HEADLINE, "proposed_sub", "sim_mixture", REFERENCE),
+    Row.ATTRIBUTION: (HEADLINE, "proposed", "sim_mixture", REFERENCE),
 }
 
 __all__ = [
@@ -76,11 +79,17 @@ __all__ = [
     "method_names",
     "method_spec",
     "methods_where",
+    "model_parts_of",
     "plugin_fingerprint",
     "register",
     "specs",
     "unregister",
 ]
+
+
+def model_parts_of(methods: Iterable[str]) -> frozenset[ModelPart]:
+    """The parts of the fleet's cluster model that ``methods`` read (the union of their specs')."""
+    return frozenset().union(*(method_spec(m).model_parts for m in methods))
 
 
 def default_methods() -> tuple[str, ...]:

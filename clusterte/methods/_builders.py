@@ -96,14 +96,16 @@ def _fitted_model(name: str, inputs: MethodInputs) -> ClusterModel:
     return inputs.model
 
 
-def _fleet_fitted(ctx: AdaptationContext, name: str, inputs: MethodInputs, components, part):
-    """A fleet-fitted model's components (``components(means, kernels, part(model), intact,
-    intact_kernels, w0)``) as a mixture."""
+def _fleet_fitted(
+    ctx: AdaptationContext, name: str, inputs: MethodInputs, components, weighting: str
+):
+    """A fleet-fitted model's components (``components(means, kernels, model.<weighting>,
+    intact, intact_kernels, w0)``) as a mixture."""
     model = _fitted_model(name, inputs)
     feats = ctx.features()
     comps = components(
         *ctx.cluster_priors(model),
-        part(model),
+        getattr(model, weighting),
         ctx.intact,
         ctx.cluster_kernels(feats.shape[1], ctx.intact_noise),
         ctx.intact_prior_weight,
@@ -113,14 +115,14 @@ def _fleet_fitted(ctx: AdaptationContext, name: str, inputs: MethodInputs, compo
 
 def build_fleet_baseline(ctx: AdaptationContext, name: str, inputs: MethodInputs) -> MixtureAgent:
     """A fleet-fitted cluster model (pooled, or on the hidden labels) mixed as ``proposed``."""
-    return _fleet_fitted(ctx, name, inputs, proposed_components, lambda m: m.weights)
+    return _fleet_fitted(ctx, name, inputs, proposed_components, "weights")
 
 
 def build_fleet_experiences(
     ctx: AdaptationContext, name: str, inputs: MethodInputs
 ) -> MixtureAgent:
     """Every fleet experience's own posterior, weighted by likelihood."""
-    return _fleet_fitted(ctx, name, inputs, experience_components, lambda m: m.subclusters)
+    return _fleet_fitted(ctx, name, inputs, experience_components, "subclusters")
 
 
 def _calibration(name: str, model: ClusterModel) -> MixtureCalibration:

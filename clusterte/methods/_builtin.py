@@ -95,10 +95,9 @@ BUILTIN = (
         made("cluster_mixture"),
         "the mixture over the fleet's cluster priors (seed eqs. 25-28)",
         fleet_model=True,
+        row=Row.VARIANT,
         field=True,
-        fleet_fractions=True,
         diagnosed=True,
-        default=True,
     ),
     MethodSpec(
         "proposed_select",
@@ -115,9 +114,10 @@ BUILTIN = (
         "observations (seed §5)",
         fleet_model=True,
         model_parts=_SUB,
-        row=Row.VARIANT,
         field=True,
+        fleet_fractions=True,
         diagnosed=True,
+        default=True,
     ),
     MethodSpec(
         "proposed_hybrid",

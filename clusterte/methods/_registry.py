@@ -9,6 +9,7 @@ every stage's cache key (:func:`plugin_fingerprint`).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
 import importlib.util
@@ -62,14 +63,15 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(name, None)
 
 
-_SEEN_ENV: list[str] = [""]  # the value of PLUGINS_ENV whose modules are all loaded
+@functools.lru_cache(maxsize=16)
+def _named_modules(value: str) -> tuple[str, ...]:
+    return tuple(filter(None, (m.strip() for m in value.split(","))))
 
 
 def _load_plugins() -> None:
-    value = os.environ.get(PLUGINS_ENV, "")
-    if value == _SEEN_ENV[0]:
-        return  # the common case, called for every lookup: one environment read
-    for module in filter(None, (m.strip() for m in value.split(","))):
+    """Import every module ``PLUGINS_ENV`` names that is not loaded yet (called by every
+    lookup: the variable may change in process, and a module whose import failed is retried)."""
+    for module in _named_modules(os.environ.get(PLUGINS_ENV, "")):
         if module in _LOADED_PLUGINS:
             continue
         spec = importlib.util.find_spec(module)
@@ -78,7 +80,6 @@ def _load_plugins() -> None:
         digest = hashlib.sha256(Path(spec.origin).read_bytes()).hexdigest()
         importlib.import_module(module)
         _LOADED_PLUGINS[module] = digest  # only once it imported: a failed one is retried
-    _SEEN_ENV[0] = value
 
 
 def specs() -> Iterator[MethodSpec]:
