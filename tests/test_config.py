@@ -104,7 +104,7 @@ def test_waves_adapt_with_any_fleet_method_that_has_its_options():
     fleet = {"n_robots": 8, "waves": 2, "wave_agent": "proposed_sub"}
     off = {"subclusters": {"enabled": False}}
     with pytest.raises(ValueError, match="fleet.wave_agent is proposed_sub: set clustering.sub"):
-        ExperimentConfig(name="x", fleet=fleet, clustering=off)
+        ExperimentConfig(name="x", fleet=fleet, clustering=off, evaluation={"methods": ["rte"]})
     cfg = ExperimentConfig(name="x", fleet=fleet)
     assert cfg.fleet.wave_agent == "proposed_sub"
     with pytest.raises(ValidationError, match="wave_agent"):
