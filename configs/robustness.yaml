@@ -33,13 +33,13 @@ evaluation:
   novel: null
   collab_fractions: [1.0]
   planner_seeds: 1
-  # proposed_hybrid: the method change of issue #23 (proposed_sub falling back to the simulated
-  # mixture instead of the intact prior), judged on every draw against proposed_sub.
-  # proposed_temper and proposed_cal (issue #30: the calibrated between-robot variance, temper,
-  # CRP weights) left the rows after losing or tying on all 12 draws at 2820fe4 (kept in
-  # docs/results/robustness-variants-2820fe4-*; README "Results on the fair simulated library"):
-  # a draw is then about 1.5 min shorter.
-  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, fleet_pooled, oracle]
+  # proposed_hybrid (issue #23: proposed_sub falling back to the simulated mixture instead of
+  # the intact prior), proposed_temper and proposed_cal (issue #30: the calibrated between-robot
+  # variance, temper, CRP weights) left the rows after tying or losing against proposed_sub on
+  # all 12 draws at 2820fe4 (hybrid -0.00, temper +0.02, cal +0.10 actions per target; kept in
+  # docs/results/robustness-variants-2820fe4-*, README "Results on the fair simulated
+  # library"): a draw is about 2 min shorter (issue #30's 100 min for 12 draws).
+  methods: [rte, sim_mixture, proposed, proposed_sub, fleet_pooled, oracle]
 # The within-world dose-response (issue #30, clusterte.density): per draw the fleet methods
 # re-fitted on the first n fleet robots of each situation (nested; a situation with fewer keeps
 # all) and run on the draw's seen cases with its test robots, targets and planner seeds. Each
@@ -62,6 +62,3 @@ comparisons:
   - "sim_mixture:rte"
   - "proposed_sub:fleet_pooled"
   - "proposed:fleet_pooled"
-  - "proposed_hybrid:rte"
-  - "proposed_hybrid:sim_mixture"
-  - "proposed_hybrid:proposed_sub"

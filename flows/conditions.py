@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+
 import pandas as pd
 from prefect import flow
+from prefect.futures import PrefectFuture
 
 from clusterte.condition_outcomes import sample_conditions
 from clusterte.config import ExperimentConfig
@@ -17,6 +21,20 @@ from tasks.caching import task_key
 from tasks.conditions import collect_condition_outcomes, evaluate_condition, reset_free_outcomes
 
 INTACT = ConditionSpec().model_dump_json()
+
+#: The table rollouts submitted in this process, by output file: a second submit of the same
+#: table (the pipeline's early start of the evaluation's oracle tables, then the evaluation)
+#: gets the running future instead of rolling the table out twice.
+_SUBMITTED: dict[Path, PrefectFuture] = {}
+
+
+def _submit_once(path: Path, submit: Callable[[], PrefectFuture]) -> PrefectFuture:
+    future = _SUBMITTED.get(path)
+    state = future.state if future is not None else None
+    stale = state is not None and state.is_completed() and not path.is_file()
+    if state is None or stale or state.is_failed() or state.is_crashed() or state.is_cancelled():
+        future = _SUBMITTED[path] = submit()
+    return future
 
 
 def condition_table_path(
@@ -39,13 +57,13 @@ def submit_condition(
     dask_address,
     settings: SimSettings | None = None,
 ):
-    return evaluate_condition.submit(
-        spec_json,
-        repertoire,
-        settings or cfg.sim.settings(),
-        condition_table_path(cfg, repertoire, spec_json, settings),
-        cfg.workers,
-        dask_address,
+    path = condition_table_path(cfg, repertoire, spec_json, settings)
+    sim = settings or cfg.sim.settings()
+    return _submit_once(
+        path,
+        lambda: evaluate_condition.submit(
+            spec_json, repertoire, sim, path, cfg.workers, dask_address
+        ),
     )
 
 
@@ -73,15 +91,12 @@ def submit_reset_free(
     seeds = chain_seeds(cfg.seed, n_chains)
     sim = settings or cfg.sim.settings()
     key = task_key(reset_free_outcomes, sim, repertoire, spec_json, ids, seeds)
-    return reset_free_outcomes.submit(
-        spec_json,
-        repertoire,
-        sim,
-        ids,
-        seeds,
-        cfg.stage_dir("reset_free", repertoire.repertoire_id) / f"{key}.parquet",
-        cfg.workers,
-        dask_address,
+    path = cfg.stage_dir("reset_free", repertoire.repertoire_id) / f"{key}.parquet"
+    return _submit_once(
+        path,
+        lambda: reset_free_outcomes.submit(
+            spec_json, repertoire, sim, ids, seeds, path, cfg.workers, dask_address
+        ),
     )
 
 

@@ -79,11 +79,16 @@ def density_response(
     main_cases = pd.read_parquet(out / "cases_metrics.parquet")
     level_cases = {}
     parts = tuple(sorted(model_parts_of(methods)))
+    # The fits (one core each) run one after another beside the episodes (on the workers):
+    # level n + 1's model is fitted while level n's episodes run.
+    fits, previous = {}, None
     for level in levels:
         inputs = (fleet, cfg.clustering, cfg.deployment_stage_seed, int(level), parts)
-        model_dir = density_model(
-            *inputs, cfg.stage_dir("models", "density", task_key(density_model, *inputs))
-        )
+        out_dir = cfg.stage_dir("models", "density", task_key(density_model, *inputs))
+        previous = density_model.submit(*inputs, out_dir, wait_for=[previous] if previous else None)
+        fits[level] = previous
+    for level in levels:
+        model_dir = fits[level].result()
         jobs = level_jobs(
             cfg, cases, model_dir, int(level), methods, planner_seeds, str(fleet.context.path)
         )

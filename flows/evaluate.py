@@ -8,7 +8,9 @@ runs only the episodes that are new.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from prefect import flow
@@ -23,7 +25,7 @@ from flows.conditions import submit_condition, submit_reset_free
 from flows.provenance import compare_with_committed, provenance, provenance_markdown
 from flows.tracking import mlflow_run
 from tasks.adapt import run_robot_batch
-from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact
+from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact, Repertoire
 from tasks.caching import task_key
 from tasks.common import write_json, write_parquet, write_text
 from tasks.evaluate import (
@@ -32,9 +34,9 @@ from tasks.evaluate import (
     left_out_model,
     oracle_prior,
     oracle_rf_prior,
-    write_report,
 )
-from tasks.recluster import fit_record
+from tasks.experiences import fit_record
+from tasks.report import write_report
 
 METRICS = (
     "actions_per_target",
@@ -48,56 +50,120 @@ METRICS = (
 )
 
 
-def oracle_priors(
+@dataclass(frozen=True)
+class PendingOracleTables:
+    """The test robots' outcome tables in flight (Prefect futures): table kind -> robot ->
+    (table, noise table or None)."""
+
+    tables: dict[OracleTable, dict[tuple[str, SimSettings], tuple[Any, Any]]]
+
+
+def submit_oracle_tables(
     cfg: ExperimentConfig,
-    fleet: FleetArtifact,
+    repertoire: Repertoire,
     robots: list[tuple[str, SimSettings]],
     methods,
     dask_address,
-) -> dict[str, dict[tuple[str, SimSettings], str]]:
-    """Each test robot's own outcome tables that ``methods`` adapt with: table kind -> (spec
-    JSON, physics) -> ``.npz``.
+) -> PendingOracleTables:
+    """Start the rollouts of the outcome tables that ``methods`` adapt with, on each test robot
+    (a test robot is its condition and its physics: the design simulator's, or its reality's).
 
-    A test robot is its condition and its physics (the design simulator's, or its reality's).
     ``OracleTable.RESET``: the repertoire from a reset on that robot plus its measured
-    reset-free noise; ``RESET_FREE``: the mean of ``evaluation.oracle_rf_chains`` reset-free
-    chains over the whole repertoire (their spread is its noise).
+    reset-free noise; ``RESET_FREE``: ``evaluation.oracle_rf_chains`` reset-free chains over the
+    whole repertoire (their mean is the prior, their spread its noise).
     """
-    rep = fleet.repertoire
     kinds = {method_spec(m).oracle for m in methods}
-    out: dict[OracleTable, dict[tuple[str, SimSettings], str]] = {}
+    tables: dict[OracleTable, dict] = {}
     if OracleTable.RESET in kinds:
-        tables = {r: submit_condition(cfg, rep, r[0], dask_address, r[1]) for r in robots}
-        noise = (
-            {r: submit_reset_free(cfg, rep, r[0], dask_address, settings=r[1]) for r in robots}
-            if cfg.conditions.noise_chains
-            else {}
-        )
-        default_noise = tuple(cfg.clustering.kernel.noise_var)
-        out[OracleTable.RESET] = {}
-        for r in robots:
-            table, noise_table = tables[r].result(), noise[r].result() if noise else None
-            path = cfg.stage_dir("oracle_tables", rep.repertoire_id) / (
-                task_key(oracle_prior, table.stem, noise_table and noise_table.stem, default_noise)
-                + ".npz"
-            )
-            out[OracleTable.RESET][r] = str(oracle_prior(table, noise_table, default_noise, path))
-    if OracleTable.RESET_FREE in kinds:
-        n = cfg.evaluation.oracle_rf_chains
-        chains = {
-            r: submit_reset_free(
-                cfg, rep, r[0], dask_address, all_policies=True, n_chains=n, settings=r[1]
+        tables[OracleTable.RESET] = {
+            r: (
+                submit_condition(cfg, repertoire, r[0], dask_address, r[1]),
+                submit_reset_free(cfg, repertoire, r[0], dask_address, settings=r[1])
+                if cfg.conditions.noise_chains
+                else None,
             )
             for r in robots
         }
-        out[OracleTable.RESET_FREE] = {}
-        for r in robots:
-            table = chains[r].result()
-            path = cfg.stage_dir("oracle_tables", rep.repertoire_id) / (
-                task_key(oracle_rf_prior, table.stem, "rf") + ".npz"
+    if OracleTable.RESET_FREE in kinds:
+        n = cfg.evaluation.oracle_rf_chains
+        tables[OracleTable.RESET_FREE] = {
+            r: (
+                submit_reset_free(
+                    cfg,
+                    repertoire,
+                    r[0],
+                    dask_address,
+                    all_policies=True,
+                    n_chains=n,
+                    settings=r[1],
+                ),
+                None,
             )
-            out[OracleTable.RESET_FREE][r] = str(oracle_rf_prior(table, path))
+            for r in robots
+        }
+    return PendingOracleTables(tables)
+
+
+def oracle_priors(
+    cfg: ExperimentConfig, repertoire: Repertoire, pending: PendingOracleTables
+) -> dict[OracleTable, dict[tuple[str, SimSettings], str]]:
+    """Each test robot's oracle priors from its tables: table kind -> (spec JSON, physics) ->
+    ``.npz``."""
+    out: dict[OracleTable, dict[tuple[str, SimSettings], str]] = {}
+    default_noise = tuple(cfg.clustering.kernel.noise_var)
+    folder = cfg.stage_dir("oracle_tables", repertoire.repertoire_id)
+    for kind, per_robot in pending.tables.items():
+        out[kind] = {}
+        for r, (table_future, noise_future) in per_robot.items():
+            table = table_future.result()
+            if kind is OracleTable.RESET:
+                noise = noise_future.result() if noise_future is not None else None
+                inputs = (table.stem, noise and noise.stem, default_noise)
+                path = folder / (task_key(oracle_prior, *inputs) + ".npz")
+                out[kind][r] = str(oracle_prior(table, noise, default_noise, path))
+            else:
+                path = folder / (task_key(oracle_rf_prior, table.stem, "rf") + ".npz")
+                out[kind][r] = str(oracle_rf_prior(table, path))
     return out
+
+
+def evaluation_cases(cfg: ExperimentConfig, test_conditions: str | None = None) -> pd.DataFrame:
+    """The test cases: draws of the fleet's hidden situations and the novel conditions
+    (``test_conditions``, a condition file, replaces the config's novel set)."""
+    ev = cfg.evaluation
+    novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
+    return sample_test_cases(
+        cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.deployment_stage_seed
+    )
+
+
+def case_robots(cfg: ExperimentConfig, cases: pd.DataFrame) -> dict[str, tuple[str, SimSettings]]:
+    """Each case's test robot: its condition and its physics (its reality, if any)."""
+    settings, reality = cfg.sim.settings(), cfg.reality.deployed()
+    return {
+        c.case: (
+            c.spec,
+            robot_reality(reality, settings, cfg.deployment_stage_seed, int(c.seed))[0],
+        )
+        for c in cases.itertuples()
+    }
+
+
+def start_oracle_tables(
+    cfg: ExperimentConfig,
+    repertoire: Repertoire,
+    test_conditions: str | None = None,
+    dask_address: str | None = None,
+) -> PendingOracleTables:
+    """The evaluation's oracle tables started early: they read only the repertoire and the
+    config, so :func:`flows.pipeline.pipeline` rolls them out while it re-clusters (a
+    single-core stage); :func:`evaluate` gets the same futures (a table is submitted once per
+    process, :func:`flows.conditions.submit_condition`)."""
+    robots = case_robots(cfg, evaluation_cases(cfg, test_conditions))
+    methods = list(cfg.evaluation.methods)
+    return submit_oracle_tables(
+        cfg, repertoire, list(dict.fromkeys(robots.values())), methods, dask_address
+    )
 
 
 def fraction_models(cfg: ExperimentConfig, fleet: FleetArtifact, clusters: ClusterArtifact):
@@ -190,12 +256,8 @@ def evaluate(
     """Stage 6: every method of ``evaluation.methods`` adapts on the same test cases (seen
     situations and novel conditions, the same targets and planner seeds); paired tests, the
     positive controls, plots and ``summary.json`` / ``results.md`` in the output directory."""
-    ev = cfg.evaluation
-    novel = load_condition_list(test_conditions) if test_conditions else cfg.novel_conditions()
-    cases = sample_test_cases(
-        cfg.world_distribution(), novel, ev.n_seen, ev.novel_seeds, cfg.deployment_stage_seed
-    )
-    methods = list(ev.methods)
+    cases = evaluation_cases(cfg, test_conditions)
+    methods = list(cfg.evaluation.methods)
     key = task_key(
         write_report,
         fleet.context,
@@ -243,19 +305,16 @@ def evaluation_jobs(
     dask_address: str | None,
 ) -> tuple[CaseSetup, list[list]]:
     """The priors every method needs (oracle tables, fraction, baseline and left-out models)
-    and each case's robot jobs."""
+    and each case's robot jobs. The oracle tables' rollouts (on the workers) run while the
+    models are fitted (here, one core)."""
     ev = cfg.evaluation
     settings, task, mcts = cfg.sim.settings(), TaskSettings.from_config(cfg.arena), cfg.mcts
     reality = cfg.reality.deployed()
-    # Each case's test robot: its condition and its physics (its reality, if any).
-    robot = {
-        c.case: (
-            c.spec,
-            robot_reality(reality, settings, cfg.deployment_stage_seed, int(c.seed))[0],
-        )
-        for c in cases.itertuples()
-    }
-    oracles = oracle_priors(cfg, fleet, list(dict.fromkeys(robot.values())), methods, dask_address)
+    robot = case_robots(cfg, cases)
+    rep = fleet.repertoire
+    pending = submit_oracle_tables(
+        cfg, rep, list(dict.fromkeys(robot.values())), methods, dask_address
+    )
     fleet_methods = methods_where(lambda s: s.fleet_model, methods)
     setup = CaseSetup(
         methods,
@@ -272,6 +331,7 @@ def evaluation_jobs(
         left_out_models(cfg, fleet, cases) if ev.left_out and fleet_methods else {},
         ev.probe_policies,
     )
+    oracles = oracle_priors(cfg, rep, pending)
     # The probe sets' reference: each test robot's oracle table (issue #22).
     probes = oracles.get(OracleTable.RESET, {}) if ev.probe_policies else {}
     oracle_methods = methods_where(lambda s: s.oracle is not None, methods)

@@ -29,7 +29,7 @@ from prefect import flow
 from clusterte.config import load_config
 from flows.basis import build_basis
 from flows.conditions import evaluate_conditions
-from flows.evaluate import evaluate
+from flows.evaluate import evaluate, start_oracle_tables
 from flows.evolve import evolve_repertoire
 from flows.fleet import deploy_fleet, wave_actions_per_target, wave_curve
 from flows.recluster import pointer_path, recluster
@@ -123,6 +123,10 @@ def pipeline(
         save_pointer(pointer_path(cfg), fleet, None)
         if last < 4:
             return done(rep, cond, basis, fleet)
+        # The evaluation's oracle tables read only the repertoire and the config: their rollouts
+        # (on the workers) run beside the re-clustering (one core); evaluate picks them up.
+        if last >= 5:
+            start_oracle_tables(cfg, rep, test_conditions, dask_address)
         with clock.stage("recluster"):
             clusters = recluster(config_path, fleet, run.run_id)
         save_pointer(pointer_path(cfg), fleet, clusters)

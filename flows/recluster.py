@@ -23,7 +23,8 @@ from clusterte.reclustering import cluster_scores, subcluster_purity
 from flows.tracking import mlflow_run
 from tasks.artifacts import ClusterArtifact, FleetArtifact, load_pointer
 from tasks.caching import task_key
-from tasks.recluster import recluster_task, score_clusters
+from tasks.recluster import recluster_task
+from tasks.report import score_clusters
 
 CURRENT = "current"
 
@@ -151,7 +152,6 @@ def recluster(
                 },
                 step=int(rec["sweep"]),
             )
-        run.artifact(model.model_dir / "trace.png")
         scores = score_clusters(model.model_dir, fleet.ground_truth, model.model_dir / "scores")
         run.metrics({"ari": scores["ari"], "nmi": scores["nmi"], "seconds": seconds})
         run.artifact(model.model_dir / "scores")

@@ -9,12 +9,12 @@ import pandas as pd
 from prefect import task
 
 from clusterte.adapt.context import AdaptationContext
-from clusterte.density import nested_subset
+from clusterte.fleet_counts import nested_subset
 from clusterte.reclustering import cluster_experiences, extend_model, robot_of, robot_seed_keys
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
 from tasks.common import write_json
-from tasks.recluster import FIT_RECORD, experiences_digest, read_experiences
+from tasks.experiences import FIT_RECORD, experiences_digest, read_experiences
 
 if TYPE_CHECKING:
     from clusterte.config import ClusteringConfig

@@ -1,4 +1,5 @@
-"""Tasks of the evaluation stage: oracle priors, fleet-fraction models, the report."""
+"""Tasks of the evaluation stage: oracle priors and the fleet models the methods adapt with
+(the report: :mod:`tasks.report`)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,9 @@ import numpy as np
 import pandas as pd
 from prefect import task
 
-from clusterte import report
 from clusterte.adapt.context import AdaptationContext, OraclePrior
 from clusterte.condition_outcomes import DIMS
-from clusterte.methods import HEADLINE, REFERENCE, FleetPrior, method_spec
+from clusterte.methods import FleetPrior, method_spec
 from clusterte.priors import ClusterModel
 from clusterte.reclustering import (
     cluster_experiences,
@@ -24,15 +24,14 @@ from clusterte.reclustering import (
     robot_of,
     robot_seed_keys,
 )
-from clusterte.test_sets import SEEN
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
-from tasks.common import save_figure, write_json, write_parquet
+from tasks.common import write_json
 from tasks.conditions import read_reset_free
-from tasks.recluster import FIT_RECORD, experiences_digest, read_experiences
+from tasks.experiences import FIT_RECORD, experiences_digest, read_experiences
 
 if TYPE_CHECKING:
-    from clusterte.config import ArenaConfig, ClusteringConfig
+    from clusterte.config import ClusteringConfig
 
 
 @task(name="oracle-prior", cache_policy=STAGE_CACHE, persist_result=True)
@@ -156,65 +155,3 @@ def fleet_baseline_priors(
         write_json(record, out / "fleet_kernels" / FIT_RECORD)
         paths.update({m: str(path) for m in kernel_methods})
     return paths
-
-
-@task(name="evaluation-report")
-def write_report(
-    actions_path: Path,
-    arena: ArenaConfig,
-    baselines: list[str],
-    n_boot: int,
-    seed: int,
-    out_dir: Path,
-    variants: tuple[str, ...] = (),
-    attribution: tuple[str, ...] = (),
-    primary: tuple[tuple[str, str], ...] = (),
-) -> dict:
-    """Metrics, paired tests, plots and Markdown of every method (``summary.json``)."""
-    out = Path(out_dir)
-    actions = pd.read_parquet(actions_path)
-    episodes = report.episode_metrics(actions, arena.n_targets, arena.max_actions_per_target)
-    write_parquet(report.capability_recovered(episodes), out / "episodes.parquet")
-    # A case's metric is the mean over its planner replicates (paired tests pair cases).
-    cap = report.capability_recovered(report.case_metrics(episodes))
-    write_parquet(cap, out / "cases_metrics.parquet")
-    calibration = report.calibration(actions)
-    write_parquet(calibration, out / "calibration.parquet")
-    summary = report.summarize(
-        cap,
-        baselines,
-        n_boot=n_boot,
-        seed=seed,
-        calibration=calibration,
-        variants=variants,
-        attribution=attribution,
-        primary=primary,
-    )
-    (out / "results.md").write_text(report.markdown_table(summary))
-    main = report.main_fraction(actions[actions["test_set"] != "reference"])
-    save_figure(report.plot_learning_curves(main, arena.n_targets), out / "learning_curves.png")
-    save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
-    missing = main[(main["method"] == REFERENCE) & main["condition"].str.contains("missing")]
-    if len(missing):
-        save_figure(
-            report.plot_prediction_error(missing), out / "rte_missing_leg_prediction_error.png"
-        )
-        summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(
-            missing
-        ).to_dict("list")
-    write_json(summary, out / "summary.json")
-    save_figure(report.plot_method_means(summary), out / "method_means.png")
-    if (main["method"] == HEADLINE).any():
-        save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
-    for test_set in sorted(main["test_set"].unique()):
-        case = sorted(main.loc[main["test_set"] == test_set, "case"].unique())[0]
-        save_figure(
-            report.plot_paths(main, case, list(arena.bounds), target_radius=arena.target_radius),
-            out / f"paths_{test_set}.png",
-        )
-    for test_set in sorted(cap.loc[cap["test_set"] != "reference", "test_set"].unique()):
-        save_figure(report.plot_by_condition(cap, test_set), out / f"by_condition_{test_set}.png")
-    collab = cap[cap["method"].isin([HEADLINE, REFERENCE]) & (cap["test_set"] == SEEN)]
-    if collab["fleet_fraction"].nunique() > 1:
-        save_figure(report.plot_collab_curve(collab), out / "collab_curve.png")
-    return summary

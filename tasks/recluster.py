@@ -1,4 +1,5 @@
-"""Tasks of the re-clustering stage: Gibbs sampling into a new model version, its scores."""
+"""Task of the re-clustering stage: Gibbs sampling into a new model version (its scores and
+plots: :mod:`tasks.report`)."""
 
 from __future__ import annotations
 
@@ -8,71 +9,19 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
 
-from clusterte import report
 from clusterte.adapt.context import AdaptationContext
-from clusterte.archive import ExperienceArchive
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
-from clusterte.reclustering import (
-    cluster_experiences,
-    cluster_scores,
-    extend_model,
-    robot_order,
-    robot_seed_keys,
-    subcluster_table,
-)
+from clusterte.reclustering import cluster_experiences, extend_model, robot_seed_keys
 from tasks.artifacts import ClusterArtifact, FleetArtifact
-from tasks.common import save_figure, write_json, write_parquet
+from tasks.common import write_json, write_parquet
+from tasks.experiences import FIT_RECORD, experiences_digest, fit_record, read_experiences
 
 if TYPE_CHECKING:
     from clusterte.config import ClusteringConfig
-
-
-FIT_RECORD = "fit.json"
-"""In a model directory: what the model was fitted on (experience count and content hash)."""
-
-
-def open_archive(fleet: FleetArtifact) -> ExperienceArchive:
-    return ExperienceArchive(
-        fleet.archive_root, fleet.repertoire.repertoire_id, fleet.repertoire.n_policies
-    )
-
-
-def read_experiences(
-    fleet: FleetArtifact,
-) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], pd.DataFrame]:
-    """The experiences ``fleet`` names (all archived ones if it names none), in robot order.
-
-    Returns
-    -------
-    experiences : ``[(experience_id, policy_ids (n,), outcomes (n, 3))]`` sorted by (robot id,
-        ordinal), see :func:`clusterte.reclustering.robot_order`.
-    records : their archive records (experience_id, robot_id, upload_batch, hash, n_steps,
-        ordinal), see :meth:`clusterte.archive.ExperienceArchive.records`.
-    """
-    archive = open_archive(fleet)
-    records = archive.records()
-    ids = fleet.experience_ids
-    if ids is not None:
-        records = records[records["experience_id"].isin(set(ids))].reset_index(drop=True)
-    experiences = archive.experiences(ids)
-    return robot_order(experiences, records), records
-
-
-def experiences_digest(records: pd.DataFrame) -> str:
-    """Content hash of a set of archived experiences (their ids and content hashes)."""
-    pairs = sorted(zip(records["experience_id"], records["hash"], strict=True))
-    return hashlib.sha256(json.dumps(pairs).encode()).hexdigest()[:16]
-
-
-def fit_record(model_dir: Path) -> dict:
-    """What the model in ``model_dir`` was fitted on (``{}`` for a model from before records)."""
-    path = Path(model_dir) / FIT_RECORD
-    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _key_of(model_dir: Path | None) -> str | None:
@@ -176,7 +125,6 @@ def recluster_task(
     def write(directory: Path) -> None:
         model.save(directory)
         write_parquet(pd.DataFrame(trace), directory / "trace.parquet")
-        save_figure(report.plot_gibbs_trace(trace), directory / "trace.png")
         write_json(record, directory / FIT_RECORD)
 
     version, out = store.save(write, key=fit_key)
@@ -188,22 +136,3 @@ def recluster_task(
         out, version, False, len(ids), model.n_clusters, experiences_hash=digest
     )
     return artifact, scalar_trace, seconds
-
-
-@task(name="score-clusters")
-def score_clusters(model_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
-    """ARI / NMI against the hidden situations (evaluation only: never an input to adaptation)."""
-    model, truth = ClusterModel.load(model_dir), pd.read_parquet(ground_truth)
-    df, table, scores = cluster_scores(model, truth)
-    out = Path(out_dir)
-    write_parquet(df, out / "assignments.parquet")
-    write_parquet(table.reset_index(), out / "contingency.parquet")
-    save_figure(report.plot_contingency(table), out / "contingency.png")
-    write_json(scores, out / "scores.json")
-    (out / "contingency.txt").write_text(table.to_string())
-    for name, m in (("subclusters", model), ("finetuned_subclusters", model.finetuned)):
-        if m is not None and m.subclusters:
-            subs = subcluster_table(m, truth)
-            write_parquet(subs, out / f"{name}.parquet")
-            save_figure(report.plot_subclusters(subs), out / f"{name}.png")
-    return scores

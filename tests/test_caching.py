@@ -152,10 +152,8 @@ def test_real_stages_have_disjoint_concerns():
     assert not {"clusterte.report", "clusterte.dp", "clusterte.config"} & set(evolve)
     conditions = module_closure("tasks.conditions")
     assert "clusterte.basis" not in conditions and "clusterte.report" not in conditions
-    evaluate = module_closure("tasks.evaluate")
-    assert "clusterte.report" in evaluate or any(
-        m.startswith("clusterte.report.") for m in evaluate
-    )
+    report = module_closure("tasks.report")
+    assert "clusterte.report" in report and "clusterte.reclustering" in report
 
 
 def test_content_key_is_stable_and_sensitive():
@@ -223,3 +221,16 @@ def test_reproduction_verdict_reads_the_headline_comparisons(tmp_path):
     flipped = run(0.2, 0.1)  # both change sign
     assert flipped.verdict == "beyond" and len(flipped.headline_off) == 2
     assert "DIFFERS" in flipped.line and "2 of 2" in flipped.line
+
+
+def test_a_report_change_moves_no_fitted_model_or_episode():
+    """The report (tables, tests, plots: ``clusterte.report``, ``tasks.report``) is in no key of
+    a task that fits a model or runs episodes: regenerating results after a report change
+    reruns only the report tasks (their models' paths, and so the episodes' keys, stay)."""
+    from tasks.caching import module_closure
+
+    fitting = ("tasks.adapt", "tasks.basis", "tasks.conditions", "tasks.density")
+    for task in (*fitting, "tasks.evaluate", "tasks.evolve", "tasks.recluster"):
+        closure = module_closure(task)
+        assert not [m for m in closure if m.startswith("clusterte.report") or m == "tasks.report"]
+    assert "clusterte.report" in module_closure("tasks.report")

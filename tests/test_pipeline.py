@@ -578,10 +578,10 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
                     "novel": None,
                     "planner_seeds": 1,
                     "collab_fractions": [1.0],
-                    "methods": ["rte", "proposed", "oracle"],
+                    "methods": ["rte", "proposed_sub", "oracle"],
                 },
-                "comparisons": ["oracle:rte", "proposed:rte"],
-                "density": {"levels": [1, 2], "methods": ["proposed"]},
+                "comparisons": ["oracle:rte", "proposed_sub:rte"],
+                "density": {"levels": [1, 2], "methods": ["proposed_sub"]},
             }
         )
     )
@@ -596,21 +596,21 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     assert all(sp["situations"][0] == "intact" and len(set(sp["situations"])) == 3 for sp in specs)
     base = first_run[0]
     for d in s["draws"]:
-        assert set(d["primary"]["seen"]) == {"oracle_vs_rte", "proposed_vs_rte"}
+        assert set(d["primary"]["seen"]) == {"oracle_vs_rte", "proposed_sub_vs_rte"}
         assert d["reality_gap"]["intact_prediction_error"] > 0
         assert (Path(d["results_dir"]) / "summary.json").is_file()
     for k in range(2):
         path = study.out_dir / f"draw-{k}" / "config.yaml"
         res = pipeline(str(path), until="basis")
         assert res.repertoire == base.repertoire and res.basis == base.basis
-    for name in ("oracle_vs_rte", "proposed_vs_rte"):
+    for name in ("oracle_vs_rte", "proposed_sub_vs_rte"):
         assert s["pooled"][name]["n_draws"] == 2 and len(s["pooled"][name]["per_draw"]) == 2
     assert (study.out_dir / "forest.png").stat().st_size > 1000
     assert (study.out_dir / "gap_closure.png").stat().st_size > 1000
     results = (study.out_dir / "results.md").read_text()
     assert "Pooled (random effects" in results and specs[1]["situations"][1] in results
     diag = pd.read_parquet(study.out_dir / "diagnostics.parquet")
-    assert set(diag["draw"]) == {0, 1} and set(diag["method"]) == {"proposed"}
+    assert set(diag["draw"]) == {0, 1} and set(diag["method"]) == {"proposed_sub"}
     assert "Where the fleet priors fall short" in results
     # The dose-response (issue #30): level 1 re-fits on one robot per situation, level 2 (every
     # situation's fleet) on all of them; each level's runs are the draw's seen cases.
@@ -618,12 +618,20 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     assert sorted(zip(per_draw["draw"], per_draw["robots_per_situation"], strict=True)) == [
         (0, 1), (0, 2), (1, 1), (1, 2)
     ]  # fmt: skip
-    assert (per_draw["n_cases"] <= 3).all() and set(per_draw["method"]) == {"proposed"}
-    fits = sorted(
-        json.loads(p.read_text())["n_experiences"]
-        for p in Path(first_run[0].fleet.archive_root).parents[1].glob("models/density/*/fit.json")
+    assert (per_draw["n_cases"] <= 3).all() and set(per_draw["method"]) == {"proposed_sub"}
+    density_dirs = list(
+        Path(first_run[0].fleet.archive_root).parents[1].glob("models/density/*/fit.json")
     )
+    fits = sorted(json.loads(p.read_text())["n_experiences"] for p in density_dirs)
     assert fits == [3, 3, 6, 6]
+    # each level's model has only the parts its methods read: sub-clusters, no fine-tuned basis
+    # or calibration
+    from clusterte.priors import ClusterModel
+
+    for path in density_dirs:
+        model = ClusterModel.load(path.parent)
+        assert model.subcluster_alpha is not None and model.finetuned is None
+        assert model.calibration is None
     assert {r["robots_per_situation"] for r in s["dose_response"]["pooled"]} == {1, 2}
     assert (study.out_dir / "dose_response.png").stat().st_size > 1000
     assert "Dose-response within worlds" in results
