@@ -20,6 +20,7 @@ from pydantic import (
     model_validator,
 )
 
+from clusterte.comparisons import Comparison
 from clusterte.methods import (
     CONTROL,
     HEADLINE,
@@ -380,18 +381,15 @@ class EvaluationConfig(_Section):
     @model_validator(mode="after")
     def _primary(self) -> EvaluationConfig:
         for pair in self.primary:
-            a, sep, b = pair.partition(":")
-            if not sep or a == b:
-                raise ValueError(f"evaluation.primary {pair!r}: write two methods as 'a:b'")
-            for m in (a, b):
+            for m in Comparison.parse(pair, "evaluation.primary"):
                 if m not in self.methods:
                     raise ValueError(
                         f"evaluation.primary {pair!r}: {m!r} is not in evaluation.methods"
                     )
         return self
 
-    def primary_pairs(self) -> tuple[tuple[str, str], ...]:
-        return tuple(tuple(p.split(":", 1)) for p in self.primary)  # type: ignore[misc]
+    def primary_pairs(self) -> tuple[Comparison, ...]:
+        return tuple(Comparison.parse(p) for p in self.primary)
 
 
 #: Optional keys added after results were keyed on their configs: hashed only when set
@@ -618,9 +616,7 @@ class RobustnessConfig(_Section):
     @model_validator(mode="after")
     def _comparisons(self) -> RobustnessConfig:
         for pair in self.comparisons:
-            a, sep, b = pair.partition(":")
-            if not sep or not a or not b or a == b:
-                raise ValueError(f"comparisons {pair!r}: write two methods as 'a:b'")
+            Comparison.parse(pair, "comparisons")
         control = f"{CONTROL}:{REFERENCE}"
         if control not in self.comparisons:
             raise ValueError(f"comparisons must include {control!r} (the positive control)")
@@ -629,8 +625,8 @@ class RobustnessConfig(_Section):
     def base_path(self) -> Path:
         return (Path(self.source).parent / self.base).resolve() if self.source else Path(self.base)
 
-    def comparison_pairs(self) -> tuple[tuple[str, str], ...]:
-        return tuple(tuple(p.split(":", 1)) for p in self.comparisons)  # type: ignore[misc]
+    def comparison_pairs(self) -> tuple[Comparison, ...]:
+        return tuple(Comparison.parse(p) for p in self.comparisons)
 
 
 def load_robustness_config(path: str | Path) -> RobustnessConfig:

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
+from clusterte.comparisons import Comparison
 from clusterte.methods import CONTROL, REFERENCE
 from clusterte.report import holm, main_fraction
 from clusterte.sim.conditions import N_LEGS, ConditionDistribution, Jitter, WeightedCondition
@@ -767,20 +768,20 @@ def pool_draws(
     """
     out: dict = {}
     for a, b in pairs:
-        name = f"{a}_vs_{b}"
+        name = Comparison(a, b).key
         per = [_paired(((d.get("primary") or {}).get(test_set) or {}).get(name)) for d in draws]
         ok = [p for p in per if p is not None]
         entry: dict = {"per_draw": [None if p is None else p[0] for p in per]}
         if ok:
             entry |= random_effects([p[0] for p in ok], [p[1] for p in ok]).to_json()
         out[name] = entry
-    names = [f"{a}_vs_{b}" for a, b in pairs]
+    names = [Comparison(a, b).key for a, b in pairs]
     for name, p in zip(names, holm([out[n].get("p_value") for n in names]), strict=True):
         out[name]["p_holm"] = p
-    control = out.get(f"{CONTROL}_vs_{REFERENCE}", {}).get("estimate")
+    control = out.get(Comparison(CONTROL, REFERENCE).key, {}).get("estimate")
     has_control = control is not None and control < 0
     for a, b in pairs:
-        entry = out[f"{a}_vs_{b}"]
+        entry = out[Comparison(a, b).key]
         if b != REFERENCE or "estimate" not in entry:
             entry |= GapClosure(None, None, 0).to_json()
         elif a == CONTROL:

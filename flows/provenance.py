@@ -9,7 +9,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from clusterte import numerics
+from clusterte.comparisons import Comparison
 from clusterte.config import ExperimentConfig
+from clusterte.methods import CONTROL, REFERENCE
 
 REPO = Path(__file__).resolve().parents[1]
 COMMITTED = REPO / "docs" / "results"
@@ -120,10 +122,11 @@ def headline_comparisons(summary: dict) -> dict[str, dict]:
     for test_set, family in summary.get("primary", {}).items():
         for name, t in family.items():
             out[f"{test_set}/{name}"] = t
+    control = Comparison(CONTROL, REFERENCE).key
     for test_set, family in summary.get("controls", {}).items():
-        t = (family.get("oracle_vs_rte") or {}).get("actions_per_target")
+        t = (family.get(control) or {}).get("actions_per_target")
         if t:
-            out[f"{test_set}/oracle_vs_rte"] = t
+            out[f"{test_set}/{control}"] = t
     return {k: t for k, t in out.items() if t and t.get("mean_difference") is not None}
 
 

@@ -122,3 +122,16 @@ def test_primary_comparisons_name_two_configured_methods():
         EvaluationConfig(methods=["rte", "proposed"], primary=["proposed:fleet_pooled"])
     with pytest.raises(ValueError, match="write two methods as 'a:b'"):
         EvaluationConfig(methods=["rte", "proposed"], primary=["proposed-rte"])
+
+
+def test_a_comparison_is_written_a_colon_b_and_keyed_a_vs_b():
+    from clusterte.comparisons import Comparison
+
+    c = Comparison.parse("proposed_sub:rte")
+    assert c == ("proposed_sub", "rte") and c.key == "proposed_sub_vs_rte"
+    assert c.label == "proposed_sub − rte" and Comparison.from_key(c.key) == c
+    for bad in ("rte", "rte:rte", ":rte", "a:b:c"):
+        with pytest.raises(ValueError, match="write two methods as 'a:b'"):
+            Comparison.parse(bad, "evaluation.primary")
+    with pytest.raises(ValueError, match="not a comparison key"):
+        Comparison.from_key("rte")

@@ -829,3 +829,24 @@ def test_probe_errors_per_step_are_summarised_last_and_change_nothing_else():
     assert {k: v for k, v in summary.items() if k != "probe"} == without
     md = report.markdown_table(summary)
     assert "fixed probe set" in md and "after 2" in md and "0.050 [0.050, 0.050] (2)" in md
+
+
+def test_each_number_has_its_own_stream():
+    """Issue #31: every interval and test draws from a stream named by what it draws, so a pair
+    tested twice gets one interval and removing a method moves no other number."""
+    cases = study_cases(oracles=("oracle",))
+    primary = (("proposed_sub", "rte"),)
+    summary = report.summarize(cases, ["no_adapt", "rte"], n_boot=50, primary=primary)
+    main = summary["tests"]["seen"]["proposed_sub_vs_rte"]["actions_per_target"]
+    again = summary["primary"]["seen"]["proposed_sub_vs_rte"]
+    assert again["ci"] == main["ci"] and again["p_value"] == main["p_value"]
+    without = report.summarize(
+        cases[cases["method"] != "no_adapt"], ["rte"], n_boot=50, primary=primary
+    )
+    for ts, per_method in without["methods"].items():
+        for m, entry in per_method.items():
+            assert summary["methods"][ts][m] == entry
+    assert without["controls"] == summary["controls"]
+    assert without["primary"] == summary["primary"]
+    other_seed = report.summarize(cases, ["rte"], n_boot=50, seed=1)
+    assert other_seed["methods"]["seen"]["rte"] != summary["methods"]["seen"]["rte"]

@@ -11,6 +11,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
+from clusterte.comparisons import Comparison
 from clusterte.methods import HEADLINE
 from clusterte.methods import REFERENCE as REFERENCE_METHOD
 from clusterte.plotting import plt
@@ -444,7 +445,7 @@ def plot_forest(summary: dict) -> Figure:
         ax.set_yticks(range(len(labels)))
         ax.set_yticklabels(labels, fontsize=7)
         ax.invert_yaxis()
-        ax.set(title=name.replace("_vs_", " − "), xlabel="actions per target (95% CI)")
+        ax.set(title=Comparison.from_key(name).label, xlabel="actions per target (95% CI)")
     fig.tight_layout()
     return fig
 

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 
 import pandas as pd
 
+from clusterte.comparisons import Comparison
 from clusterte.methods import CONTROL, REFERENCE
 from clusterte.report._tables import _fmt_p
 
@@ -94,7 +95,9 @@ def _fleet(spec: Mapping) -> str:
 def _draw_row(d: Mapping) -> str:
     """One row of the draws table: spec, intact prediction error, the control and situations."""
     spec = d["spec"]
-    ctrl = (d["primary"]["seen"].get(f"{CONTROL}_vs_{REFERENCE}") or {}) if d["primary"] else {}
+    ctrl = (
+        (d["primary"]["seen"].get(Comparison(CONTROL, REFERENCE).key) or {}) if d["primary"] else {}
+    )
     err = d["reality_gap"]["intact_prediction_error"]
     counts = spec.get("robots_by_situation") or [None] * len(spec["situations"])
     names = ", ".join(
@@ -185,7 +188,7 @@ def _dose_response_section(dose: Mapping | None) -> list[str]:
 
 def _pooled_row(name: str, e: Mapping) -> str:
     per = ", ".join(_opt(v, "+.2f") for v in e["per_draw"])
-    label = name.replace("_vs_", " − ")
+    label = Comparison.from_key(name).label
     if "estimate" not in e:
         return f"| {label} | – | – | – | – | – | – | {per} |"
     return (

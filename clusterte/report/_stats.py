@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -12,6 +13,7 @@ import pandas as pd
 from scipy import optimize, stats
 
 from clusterte._io import jsonable as _jsonable
+from clusterte.comparisons import Comparison
 from clusterte.methods import FAMILY_REFERENCES, HEADLINE, REFERENCE, Row, methods_where
 from clusterte.report._metrics import (
     _duplicated_cases,
@@ -371,16 +373,18 @@ def summarize(
     the oracle significantly beats ``rte``.  ``capability_recovered`` is computed if absent.
     ``variants`` (default: the registry's ``Row.VARIANT`` methods present) are each tested
     against :data:`VARIANT_REFERENCES` on
-    :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``
-    (their intervals and tests are drawn after everything else, so adding variants leaves every
-    other number as it was). ``attribution`` rows (the registry's ``Row.ATTRIBUTION``) come after
-    the variants, in the same way: each tested against :data:`ATTRIBUTION_REFERENCES` under
+    :data:`VARIANT_METRICS`, under ``summary["variants"][test_set]["<variant>_vs_<ref>"]``.
+    ``attribution`` rows (the registry's ``Row.ATTRIBUTION``) come after the variants, each
+    tested against :data:`ATTRIBUTION_REFERENCES` under
     ``summary["attribution"][test_set]["<row>_vs_<ref>"]``. ``primary``: the declared primary
     comparisons ``(a, b)``, tested last on ``actions_per_target`` with Holm-adjusted p-values
     over the family of each test set (``summary["primary"][test_set]["<a>_vs_<b>"]``: the paired
     test plus ``p_holm``). With probe-set columns (``probe_error_<n>``) ``summary["probe"]
-    [test_set][method][column]`` holds their mean, CI and n (cases with that many actions),
-    drawn last.
+    [test_set][method][column]`` holds their mean, CI and n (cases with that many actions).
+    Every interval and test draws from a stream of its own, named by what it draws (e.g. the
+    test of ``a`` against ``b`` on a metric in a test set): adding or removing a method, a
+    family or a comparison leaves every other number as it was, and a pair tested in two
+    families (a main test and a primary comparison) gets the same interval in both.
 
     Parameters
     ----------
@@ -393,8 +397,7 @@ def summarize(
     proposed : str, default: :data:`clusterte.methods.HEADLINE`
     n_boot : int, default=2000
     seed : int, default=0
-        Seed of the one Generator shared by every interval and test, in order (methods, then
-        proposed tests, then controls, per test set).
+        Seed of every stream (with each stream's name).
     calibration : DataFrame, optional
         Output of :func:`~clusterte.report.calibration`, stored as ``summary["calibration"]``
         (via :func:`~clusterte.report.calibration_summary`); ``{}`` if not given.
@@ -418,7 +421,7 @@ def summarize(
     if variants is None:
         variants = list(methods_where(lambda s: s.row is Row.VARIANT))
         variants = [v for v in variants if v in set(main["method"])]
-    draws = _Draws(main, n_boot, np.random.default_rng(seed))
+    draws = _Draws(main, n_boot, seed)
     fractions = _fractions(main) if len(main) else pd.Series(dtype=float)
     summary: dict[str, Any] = {
         "methods": {},
@@ -432,8 +435,6 @@ def summarize(
         "proposed": proposed,
         "baselines": list(baseline_methods),
     }
-    # The order below is the order of the draws from the one Generator: every family after
-    # the main table is drawn later, so adding one leaves every number before it as it was.
     for ts in draws.test_sets():
         _main_family(draws, summary, ts, baseline_methods, proposed, {*variants, *attribution})
     summary["variants"] = _extra_rows(draws, summary, variants, VARIANT_REFERENCES)
@@ -449,11 +450,19 @@ def summarize(
 
 @dataclass
 class _Draws:
-    """The main fraction's case rows and the one Generator every interval and test draws from."""
+    """The main fraction's case rows and the streams the intervals and tests draw from: one per
+    number, named by what it draws (issue #31), so that no number depends on which others were
+    drawn before it."""
 
     main: pd.DataFrame
     n_boot: int
-    rng: np.random.Generator
+    seed: int
+
+    def stream(self, *name: str) -> np.random.Generator:
+        """The Generator of the draws named ``name`` (e.g. ``("test", "seen", a, b, metric)``)."""
+        digest = hashlib.sha256("\x1f".join(name).encode()).digest()
+        words = np.frombuffer(digest[:16], dtype=np.uint32).tolist()
+        return np.random.default_rng(np.random.SeedSequence([int(self.seed), *words]))
 
     def test_sets(self) -> list[str]:
         return _order_test_sets(self.main["test_set"].unique())
@@ -461,20 +470,22 @@ class _Draws:
     def rows(self, test_set: str) -> pd.DataFrame:
         return self.main[self.main["test_set"] == test_set]
 
-    def method_entry(self, ep: pd.DataFrame) -> dict[str, Any]:
+    def method_entry(self, ep: pd.DataFrame, test_set: str, method: str) -> dict[str, Any]:
         """Mean, bootstrap CI and count of every summary metric of one method's cases."""
         entry: dict[str, Any] = {"n": len(ep), "n_cases": int(ep["case"].nunique())}
         for metric in SUMMARY_METRICS:
             if metric not in ep.columns:
                 continue
             v = ep[metric].astype(float).to_numpy()
+            rng = self.stream("method", test_set, method, metric)
             entry[metric] = _mean(v)
-            entry[f"{metric}_ci"] = list(bootstrap_ci(v, self.n_boot, self.rng))
+            entry[f"{metric}_ci"] = list(bootstrap_ci(v, self.n_boot, rng))
             entry[f"{metric}_n"] = int(np.isfinite(v).sum())
         return entry
 
     def test(self, metric: str, a: str, b: str, test_set: str) -> dict:
-        return paired_test(self.main, metric, a, b, test_set, n_boot=self.n_boot, rng=self.rng)
+        rng = self.stream("test", test_set, a, b, metric)
+        return paired_test(self.main, metric, a, b, test_set, n_boot=self.n_boot, rng=rng)
 
 
 def _main_family(
@@ -484,14 +495,14 @@ def _main_family(
     against each baseline and the positive controls, into ``summary``."""
     sub = draws.rows(ts)
     summary["methods"][ts] = {
-        m: draws.method_entry(sub[sub["method"] == m])
+        m: draws.method_entry(sub[sub["method"] == m], ts, m)
         for m in _order_methods(sub["method"].unique())
         if m not in later
     }
     present = set(sub["method"])
     if proposed in present:
         summary["tests"][ts] = {
-            f"{proposed}_vs_{b}": {
+            Comparison(proposed, b).key: {
                 metric: draws.test(metric, proposed, b, ts) for metric in TEST_METRICS
             }
             for b in baselines
@@ -499,7 +510,7 @@ def _main_family(
         }
     if CONTROL_BASELINE in present:
         controls = {
-            f"{o}_vs_{CONTROL_BASELINE}": {
+            Comparison(o, CONTROL_BASELINE).key: {
                 metric: draws.test(metric, o, CONTROL_BASELINE, ts)
                 for metric in CONTROL_METRICS
                 if metric in draws.main.columns
@@ -523,10 +534,10 @@ def _extra_rows(
         entries = {**summary["methods"].get(ts, {})}
         for r in rows:
             if r in present:
-                entries[r] = draws.method_entry(sub[sub["method"] == r])
+                entries[r] = draws.method_entry(sub[sub["method"] == r], ts, r)
         summary["methods"][ts] = {m: entries[m] for m in _order_methods(entries)}
         tests = {
-            f"{r}_vs_{ref}": {
+            Comparison(r, ref).key: {
                 metric: draws.test(metric, r, ref, ts)
                 for metric in VARIANT_METRICS
                 if metric in draws.main.columns
@@ -547,7 +558,7 @@ def _primary_family(draws: _Draws, primary: Sequence[tuple[str, str]]) -> dict[s
     for ts in draws.test_sets():
         present = set(draws.rows(ts)["method"])
         family = {
-            f"{a}_vs_{b}": draws.test("actions_per_target", a, b, ts)
+            Comparison(a, b).key: draws.test("actions_per_target", a, b, ts)
             for a, b in primary
             if a in present and b in present
         }
@@ -575,7 +586,9 @@ def _probe_table(draws: _Draws, probes: Sequence[str]) -> dict[str, Any]:
                 if np.isfinite(v).any():
                     table[m][col] = {
                         "mean": _mean(v),
-                        "ci": list(bootstrap_ci(v, draws.n_boot, draws.rng)),
+                        "ci": list(
+                            bootstrap_ci(v, draws.n_boot, draws.stream("probe", ts, m, col))
+                        ),
                         "n": int(np.isfinite(v).sum()),
                     }
         if any(table.values()):
