@@ -665,4 +665,14 @@ def load_robustness_config(path: str | Path) -> RobustnessConfig:
         )
     except ValidationError as err:
         raise ConfigFileError(format_validation_error(path, err)) from None
+    for m in cfg.density.methods if cfg.density else ():
+        parts = method_spec(m).model_parts
+        if ModelPart.FINETUNED in parts and not base_cfg.clustering.finetune.enabled:
+            raise ConfigFileError(
+                f"{path}: density.methods has {m}: set clustering.finetune.enabled"
+            )
+        if parts - {ModelPart.FINETUNED} and not base_cfg.clustering.subclusters.enabled:
+            raise ConfigFileError(
+                f"{path}: density.methods has {m}: set clustering.subclusters.enabled in {base}"
+            )
     return cfg

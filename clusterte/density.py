@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import pandas as pd
 
-from clusterte.fleet_counts import nested_subset
+from clusterte.fleet_subsets import nested_subset
 from clusterte.robustness import (
     ClosureData,
     closure_data,

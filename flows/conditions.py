@@ -29,10 +29,11 @@ _SUBMITTED: dict[Path, PrefectFuture] = {}
 
 
 def _submit_once(path: Path, submit: Callable[[], PrefectFuture]) -> PrefectFuture:
+    """``submit()``'s future for the table at ``path``, unless one is running or done (a failed,
+    crashed or cancelled one is submitted again; a done one's file is the cache's concern)."""
     future = _SUBMITTED.get(path)
     state = future.state if future is not None else None
-    stale = state is not None and state.is_completed() and not path.is_file()
-    if state is None or stale or state.is_failed() or state.is_crashed() or state.is_cancelled():
+    if state is None or state.is_failed() or state.is_crashed() or state.is_cancelled():
         future = _SUBMITTED[path] = submit()
     return future
 

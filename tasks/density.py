@@ -9,7 +9,7 @@ import pandas as pd
 from prefect import task
 
 from clusterte.adapt.context import AdaptationContext
-from clusterte.fleet_counts import nested_subset
+from clusterte.fleet_subsets import nested_subset
 from clusterte.reclustering import cluster_experiences, extend_model, robot_of, robot_seed_keys
 from tasks.artifacts import FleetArtifact
 from tasks.caching import STAGE_CACHE
@@ -30,7 +30,7 @@ def density_model(
     out_dir: Path,
 ) -> Path:
     """The cluster model fitted on the experiences of the first ``robots_per_situation`` fleet
-    robots of each hidden situation (:func:`clusterte.density.nested_subset`; the ground truth
+    robots of each hidden situation (:func:`clusterte.fleet_subsets.nested_subset`; the ground truth
     picks them: evaluation only), with the §5 extensions among ``parts`` (sorted
     :class:`~clusterte.methods.ModelPart` values: what the dose-response's methods read) that
     the clustering enables."""

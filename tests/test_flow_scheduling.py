@@ -1,5 +1,5 @@
 """Stages that run side by side (issue #30's budget): a table submitted twice in one process is
-rolled out once, and a failed or vanished one is submitted again."""
+rolled out once, and a failed one is submitted again."""
 
 from __future__ import annotations
 
@@ -28,25 +28,26 @@ class _Future:
     state: _State
 
 
-def test_a_table_is_submitted_once_per_process_unless_it_failed_or_vanished(tmp_path):
+def test_a_table_is_submitted_once_per_process_unless_it_failed(tmp_path):
     from flows import conditions
 
     path = tmp_path / "table.parquet"
     submitted = []
 
-    def submit(name="Running"):
-        submitted.append(_Future(_State(name)))
+    def submit():
+        submitted.append(_Future(_State("Running")))
         return submitted[-1]
 
     first = conditions._submit_once(path, submit)
     assert conditions._submit_once(path, submit) is first and len(submitted) == 1
-    first.state = _State("Failed")
-    retried = conditions._submit_once(path, submit)
-    assert retried is not first and len(submitted) == 2
-    retried.state = _State("Completed")  # completed, but its file is gone: roll it out again
-    assert conditions._submit_once(path, submit) is not retried and len(submitted) == 3
-    done = submitted[-1]
-    done.state = _State("Completed")
-    path.write_bytes(b"x")
-    assert conditions._submit_once(path, submit) is done and len(submitted) == 3
+    for failed in ("Failed", "Crashed", "Cancelled"):
+        submitted[-1].state = _State(failed)
+        again = conditions._submit_once(path, submit)
+        assert again is submitted[-1] and len(set(map(id, submitted))) == len(submitted)
+    n = len(submitted)
+    submitted[-1].state = _State("Completed")
+    assert conditions._submit_once(path, submit) is submitted[-1] and len(submitted) == n
+    other = conditions._submit_once(tmp_path / "other.parquet", submit)
+    assert other is submitted[-1] and len(submitted) == n + 1
     conditions._SUBMITTED.pop(path)
+    conditions._SUBMITTED.pop(tmp_path / "other.parquet")

@@ -172,7 +172,7 @@ def test_a_method_registered_outside_runs_through_evaluation_and_the_field(
     seen = ev.summary["methods"]["seen"]
     assert set(seen) == {"rte", toy_plugin}
     assert seen[toy_plugin]["n"] == seen["rte"]["n"] > 0
-    assert f"proposed_vs_{toy_plugin}" not in json.dumps(ev.summary["tests"])
+    assert toy_plugin not in json.dumps(ev.summary["tests"])  # a row, never a baseline
     assert toy_plugin in (tmp_path / "toy-eval" / "results.md").read_text()
 
     from test_field import Server, same_episode

@@ -638,3 +638,20 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     again = robustness(str(config))
     assert again.summary["pooled"] == s["pooled"] and again.out_dir == study.out_dir
     assert again.summary["dose_response"] == s["dose_response"]
+
+
+def test_a_fraction_model_fits_only_the_parts_its_methods_read(first_run, smoke_config, tmp_path):
+    """The collaborative curve's models (a fleet fraction between 0 and 1): the sub-clusters the
+    headline reads, no fine-tuned basis or calibration; no part asked: the clusters only."""
+    from clusterte.config import load_config
+    from clusterte.priors import ClusterModel
+    from tasks.evaluate import fraction_model
+
+    results, cfg = first_run[0], load_config(smoke_config)
+    args = (results.fleet, cfg.clustering, cfg.deployment_stage_seed, 0.5)
+    model = ClusterModel.load(fraction_model.fn(*args, ("subclusters",), tmp_path / "sub"))
+    assert model.subcluster_alpha is not None and model.subclusters
+    assert model.finetuned is None and model.calibration is None
+    bare = ClusterModel.load(fraction_model.fn(*args, (), tmp_path / "bare"))
+    assert bare.subcluster_alpha is None and bare.finetuned is None
+    assert bare.experience_ids == model.experience_ids and len(bare.experience_ids) > 0

@@ -152,7 +152,7 @@ def test_markdown_table_on_the_committed_summaries(repo, name):
     order = [
         ("controls", "### Positive control ({})"),
         ("tests", "### Paired tests ({})"),
-        ("variants", "### Beyond the seed: proposed's variants ({})"),
+        ("variants", "### Beyond the seed: the fleet method's variants ({})"),
         ("primary", "### Primary comparisons, Holm-adjusted ({})"),
         ("attribution", "### Why it wins: attribution rows ({})"),
         ("by_condition", "### Per situation ({})"),

@@ -213,6 +213,18 @@ def test_a_robustness_config_is_checked_against_its_base(tmp_path, repo):
         load_robustness_config(write("ranges: {robots_per_situation: []}\n"))
     with pytest.raises(ConfigFileError, match="n_seen"):
         load_robustness_config(write("evaluation: {n_seen: -1}\n"))
+    # a dose-response method whose model part the base's clustering does not fit
+    base = yaml.safe_load((repo / "configs" / "smoke.yaml").read_text())
+    base["clustering"]["finetune"] = {"enabled": False}
+    base["evaluation"]["methods"] = ["rte", "proposed_sub", "oracle"]
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
+    (tmp_path / "conditions").symlink_to(repo / "configs" / "conditions")
+    no_ft = tmp_path / "no_ft.yaml"
+    no_ft.write_text("name: r\nbase: base.yaml\ndensity: {levels: [1], methods: [proposed_ft]}\n")
+    with pytest.raises(
+        ConfigFileError, match="density.methods has proposed_ft: set clustering.finetune"
+    ):
+        load_robustness_config(no_ft)
     missing = tmp_path / "m.yaml"
     missing.write_text("name: r\nbase: nowhere.yaml\n")
     with pytest.raises(ConfigFileError, match="not found"):

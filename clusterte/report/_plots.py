@@ -580,7 +580,7 @@ def plot_wave_curve(robots: pd.DataFrame) -> Figure:
         label="fleet (95% CI)",
     )
     ax.set(
-        xlabel="deployment wave (1: RTE; later: proposed on the previous model)",
+        xlabel="deployment wave (1: fleet.agent; later: fleet.wave_agent on the previous model)",
         ylabel="actions per target",
         xticks=np.array(waves) + 1,
         title="collaborative learning over time",

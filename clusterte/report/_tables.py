@@ -83,10 +83,10 @@ def _paired_rows(comparisons: dict, holm: bool = False) -> list[str]:
 _EXTRA_SECTIONS = (
     (
         "variants",
-        "Beyond the seed: proposed's variants",
-        "Sub-clusters (``_sub``) and the basis fine-tuned on fleet outcomes (``_ft``), each "
-        "against proposed and rte; prediction_error_first5 averages the first 5 actions (the "
-        "prior's quality).",
+        "Beyond the seed: the fleet method's variants",
+        "The cluster mixture's variants (sub-clusters ``_sub``, the basis fine-tuned on fleet "
+        "outcomes ``_ft``, the issue #23 / #30 mixtures), each against the headline fleet method "
+        "and rte; prediction_error_first5 averages the first 5 actions (the prior's quality).",
     ),
     (
         "attribution",
