@@ -73,7 +73,10 @@ def density_response(
 ) -> DensityResult:
     """For each level of robots per situation: the model of the nested subset
     (``tasks.density.density_model``), ``methods`` on the draw's seen cases with it, and each
-    (method, level)'s gap closure against the evaluation's own rte and oracle episodes."""
+    (method, level)'s gap closure against the evaluation's own rte and oracle episodes.
+
+    Call it inside a flow (the robustness study's): the level fits are submitted to the flow's
+    task runner, one after another, beside the episodes."""
     out = Path(evaluation.out_dir)
     cases = pd.read_parquet(out / "cases.parquet")
     main_cases = pd.read_parquet(out / "cases_metrics.parquet")
