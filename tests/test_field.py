@@ -375,6 +375,7 @@ def test_field_sim_runs_robots_concurrently_and_each_equals_its_in_process_episo
 ):
     """`clusterte field-sim --concurrency 3` (issue #32): three robots at once, paced, over
     HTTP; each episode bit for bit its in-process twin, each close archived."""
+    from clusterte.methods import HEADLINE
     from clusterte.model_store import ModelStore
     from flows.field import field_jobs, field_settings
 
@@ -389,7 +390,7 @@ def test_field_sim_runs_robots_concurrently_and_each_equals_its_in_process_episo
     steps = pd.read_parquet(out)
     settings = field_settings(field_config)
     store = ModelStore(settings.models_root)
-    jobs, _ = field_jobs(field_config, 3, "proposed", first=300_000)
+    jobs, _ = field_jobs(field_config, 3, HEADLINE, first=300_000)  # field-sim's default
     for job in jobs:
         remote = steps[steps["robot_id"] == job.robot_id]
         same_episode(remote, in_process(job, store.path(store.latest_version())))

@@ -439,7 +439,8 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
     first_run, smoke_config, tmp_path
 ):
     """Issue #22's rows: fleet baselines with priors learned from the fleet's archive, the
-    ablations, tested against proposed, proposed_sub, sim_mixture and rte; the primary family."""
+    ablations, tested against proposed_sub (the headline), proposed, sim_mixture and rte; the
+    primary family."""
     from clusterte.adapt.context import FleetKernels
     from clusterte.config import load_config
     from clusterte.priors import ClusterModel
@@ -479,7 +480,8 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
         for ref in ("proposed", "proposed_sub", "sim_mixture"):
             assert rows[f"{m}_vs_{ref}"]["actions_per_target"]["n_pairs"] == 2
     assert "proposed_select_vs_proposed" in rows and "proposed_truth_vs_proposed_sub" in rows
-    assert set(s["tests"]["seen"]) == {"proposed_vs_rte", "proposed_vs_sim_mixture"}
+    # the main family is the headline's (proposed_sub since issue #30) against the baselines
+    assert set(s["tests"]["seen"]) == {"proposed_sub_vs_rte", "proposed_sub_vs_sim_mixture"}
     fam = s["primary"]["seen"]
     assert list(fam) == [p.replace(":", "_vs_") for p in primary]
     assert all(fam[k]["p_holm"] >= fam[k]["p_value"] for k in fam)
@@ -517,7 +519,7 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
         a = lo[lo["method"] == m].drop(columns="test_set").reset_index(drop=True)
         b = seen[(seen["method"] == m) & (seen["fleet_fraction"] == "1.00")]
         pd.testing.assert_frame_equal(a, b.drop(columns="test_set").reset_index(drop=True))
-    assert "proposed_vs_rte" in s["tests"]["left_out"]
+    assert "proposed_sub_vs_rte" in s["tests"]["left_out"]
     cases = pd.read_parquet(ev.out_dir / "cases.parquet")
     for situation in set(cases.loc[cases["test_set"] == "seen", "condition"]):
         record = used[f"left out: {situation}"]
