@@ -8,7 +8,6 @@ runs only the episodes that are new.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +49,9 @@ METRICS = (
 )
 
 
-@dataclass(frozen=True)
-class PendingOracleTables:
-    """The test robots' outcome tables in flight (Prefect futures): table kind -> robot ->
-    (table, noise table or None)."""
-
-    tables: dict[OracleTable, dict[tuple[str, SimSettings], tuple[Any, Any]]]
+#: The test robots' outcome tables in flight (Prefect futures): table kind -> robot ->
+#: (table, noise table or None).
+PendingOracleTables = dict[OracleTable, dict[tuple[str, SimSettings], tuple[Any, Any]]]
 
 
 def submit_oracle_tables(
@@ -73,7 +69,7 @@ def submit_oracle_tables(
     whole repertoire (their mean is the prior, their spread its noise).
     """
     kinds = {method_spec(m).oracle for m in methods}
-    tables: dict[OracleTable, dict] = {}
+    tables: PendingOracleTables = {}
     if OracleTable.RESET in kinds:
         tables[OracleTable.RESET] = {
             r: (
@@ -101,7 +97,7 @@ def submit_oracle_tables(
             )
             for r in robots
         }
-    return PendingOracleTables(tables)
+    return tables
 
 
 def oracle_priors(
@@ -112,7 +108,7 @@ def oracle_priors(
     out: dict[OracleTable, dict[tuple[str, SimSettings], str]] = {}
     default_noise = tuple(cfg.clustering.kernel.noise_var)
     folder = cfg.stage_dir("oracle_tables", repertoire.repertoire_id)
-    for kind, per_robot in pending.tables.items():
+    for kind, per_robot in pending.items():
         out[kind] = {}
         for r, (table_future, noise_future) in per_robot.items():
             table = table_future.result()
