@@ -44,10 +44,9 @@ reality:
   odometry_noise: [0.01, 0.01, 0.02]
 # 96 robots in 4 waves of 24: wave 1 adapts with RTE, waves 2-4 with the best fleet method
 # measured, on the model re-clustered after the wave before (the collaborative-learning curve
-# over time). proposed_sub: in the study at ae08645 (seen cases) 4.41 actions per target against
-# proposed 4.90 (-0.48, p < 0.001) and proposed_ft 4.68; proposed_ft_sub (4.37) ties it within
-# noise but needs a second clustering on the fine-tuned basis each wave (issue #21).
-fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, waves: 4, wave_agent: proposed_sub}
+# over time): the headline, proposed_hybrid (issue #30: it ties proposed_sub on 12 drawn worlds
+# and does not lose to the simulated library where the fleet never met the situation).
+fleet: {world: conditions/world.yaml, n_robots: 96, batch_size: 8, agent: rte, waves: 4, wave_agent: proposed_hybrid}
 # The seed's §5 extensions (issue #16), each its own method row: sub-clusters (a second DP) and
 # the SVD basis fine-tuned on the fleet's outcomes.
 clustering: {sweeps: 8, burn_in: 2, subclusters: {enabled: true}, finetune: {enabled: true}}
@@ -58,5 +57,5 @@ evaluation:
   novel: null
   collab_fractions: [1.0]
   planner_seeds: 2
-  methods: [rte, rte_fleet, sim_mixture, sim_mixture_fleet, fleet_pooled, proposed, proposed_sub, oracle]
-  primary: ["proposed_sub:sim_mixture", "proposed_sub:rte", "proposed_sub:fleet_pooled", "proposed:sim_mixture"]
+  methods: [rte, rte_fleet, sim_mixture, sim_mixture_fleet, fleet_pooled, proposed, proposed_hybrid, oracle]
+  primary: ["proposed_hybrid:sim_mixture", "proposed_hybrid:rte", "proposed_hybrid:fleet_pooled", "proposed:sim_mixture"]

@@ -51,6 +51,7 @@ evaluation:
   collab_fractions: [0.0, 1.0]
   planner_seeds: 1
   # fleet_pooled (issue #22): one prior fitted to all fleet experiences, no clustering.
-  methods: [rte, sim_mixture, proposed, proposed_sub, oracle, fleet_pooled]
-  # The headline fleet method (proposed_sub since issue #30) against each baseline.
-  primary: ["proposed_sub:rte", "proposed_sub:sim_mixture", "proposed_sub:fleet_pooled"]
+  # proposed_sub: the headline's fleet part alone (no simulated fallback), a variant row.
+  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, oracle, fleet_pooled]
+  # The headline fleet method (proposed_hybrid since issue #30) against each baseline.
+  primary: ["proposed_hybrid:rte", "proposed_hybrid:sim_mixture", "proposed_hybrid:fleet_pooled"]

@@ -33,32 +33,34 @@ evaluation:
   novel: null
   collab_fractions: [1.0]
   planner_seeds: 1
-  # proposed_hybrid (issue #23: proposed_sub falling back to the simulated mixture instead of
-  # the intact prior), proposed_temper and proposed_cal (issue #30: the calibrated between-robot
-  # variance, temper, CRP weights) left the rows after tying or losing against proposed_sub on
-  # all 12 draws at 2820fe4 (hybrid -0.00, temper +0.02, cal +0.10 actions per target; kept in
-  # docs/results/robustness-variants-2820fe4-*, README "Results on the fair simulated
-  # library"): a draw is about 2 min shorter (issue #30's 100 min for 12 draws).
-  methods: [rte, sim_mixture, proposed, proposed_sub, fleet_pooled, oracle]
+  # proposed_hybrid, the headline since issue #30 (proposed_sub falling back to the simulated
+  # mixture instead of the intact prior; it tied proposed_sub on all 12 draws at 2820fe4, -0.00,
+  # and lost less to sim_mixture where the fleet never met the situation: the study's left-out
+  # set); proposed_sub stays as its variant. proposed_temper and proposed_cal (issue #30: the
+  # calibrated between-robot variance, temper, CRP weights) left the rows after tying or losing
+  # (+0.02, +0.10; kept in docs/results/robustness-variants-2820fe4-*, README "Results on the
+  # fair simulated library").
+  methods: [rte, sim_mixture, proposed, proposed_sub, proposed_hybrid, fleet_pooled, oracle]
 # The within-world dose-response (issue #30, clusterte.density): per draw the fleet methods
 # re-fitted on the first n fleet robots of each situation (nested; a situation with fewer keeps
 # all) and run on the draw's seen cases with its test robots, targets and planner seeds. Each
 # level costs a model fit with only the parts its methods read (the sub-clusters: 15-60 s) and
 # 16 episodes (about 20 s) per method and draw on 2 cores; the issue's 1, 2, 3, 4, 6 would add
 # about 4 min to a draw, so three levels, and the default fleet method only (proposed_cal tied
-# it at every level over 9 draws at 6e80380).
+# proposed_sub at every level over 9 draws at 6e80380).
 density:
   levels: [1, 2, 4]
-  methods: [proposed_sub]
+  methods: [proposed_hybrid]
   planner_seeds: 1
 # Each draw's primary family (Holm within the draw) and what is pooled over draws.
 comparisons:
   - "oracle:rte"
+  - "proposed_hybrid:rte"
+  - "proposed_hybrid:sim_mixture"
+  - "proposed_hybrid:proposed_sub"
   - "proposed_sub:rte"
   - "proposed_sub:sim_mixture"
   - "proposed:rte"
   - "fleet_pooled:rte"
-  - "proposed:sim_mixture"
   - "sim_mixture:rte"
-  - "proposed_sub:fleet_pooled"
-  - "proposed:fleet_pooled"
+  - "proposed_hybrid:fleet_pooled"

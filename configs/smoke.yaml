@@ -21,7 +21,8 @@ reality:
   jitter: {servo_gain_scale: 0.05}
   odometry_noise: [0.01, 0.01, 0.02]
 fleet: {world: conditions/world.yaml, n_robots: 6, batch_size: 3, agent: rte}
-# Both seed §5 extensions, so every code path of proposed_sub / _ft / _ft_sub runs end to end.
+# Both seed §5 extensions, so every code path of proposed_sub / _hybrid / _ft / _ft_sub runs end
+# to end.
 clustering: {sweeps: 3, burn_in: 1, subclusters: {enabled: true}, finetune: {enabled: true}}
-evaluation: {n_seen: 2, novel: conditions/novel.yaml, methods: [rte, proposed, proposed_sub, proposed_cal, proposed_ft, proposed_ft_sub, oracle, oracle_rf], collab_fractions: [0.0, 1.0], bootstrap: 200, planner_seeds: 2}
+evaluation: {n_seen: 2, novel: conditions/novel.yaml, methods: [rte, proposed, proposed_sub, proposed_hybrid, proposed_cal, proposed_ft, proposed_ft_sub, oracle, oracle_rf], collab_fractions: [0.0, 1.0], bootstrap: 200, planner_seeds: 2}
 output_dir: outputs

@@ -71,7 +71,7 @@ def test_one_list_of_methods():
         "rte",
         "aprol",
         "sim_mixture",
-        "proposed_sub",
+        "proposed_hybrid",
         "oracle",
         "oracle_rf",
     )
@@ -85,7 +85,7 @@ def test_variant_methods_need_their_clustering_options():
     with pytest.raises(ValueError, match="clustering.subclusters.enabled"):
         ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]}, clustering=off)
     # the headline fleet method needs the sub-clusters: on by default (issue #30)
-    ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_sub"]})
+    ExperimentConfig(name="x", evaluation={"methods": ["rte", "proposed_hybrid"]})
     with pytest.raises(ValueError, match="clustering.finetune.enabled"):
         ExperimentConfig(name="x", evaluation={"methods": ["proposed_ft_sub"]})
     cfg = ExperimentConfig(

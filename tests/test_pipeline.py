@@ -74,7 +74,13 @@ def test_seed_section5_variants_end_to_end(first_run):
     assert set(ft.basis_fit) >= {"penalty", "heldout_error", "heldout_error_svd"}
     summary = json.loads((results.evaluation.out_dir / "summary.json").read_text())
     seen = summary["methods"]["seen"]
-    assert {"proposed_sub", "proposed_cal", "proposed_ft", "proposed_ft_sub"} <= set(seen)
+    assert {
+        "proposed_sub",
+        "proposed_hybrid",
+        "proposed_cal",
+        "proposed_ft",
+        "proposed_ft_sub",
+    } <= set(seen)
     # proposed_cal's calibration: fitted with the sub-clusters, on the fleet's experiences
     from clusterte.adapt.calibration import TAU_SCALES, TEMPERS
 
@@ -83,18 +89,20 @@ def test_seed_section5_variants_end_to_end(first_run):
     assert (cal["tau_scale"], cal["temper"]) in {
         (r["tau_scale"], r["temper"]) for r in cal["table"]
     }
-    # the variants are tested against the headline fleet method (proposed_sub) and rte
+    # the variants are tested against the headline fleet method (proposed_hybrid) and rte
     tests = summary["variants"]["seen"]
     expected = {
-        "proposed_vs_proposed_sub",
-        "proposed_cal_vs_proposed_sub",
+        "proposed_vs_proposed_hybrid",
+        "proposed_sub_vs_proposed_hybrid",
+        "proposed_cal_vs_proposed_hybrid",
         "proposed_ft_sub_vs_rte",
     }
     assert expected <= set(tests)
-    assert "prediction_error_first5" in tests["proposed_vs_proposed_sub"]
+    assert "prediction_error_first5" in tests["proposed_vs_proposed_hybrid"]
     # the headline's own tests do not list the variants as baselines
-    assert summary["proposed"] == "proposed_sub"
-    assert not any(name.startswith("proposed_sub_vs_proposed") for name in summary["tests"]["seen"])
+    assert summary["proposed"] == "proposed_hybrid"
+    headline_tests = summary["tests"]["seen"]
+    assert not any(name.startswith("proposed_hybrid_vs_proposed") for name in headline_tests)
 
 
 def test_fleet_archive_and_ground_truth_are_separate(first_run):
@@ -349,7 +357,7 @@ def test_a_second_wave_adapts_with_the_headline_agent_on_new_robots(first_run, s
         previous=results.fleet,
     )
     steps = pd.read_parquet(second.steps)
-    assert set(steps["method"]) == {"proposed_sub"}  # fleet.wave_agent's default, the headline
+    assert set(steps["method"]) == {"proposed_hybrid"}  # fleet.wave_agent's default, the headline
     assert sorted(steps["robot_id"].unique()) == [f"robot-{k:05d}" for k in range(n // 2, n)]
     # The wave names the experiences before it and its own: what the re-clustering reads.
     before = results.fleet.experience_ids
@@ -439,7 +447,7 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
     first_run, smoke_config, tmp_path
 ):
     """Issue #22's rows: fleet baselines with priors learned from the fleet's archive, the
-    ablations, tested against proposed_sub (the headline), proposed, sim_mixture and rte; the
+    ablations, tested against proposed_hybrid (the headline), proposed, sim_mixture and rte; the
     primary family."""
     from clusterte.adapt.context import FleetKernels
     from clusterte.config import load_config
@@ -456,10 +464,10 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
         "fleet_experiences",
         "proposed",
         "proposed_select",
-        "proposed_sub",
+        "proposed_hybrid",
         "proposed_truth",
     ]
-    primary = ["proposed:fleet_pooled", "proposed_sub:fleet_experiences", "proposed:rte"]
+    primary = ["proposed:fleet_pooled", "proposed_hybrid:fleet_experiences", "proposed:rte"]
     cfg = load_config(
         variant(
             smoke_config,
@@ -477,11 +485,11 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
     assert set(s["methods"]["seen"]) == set(methods)
     rows = s["attribution"]["seen"]
     for m in ("rte_fleet", "sim_mixture_fleet", "fleet_pooled", "fleet_experiences"):
-        for ref in ("proposed", "proposed_sub", "sim_mixture"):
+        for ref in ("proposed", "proposed_hybrid", "sim_mixture"):
             assert rows[f"{m}_vs_{ref}"]["actions_per_target"]["n_pairs"] == 2
-    assert "proposed_select_vs_proposed" in rows and "proposed_truth_vs_proposed_sub" in rows
-    # the main family is the headline's (proposed_sub since issue #30) against the baselines
-    assert set(s["tests"]["seen"]) == {"proposed_sub_vs_rte", "proposed_sub_vs_sim_mixture"}
+    assert "proposed_select_vs_proposed" in rows and "proposed_truth_vs_proposed_hybrid" in rows
+    # the main family is the headline's (proposed_hybrid since issue #30) against the baselines
+    assert set(s["tests"]["seen"]) == {"proposed_hybrid_vs_rte", "proposed_hybrid_vs_sim_mixture"}
     fam = s["primary"]["seen"]
     assert list(fam) == [p.replace(":", "_vs_") for p in primary]
     assert all(fam[k]["p_holm"] >= fam[k]["p_value"] for k in fam)
@@ -513,13 +521,13 @@ def test_attribution_rows_run_end_to_end_with_holm_adjusted_primary_comparisons(
         "sim_mixture",
         "proposed",
         "proposed_select",
-        "proposed_sub",
+        "proposed_hybrid",
     }
     for m in ("rte", "sim_mixture"):
         a = lo[lo["method"] == m].drop(columns="test_set").reset_index(drop=True)
         b = seen[(seen["method"] == m) & (seen["fleet_fraction"] == "1.00")]
         pd.testing.assert_frame_equal(a, b.drop(columns="test_set").reset_index(drop=True))
-    assert "proposed_sub_vs_rte" in s["tests"]["left_out"]
+    assert "proposed_hybrid_vs_rte" in s["tests"]["left_out"]
     cases = pd.read_parquet(ev.out_dir / "cases.parquet")
     for situation in set(cases.loc[cases["test_set"] == "seen", "condition"]):
         record = used[f"left out: {situation}"]

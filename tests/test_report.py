@@ -89,7 +89,7 @@ def episode(
 def study(
     n_seen: int = 4, n_novel: int = 2, seed: int = 0, oracles: tuple[str, ...] = ()
 ) -> pd.DataFrame:
-    """Several methods on shared cases, a reference per case, and a proposed_sub collab run.
+    """Several methods on shared cases, a reference per case, and a proposed_hybrid collab run.
 
     ``oracles`` are added with a better prior than ``rte`` (fewer actions, smaller error)."""
     rng = np.random.default_rng(seed)
@@ -101,14 +101,14 @@ def study(
         rows += episode("no_adapt", case, [(5, False)] * 3, ts, progress=0.02, err=0.2)
         rows += episode("rte", case, [(4, True), (3 + j, True), (5, False)], ts, progress=0.06)
         rows += episode(
-            "proposed_sub", case, [(2, True), (2 + j, True), (3, True)], ts, progress=0.1
+            "proposed_hybrid", case, [(2, True), (2 + j, True), (3, True)], ts, progress=0.1
         )
         rows += episode("no_adapt", case, [(2, True)] * 3, "reference", progress=0.12)
         for o in oracles:
             plan = [(1, True), (1 + j, True), (2, True)]
             rows += episode(o, case, plan, ts, progress=0.11, err=0.01)
         if ts == "seen":
-            rows += episode("proposed_sub", case, [(3, True), (4, True), (5, False)], ts, "0.50")
+            rows += episode("proposed_hybrid", case, [(3, True), (4, True), (5, False)], ts, "0.50")
     return pd.DataFrame(rows)
 
 
@@ -172,13 +172,13 @@ def test_capability_is_one_for_method_identical_to_reference_and_nan_without_ref
     actions = pd.DataFrame(
         episode("rte", "c1", plan, progress=0.08)
         + episode("no_adapt", "c1", plan, "reference", progress=0.08)
-        + episode("proposed_sub", "c1", plan, progress=0.04)
+        + episode("proposed_hybrid", "c1", plan, progress=0.04)
         + episode("rte", "c2", plan, progress=0.08)  # no reference for c2
     )
     cap = report.capability_recovered(report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS))
     get = cap.set_index(["test_set", "method", "case"])["capability_recovered"]
     assert get[("seen", "rte", "c1")] == pytest.approx(1.0)
-    assert get[("seen", "proposed_sub", "c1")] == pytest.approx(0.5)
+    assert get[("seen", "proposed_hybrid", "c1")] == pytest.approx(0.5)
     assert math.isnan(get[("seen", "rte", "c2")])
     assert math.isnan(get[("reference", "no_adapt", "c1")])
 
@@ -189,7 +189,7 @@ def synthetic_episodes(n_cases: int, shift: float, seed: int = 0) -> pd.DataFram
     rows = []
     for k in range(n_cases):
         base = rng.uniform(3, 6)
-        for m, v in (("proposed_sub", base - shift + rng.normal(0, 0.3)), ("rte", base)):
+        for m, v in (("proposed_hybrid", base - shift + rng.normal(0, 0.3)), ("rte", base)):
             rows.append(
                 {
                     "method": m,
@@ -205,20 +205,20 @@ def synthetic_episodes(n_cases: int, shift: float, seed: int = 0) -> pd.DataFram
 
 def test_paired_test_detects_clear_difference():
     eps = synthetic_episodes(20, shift=1.5)
-    t = report.paired_test(eps, "actions_per_target", "proposed_sub", "rte", "seen")
+    t = report.paired_test(eps, "actions_per_target", "proposed_hybrid", "rte", "seen")
     assert t["n_pairs"] == 20
     assert t["p_value"] < 0.05
     assert t["significant"] is True
     assert t["mean_difference"] < 0
     assert t["ci"][0] <= t["mean_difference"] <= t["ci"][1]
     assert t["ci"][1] < 0
-    assert t["better"] == "proposed_sub"  # lower actions per target is better
+    assert t["better"] == "proposed_hybrid"  # lower actions per target is better
     json.dumps(t, allow_nan=False)
 
 
 def test_paired_test_identical_methods_gives_p_one():
     eps = synthetic_episodes(20, shift=1.5)
-    t = report.paired_test(eps, "success_rate", "proposed_sub", "rte", "seen")
+    t = report.paired_test(eps, "success_rate", "proposed_hybrid", "rte", "seen")
     assert t["p_value"] == 1.0
     assert t["all_zero"] is True
     assert t["test"] == "all differences zero"
@@ -230,18 +230,18 @@ def test_paired_test_identical_methods_gives_p_one():
 def test_paired_test_direction_for_higher_is_better():
     eps = synthetic_episodes(20, shift=1.5)
     eps["success_rate"] = -eps["actions_per_target"]
-    t = report.paired_test(eps, "success_rate", "proposed_sub", "rte", "seen")
-    assert t["mean_difference"] > 0 and t["better"] == "proposed_sub"
+    t = report.paired_test(eps, "success_rate", "proposed_hybrid", "rte", "seen")
+    assert t["mean_difference"] > 0 and t["better"] == "proposed_hybrid"
 
 
 def test_paired_test_pairs_only_shared_cases_and_main_fraction():
     eps = synthetic_episodes(10, shift=1.0)
     eps = eps[~((eps["method"] == "rte") & (eps["case"] == "seen-000"))]
-    extra = eps[eps["method"] == "proposed_sub"].assign(
+    extra = eps[eps["method"] == "proposed_hybrid"].assign(
         fleet_fraction="0.50", actions_per_target=99.0
     )
     t = report.paired_test(
-        pd.concat([eps, extra]), "actions_per_target", "proposed_sub", "rte", "seen"
+        pd.concat([eps, extra]), "actions_per_target", "proposed_hybrid", "rte", "seen"
     )
     assert t["n_pairs"] == 9
     assert t["mean_a"] < 10
@@ -273,23 +273,23 @@ def test_summarize_is_json_and_uses_largest_fraction():
     assert json.loads(text) == summary
     assert set(summary["methods"]) == {"seen", "novel", "reference"}
     seen = summary["methods"]["seen"]
-    assert list(seen) == ["no_adapt", "rte", "proposed_sub"]
-    assert seen["proposed_sub"]["n"] == 4  # the 0.50-fraction episodes are excluded
-    assert seen["proposed_sub"]["actions_per_target"] < seen["rte"]["actions_per_target"]
+    assert list(seen) == ["no_adapt", "rte", "proposed_hybrid"]
+    assert seen["proposed_hybrid"]["n"] == 4  # the 0.50-fraction episodes are excluded
+    assert seen["proposed_hybrid"]["actions_per_target"] < seen["rte"]["actions_per_target"]
     lo, hi = seen["rte"]["actions_per_target_ci"]
     assert lo <= seen["rte"]["actions_per_target"] <= hi
-    assert seen["proposed_sub"]["capability_recovered_n"] == 3
+    assert seen["proposed_hybrid"]["capability_recovered_n"] == 3
     assert summary["methods"]["reference"]["no_adapt"]["capability_recovered"] is None
     assert set(summary["tests"]) == {"seen", "novel"}
     tests = summary["tests"]["seen"]
-    assert set(tests) == {"proposed_sub_vs_no_adapt", "proposed_sub_vs_rte"}
-    assert set(tests["proposed_sub_vs_rte"]) == {
+    assert set(tests) == {"proposed_hybrid_vs_no_adapt", "proposed_hybrid_vs_rte"}
+    assert set(tests["proposed_hybrid_vs_rte"]) == {
         "actions_per_target",
         "success_rate",
         "capability_recovered",
     }
-    assert tests["proposed_sub_vs_rte"]["actions_per_target"]["n_pairs"] == 4
-    assert tests["proposed_sub_vs_rte"]["capability_recovered"]["n_pairs"] == 3
+    assert tests["proposed_hybrid_vs_rte"]["actions_per_target"]["n_pairs"] == 4
+    assert tests["proposed_hybrid_vs_rte"]["capability_recovered"]["n_pairs"] == 3
     for name in ("actions_per_reached_target", "miss_rate", "flips"):
         assert name in report.SUMMARY_METRICS and name in report.LOWER_IS_BETTER
         assert seen["rte"][f"{name}_n"] == 4
@@ -307,7 +307,7 @@ def test_markdown_contains_every_method():
     actions = study()
     eps = report.capability_recovered(report.episode_metrics(actions, N_TARGETS, MAX_ACTIONS))
     md = report.markdown_table(report.summarize(eps, ["no_adapt", "rte"], n_boot=100))
-    for name in ("no_adapt", "rte", "proposed_sub", "proposed_sub_vs_rte", "seen", "novel"):
+    for name in ("no_adapt", "rte", "proposed_hybrid", "proposed_hybrid_vs_rte", "seen", "novel"):
         assert name in md
     assert "Wilcoxon" in md
 
@@ -319,7 +319,7 @@ def test_prediction_error_by_index():
     assert list(err.columns) == ["method", "test_set", "action_index", "error", "n"]
     na = err[(err["method"] == "no_adapt") & (err["test_set"] == "seen")]
     assert np.allclose(na["error"], 0.2)
-    first = err[(err["method"] == "proposed_sub") & (err["action_index"] == 0)].iloc[0]
+    first = err[(err["method"] == "proposed_hybrid") & (err["action_index"] == 0)].iloc[0]
     assert first["n"] == 2  # fraction-0.50 episodes excluded
 
 
@@ -333,7 +333,7 @@ def test_plots_return_figures():
         report.plot_cluster_weights(actions, method="missing"),
         report.plot_paths(actions, "seen-000", [-1.5, 1.5, -1.5, 1.5]),
         report.plot_paths(actions, "no-such-case", (-1.5, 1.5, -1.5, 1.5)),
-        report.plot_collab_curve(eps[eps["method"].isin(["proposed_sub", "rte"])], n_boot=100),
+        report.plot_collab_curve(eps[eps["method"].isin(["proposed_hybrid", "rte"])], n_boot=100),
     ]
     for fig in figs:
         assert isinstance(fig, Figure)
@@ -352,7 +352,7 @@ def test_plot_paths_draws_targets_with_the_callers_radius():
     default = report.plot_paths(actions, "seen-000", bounds)
     wide = report.plot_paths(actions, "seen-000", bounds, target_radius=0.4)
     assert radii(default) == {0.25} and radii(wide) == {0.4}
-    assert report.METHOD_ORDER[0] == "no_adapt" and "proposed_sub" in report.METHOD_ORDER
+    assert report.METHOD_ORDER[0] == "no_adapt" and "proposed_hybrid" in report.METHOD_ORDER
 
 
 # ---- replicates, new episode metrics -----------------------------------------------------------
@@ -382,13 +382,13 @@ def test_prediction_error_counts_flipped_actions_and_skips_non_finite():
 
 
 def replicated_actions() -> pd.DataFrame:
-    """Two cases, rte and proposed_sub, two replicates each (replicate 1 of rte on c1 is worse)."""
+    """Two cases, rte and proposed_hybrid, two replicates each (replicate 1 of rte on c1 is worse)."""
     rows = []
     for case in ("c1", "c2"):
         for rep in ("0", "1"):
             rte_plan = [(4, True), (4, True), (5, False)] if case == "c1" and rep == "1" else None
             rows += episode("rte", case, rte_plan or [(2, True)] * 3, replicate=rep)
-            rows += episode("proposed_sub", case, [(1, True)] * 3, replicate=rep)
+            rows += episode("proposed_hybrid", case, [(1, True)] * 3, replicate=rep)
             rows += episode("no_adapt", case, [(1, True)] * 3, "reference", replicate=rep)
     return pd.DataFrame(rows)
 
@@ -411,10 +411,10 @@ def test_replicates_are_averaged_per_case_and_pairing_stays_by_case():
     pd.testing.assert_frame_equal(again, cases)
     # the statistics refuse replicate rows and pair case rows by case
     with pytest.raises(ValueError, match="case_metrics"):
-        report.paired_test(eps, "actions_per_target", "proposed_sub", "rte", "seen")
+        report.paired_test(eps, "actions_per_target", "proposed_hybrid", "rte", "seen")
     with pytest.raises(ValueError, match="case_metrics"):
         report.summarize(eps, ["rte"], n_boot=20)
-    t = report.paired_test(cases, "actions_per_target", "proposed_sub", "rte", "seen")
+    t = report.paired_test(cases, "actions_per_target", "proposed_hybrid", "rte", "seen")
     assert t["n_pairs"] == 2
     assert t["mean_b"] == pytest.approx(((2.0 + 13 / 3) / 2 + 2.0) / 2)
     summary = report.summarize(cases, ["rte"], n_boot=20)
@@ -475,19 +475,19 @@ def test_detectable_difference_has_the_requested_power_for_small_n():
 
 def test_paired_test_reports_sd_and_detectable_difference():
     eps = synthetic_episodes(12, shift=1.0)
-    t = report.paired_test(eps, "actions_per_target", "proposed_sub", "rte", "seen")
-    a = eps[eps["method"] == "proposed_sub"].set_index("case")["actions_per_target"]
+    t = report.paired_test(eps, "actions_per_target", "proposed_hybrid", "rte", "seen")
+    a = eps[eps["method"] == "proposed_hybrid"].set_index("case")["actions_per_target"]
     b = eps[eps["method"] == "rte"].set_index("case")["actions_per_target"]
     sd = float(np.std((a - b).to_numpy(), ddof=1))
     assert t["sd_difference"] == pytest.approx(sd)
     assert t["detectable_difference"] == pytest.approx(report.detectable_difference(sd, 12))
     assert t["power_level"] == 0.8
     t90 = report.paired_test(
-        eps, "actions_per_target", "proposed_sub", "rte", "seen", power_level=0.9
+        eps, "actions_per_target", "proposed_hybrid", "rte", "seen", power_level=0.9
     )
     assert t90["detectable_difference"] > t["detectable_difference"]
     one = eps[eps["case"] == "seen-000"]
-    t1 = report.paired_test(one, "actions_per_target", "proposed_sub", "rte", "seen")
+    t1 = report.paired_test(one, "actions_per_target", "proposed_hybrid", "rte", "seen")
     assert t1["n_pairs"] == 1
     assert t1["sd_difference"] is None and t1["detectable_difference"] is None
     json.dumps(t, allow_nan=False)
@@ -513,8 +513,11 @@ def test_controls_only_where_an_oracle_and_rte_are_present():
     assert apt["better"] == "oracle" and apt["mean_difference"] < 0
     pe = seen["oracle_vs_rte"]["prediction_error"]  # the study's oracle errs by 0.01, rte by 0
     assert pe["n_pairs"] == 4 and pe["mean_difference"] == pytest.approx(0.01)
-    # the proposed_sub tests are unchanged by the controls
-    assert set(summary["tests"]["seen"]) == {"proposed_sub_vs_no_adapt", "proposed_sub_vs_rte"}
+    # the proposed_hybrid tests are unchanged by the controls
+    assert set(summary["tests"]["seen"]) == {
+        "proposed_hybrid_vs_no_adapt",
+        "proposed_hybrid_vs_rte",
+    }
     # one oracle only
     only = report.summarize(study_cases(oracles=("oracle_rf",)), ["rte"], n_boot=20)
     assert set(only["controls"]["seen"]) == {"oracle_rf_vs_rte"}
@@ -528,7 +531,7 @@ def test_by_condition_numbers():
         episode("rte", "c1", [(2, True)] * 3, condition="cond-a")
         + episode("rte", "c2", [(4, True), (4, True), (5, False)], condition="cond-a")
         + episode("rte", "c3", [(5, False)] * 3, condition="cond-b")
-        + episode("proposed_sub", "c1", [(1, True)] * 3, condition="cond-a")
+        + episode("proposed_hybrid", "c1", [(1, True)] * 3, condition="cond-a")
         + episode("rte", "c1", [(5, False)] * 3, condition="cond-a", fraction="0.50")
     )
     rows[0].update(flipped=True, valid=False)
@@ -536,14 +539,16 @@ def test_by_condition_numbers():
     out = report.by_condition(cases)
     assert list(out) == ["seen"] and list(out["seen"]) == ["cond-a", "cond-b"]
     a = out["seen"]["cond-a"]
-    assert list(a) == ["rte", "proposed_sub"]
+    assert list(a) == ["rte", "proposed_hybrid"]
     assert a["rte"]["actions_per_target"] == pytest.approx((2 + 13 / 3) / 2)
     assert a["rte"]["actions_per_reached_target"] == pytest.approx((2 + 4) / 2)
     assert a["rte"]["miss_rate"] == pytest.approx((0 + 1 / 3) / 2)
     assert a["rte"]["flips"] == pytest.approx(0.5)
     assert a["rte"]["prediction_error"] == pytest.approx(0.0)
     assert a["rte"]["n_cases"] == 2
-    assert a["proposed_sub"]["n_cases"] == 1 and a["proposed_sub"]["actions_per_target"] == 1.0
+    assert (
+        a["proposed_hybrid"]["n_cases"] == 1 and a["proposed_hybrid"]["actions_per_target"] == 1.0
+    )
     b = out["seen"]["cond-b"]["rte"]
     assert b["actions_per_target"] == 5.0 and b["miss_rate"] == 1.0 and b["n_cases"] == 1
     assert math.isnan(b["actions_per_reached_target"])
@@ -581,24 +586,24 @@ def test_calibration_rms_z_on_gaussian_errors():
     actions = pd.concat(
         [
             calibration_actions(20_000, 0.1, 0.1, "rte", seed=1),
-            calibration_actions(20_000, 0.1, 0.05, "proposed_sub", seed=2),  # sd half the truth
+            calibration_actions(20_000, 0.1, 0.05, "proposed_hybrid", seed=2),  # sd half the truth
             calibration_actions(50, 0.1, 1e-6, "no_adapt").assign(fleet_fraction="0.50"),
         ],
         ignore_index=True,
     )
     cal = report.calibration(actions)
     assert list(cal.columns) == list(report.CALIBRATION_COLUMNS)
-    assert set(cal["method"]) == {"rte", "proposed_sub"}  # largest fleet fraction only
-    assert list(cal["method"].unique()) == ["rte", "proposed_sub"]  # report order
+    assert set(cal["method"]) == {"rte", "proposed_hybrid"}  # largest fleet fraction only
+    assert list(cal["method"].unique()) == ["rte", "proposed_hybrid"]  # report order
     get = cal.set_index(["method", "dim"])
     for dim in report.CALIBRATION_DIMS:
         assert get.loc[("rte", dim), "rms_z"] == pytest.approx(1.0, abs=0.03)
         assert get.loc[("rte", dim), "within_2sd"] == pytest.approx(0.954, abs=0.01)
         assert abs(get.loc[("rte", dim), "mean_z"]) < 0.03
-        assert get.loc[("proposed_sub", dim), "rms_z"] == pytest.approx(2.0, abs=0.06)
+        assert get.loc[("proposed_hybrid", dim), "rms_z"] == pytest.approx(2.0, abs=0.06)
         assert get.loc[("rte", dim), "n"] == 20_000
     summary = report.calibration_summary(cal)
-    assert set(summary["seen"]) == {"rte", "proposed_sub"}
+    assert set(summary["seen"]) == {"rte", "proposed_hybrid"}
     assert summary["seen"]["rte"]["dx"] == pytest.approx(get.loc[("rte", "dx"), "rms_z"])
     cases = study_cases()
     full = report.summarize(cases, ["rte"], n_boot=20, calibration=cal)
@@ -722,21 +727,21 @@ def test_plot_wave_curve_has_one_point_per_wave():
     assert "no fleet robots" in report.plot_wave_curve(robots.iloc[:0]).axes[0].texts[0].get_text()
 
 
-def test_variants_are_tested_against_proposed_sub_and_rte_and_change_nothing_else():
+def test_variants_are_tested_against_the_headline_and_rte_and_change_nothing_else():
     cases = study_cases(oracles=("oracle", "proposed"))  # proposed: a better prior
     without = report.summarize(cases[cases["method"] != "proposed"], ["rte"], n_boot=50)
     summary = report.summarize(cases, ["rte"], n_boot=50, variants=("proposed", "proposed_ft"))
     json.dumps(summary, allow_nan=False)
-    assert set(summary["variants"]["seen"]) == {"proposed_vs_proposed_sub", "proposed_vs_rte"}
-    vs = summary["variants"]["seen"]["proposed_vs_proposed_sub"]
+    assert set(summary["variants"]["seen"]) == {"proposed_vs_proposed_hybrid", "proposed_vs_rte"}
+    vs = summary["variants"]["seen"]["proposed_vs_proposed_hybrid"]
     assert set(vs) == set(report.VARIANT_METRICS)
     assert vs["actions_per_target"]["better"] == "proposed"
     assert vs["actions_per_target"]["n_pairs"] == 4
-    # the early prediction error: the study's proposed errs by 0.01 on every action, proposed_sub
+    # the early prediction error: the study's proposed errs by 0.01 on every action, proposed_hybrid
     # by 0
     assert summary["methods"]["seen"]["proposed"]["n"] == 4
     early = vs["prediction_error_first5"]
-    assert early["mean_difference"] == pytest.approx(0.01) and early["better"] == "proposed_sub"
+    assert early["mean_difference"] == pytest.approx(0.01) and early["better"] == "proposed_hybrid"
     # every other number is the same as without the variant
     for key in ("tests", "controls"):
         assert summary[key] == without[key]
@@ -759,24 +764,24 @@ def test_attribution_rows_and_primary_comparisons_come_last_and_change_nothing_e
     cases = study_cases(oracles=("oracle", "fleet_pooled"))  # fleet_pooled: a better prior
     without = report.summarize(cases[cases["method"] != "fleet_pooled"], ["rte"], n_boot=50)
     primary = (
-        ("proposed_sub", "rte"),
-        ("fleet_pooled", "proposed_sub"),
-        ("proposed_sub", "nowhere"),
+        ("proposed_hybrid", "rte"),
+        ("fleet_pooled", "proposed_hybrid"),
+        ("proposed_hybrid", "nowhere"),
     )
     summary = report.summarize(
         cases, ["rte"], n_boot=50, attribution=("fleet_pooled",), primary=primary
     )
     json.dumps(summary, allow_nan=False)
     assert set(summary["attribution"]["seen"]) == {
-        "fleet_pooled_vs_proposed_sub",
+        "fleet_pooled_vs_proposed_hybrid",
         "fleet_pooled_vs_rte",
     }
-    t = summary["attribution"]["seen"]["fleet_pooled_vs_proposed_sub"]["actions_per_target"]
+    t = summary["attribution"]["seen"]["fleet_pooled_vs_proposed_hybrid"]["actions_per_target"]
     assert t["better"] == "fleet_pooled" and t["n_pairs"] == 4
     fam = summary["primary"]["seen"]
     assert set(fam) == {
-        "proposed_sub_vs_rte",
-        "fleet_pooled_vs_proposed_sub",
+        "proposed_hybrid_vs_rte",
+        "fleet_pooled_vs_proposed_hybrid",
     }  # absent pairs skipped
     raw = [fam[k]["p_value"] for k in fam]
     assert [fam[k]["p_holm"] for k in fam] == pytest.approx(report.holm(raw))
@@ -802,7 +807,7 @@ def test_probe_errors_per_step_are_summarised_last_and_change_nothing_else():
     rest of the summary is the summary without them."""
     rows = []
     for c, case in enumerate(("c0", "c1", "c2")):
-        for method, base in (("rte", 0.3), ("proposed_sub", 0.1)):
+        for method, base in (("rte", 0.3), ("proposed_hybrid", 0.1)):
             ep = pd.DataFrame(episode(method, case, [(2, True), (2, True), (1, True)]))
             ep["probe_error"] = np.nan
             ep.loc[ep["step"] == 0, "probe_error"] = base + 0.01 * c
@@ -820,7 +825,7 @@ def test_probe_errors_per_step_are_summarised_last_and_change_nothing_else():
     json.dumps(summary, allow_nan=False)
     probe = summary["probe"]["seen"]
     assert probe["rte"]["probe_error_0"]["mean"] == pytest.approx(0.31)
-    second = probe["proposed_sub"]["probe_error_2"]
+    second = probe["proposed_hybrid"]["probe_error_2"]
     assert second["mean"] == pytest.approx(0.05) and second["n"] == 2
     assert second["ci"] == pytest.approx([0.05, 0.05])
     without = report.summarize(
@@ -835,10 +840,10 @@ def test_each_number_has_its_own_stream():
     """Issue #31: every interval and test draws from a stream named by what it draws, so a pair
     tested twice gets one interval and removing a method moves no other number."""
     cases = study_cases(oracles=("oracle",))
-    primary = (("proposed_sub", "rte"),)
+    primary = (("proposed_hybrid", "rte"),)
     summary = report.summarize(cases, ["no_adapt", "rte"], n_boot=50, primary=primary)
-    main = summary["tests"]["seen"]["proposed_sub_vs_rte"]["actions_per_target"]
-    again = summary["primary"]["seen"]["proposed_sub_vs_rte"]
+    main = summary["tests"]["seen"]["proposed_hybrid_vs_rte"]["actions_per_target"]
+    again = summary["primary"]["seen"]["proposed_hybrid_vs_rte"]
     assert again["ci"] == main["ci"] and again["p_value"] == main["p_value"]
     without = report.summarize(
         cases[cases["method"] != "no_adapt"], ["rte"], n_boot=50, primary=primary

@@ -216,7 +216,7 @@ def test_a_robustness_config_is_checked_against_its_base(tmp_path, repo):
     # a dose-response method whose model part the base's clustering does not fit
     base = yaml.safe_load((repo / "configs" / "smoke.yaml").read_text())
     base["clustering"]["finetune"] = {"enabled": False}
-    base["evaluation"]["methods"] = ["rte", "proposed_sub", "oracle"]
+    base["evaluation"]["methods"] = ["rte", "proposed_hybrid", "oracle"]
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
     (tmp_path / "conditions").symlink_to(repo / "configs" / "conditions")
     no_ft = tmp_path / "no_ft.yaml"

@@ -49,7 +49,7 @@ from clusterte.methods._spec import (
 #: The baseline every comparison is made against (and the positive control's).
 REFERENCE = "rte"
 #: The headline fleet method: tested against every baseline of the main table.
-HEADLINE = "proposed_sub"
+HEADLINE = "proposed_hybrid"
 #: The positive control: the test robot's own outcomes as the prior.
 CONTROL = "oracle"
 #: The method of each test case's intact reference episode.
