@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from clusterte.methods import FAMILY_REFERENCES, Row
 from clusterte.report._metrics import PROBE_PREFIX, probe_columns
 
 __all__ = ["markdown_table"]
@@ -91,8 +92,9 @@ _EXTRA_SECTIONS = (
     (
         "attribution",
         "Why it wins: attribution rows",
-        "Fleet baselines and ablations (issue #22), each against proposed, proposed_sub, "
-        "sim_mixture and rte: what the gain comes from.",
+        "Fleet baselines and ablations (issue #22), each against "
+        + ", ".join(FAMILY_REFERENCES[Row.ATTRIBUTION][:-1])
+        + f" and {FAMILY_REFERENCES[Row.ATTRIBUTION][-1]}: what the gain comes from.",
     ),
 )
 
