@@ -59,16 +59,9 @@ def cmd_robustness(args) -> int:
     from clusterte.config import load_robustness_config
 
     load_robustness_config(args.config)
-    from flows.robustness import CONCURRENT_DRAWS, robustness
+    from flows.robustness import robustness
 
-    concurrent = CONCURRENT_DRAWS if args.concurrent_draws is None else args.concurrent_draws
-    res = robustness(
-        args.config,
-        args.address,
-        draws=args.draws,
-        publish_results=args.publish,
-        concurrent_draws=concurrent,
-    )
+    res = robustness(args.config, args.address, draws=args.draws, publish_results=args.publish)
     print(f"\nresults: {res.out_dir / 'results.md'}")
     return 0
 
@@ -474,13 +467,6 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("config", help="robustness config, e.g. configs/robustness.yaml")
     rb.add_argument("--draws", type=int, help="run only the first N draws")
     rb.add_argument("--address", help="dask scheduler address (optional)")
-    rb.add_argument(
-        "--concurrent-draws",
-        type=int,
-        metavar="N",
-        help="draws in flight at once (default 2: one draw's single-core fits overlap another's "
-        "episodes on the workers; 1: one after another; the results are the same)",
-    )
     rb.add_argument(
         "--publish",
         action="store_true",

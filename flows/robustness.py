@@ -13,8 +13,6 @@ situation); :func:`publish` copies them to ``docs/results/``.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextvars
 import hashlib
 import json
 import shutil
@@ -279,37 +277,6 @@ def _run_draw(study: _Study, k: int, dask_address: str | None) -> _DrawResult:
     return _DrawResult(entry, closures, diagnostics, density)
 
 
-#: Draws in flight at once by default: a draw's re-clustering and dose-response fits run on one
-#: core of the flow's process while another draw's episodes keep the workers busy.
-CONCURRENT_DRAWS = 2
-
-
-def _run_draws(study: _Study, dask_address: str | None, concurrent: int) -> list[_DrawResult]:
-    """Every draw, ``concurrent`` at a time, in draw order. Each draw is a function of its own
-    config and cached stages only, so running two at once changes no number. The design
-    stages they share run (or are found in the cache) first, alone; the local worker pool is
-    made before the draws start, so they share it instead of racing to make one each."""
-    if concurrent <= 1 or study.n <= 1:
-        return [_run_draw(study, k, dask_address) for k in range(study.n)]
-    pipeline(str(study.base_path), dask_address, until="basis")
-    if dask_address is None and study.base_cfg.workers > 1:
-        from clusterte.sim.evaluator import process_pool
-
-        process_pool(study.base_cfg.workers)
-    with cf.ThreadPoolExecutor(min(concurrent, study.n), thread_name_prefix="draw") as pool:
-        # each draw gets its own copy of the flow's context: a subflow run of this flow
-        futures = [
-            pool.submit(contextvars.copy_context().run, _run_draw, study, k, dask_address)
-            for k in range(study.n)
-        ]
-        try:
-            return [f.result() for f in futures]
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
-
-
 def _study_summary(study: _Study, draws: list[_DrawResult]) -> dict:
     """The draws' entries, their pooled comparisons and the study's provenance."""
     entries = [d.entry for d in draws]
@@ -381,19 +348,15 @@ def robustness(
     dask_address: str | None = None,
     draws: int | None = None,
     publish_results: bool = False,
-    concurrent_draws: int = CONCURRENT_DRAWS,
 ) -> RobustnessArtifact:
     """Run every draw of ``config_path`` (a robustness config; ``draws``: only the first
-    ``draws``) through the pipeline, ``concurrent_draws`` at a time, and pool their
-    comparisons; ``publish_results``: copy the study's files to ``docs/results/``
-    (:func:`publish`)."""
-    if concurrent_draws < 1:
-        raise ValueError(f"concurrent_draws must be >= 1, got {concurrent_draws}")
+    ``draws``) through the pipeline and pool their comparisons; ``publish_results``: copy the
+    study's files to ``docs/results/`` (:func:`publish`)."""
     study = _study(config_path, draws)
     rcfg, out = study.rcfg, study.out
     with mlflow_run(study.base_cfg.model_copy(update={"name": rcfg.name}), "robustness") as run:
         run.params({"draws": study.n, "draw_seed": rcfg.seed, "base": rcfg.base})
-        results = _run_draws(study, dask_address, concurrent_draws)
+        results = [_run_draw(study, k, dask_address) for k in range(study.n)]
         summary = _study_summary(study, results)
         density = _dose_response(study, summary, results)
         _write_results(out, summary, results)

@@ -599,18 +599,6 @@ def test_robustness_runs_each_drawn_deployment_on_the_shared_design_stages_and_p
     s = study.summary
     json.dumps(s, allow_nan=False)
     assert len(s["draws"]) == 2
-    # two draws in flight at once (the default): draw 1's pipeline began before draw 0's ended
-    from mlflow import MlflowClient
-
-    from flows.tracking import tracking_uri
-
-    client = MlflowClient(tracking_uri())
-    spans = []
-    for k in range(2):
-        exp = client.get_experiment_by_name(f"clusterte-smoke_robustness-d{k}")
-        (run,) = client.search_runs([exp.experiment_id], "attributes.run_name = 'pipeline'")
-        spans.append((run.info.start_time, run.info.end_time))
-    assert spans[1][0] < spans[0][1] and spans[0][0] < spans[1][1]
     specs = [d["spec"] for d in s["draws"]]
     assert specs[0]["world"] != specs[1]["world"]
     assert specs[0]["systematic"] != specs[1]["systematic"]
