@@ -107,6 +107,7 @@ def cmd_serve(args) -> int:
         ssl_certfile=args.ssl_certfile,
         archive_root=args.archive_root,
         max_live=args.max_live,
+        max_live_mb=args.max_live_mb,
         evict_after=args.evict_after,
         expire_after=args.expire_after,
     )
@@ -507,6 +508,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         help="sessions kept in memory per process (default 64); older ones are evicted and "
         "rebuilt from their journals",
+    )
+    sv.add_argument(
+        "--max-live-mb",
+        type=float,
+        help="megabytes of session state kept in memory per process (default 512; a session "
+        "that observed an action holds its own copy of the agent's posterior); older ones are "
+        "evicted like those beyond --max-live",
     )
     sv.add_argument(
         "--evict-after",

@@ -441,6 +441,49 @@ def test_evicted_and_shared_sessions_replay_to_the_same_episodes(field_config, t
     assert other.stats()["rebuilt"] == 1  # it replayed the journal for its one turn
 
 
+def test_sessions_share_their_prior_until_they_observe_and_memory_is_bounded_in_bytes(
+    field_config, tmp_path
+):
+    """Sessions of one method share one agent until their first observe (a session that only
+    acted owns no GP state); beyond max_live_mb of their own arrays the least recently used
+    leave memory; every episode equals the one an unbounded process plans."""
+    from clusterte.field import FieldSessions
+    from flows.field import field_settings
+
+    base = field_settings(field_config)
+    ref = FieldSessions(replace(base, state_dir=tmp_path / "ref"))
+    rep = base.repertoire_id
+    probe = FieldSessions(replace(base, state_dir=tmp_path / "probe"))
+    sid = probe.open("p0", "proposed", rep)["session_id"]
+    probe.act(sid, [0.0, 0.0, 0.0], [0.5, 0.5])
+    acted = probe.stats()
+    _drive(probe, sid, 0, [0.0, 0.0, 0.0])  # the same act again (a retry), then its observe
+    observed = probe.stats()
+    assert acted["templates"] == 1 and acted["template_bytes"] > 0
+    assert acted["live_bytes"] < 0.01 * acted["template_bytes"]  # its log, no GP state
+    assert observed["live_bytes"] > 0.05 * observed["template_bytes"]  # its own posterior
+    # room for two observed sessions, not three
+    budget = 2.5 * observed["live_bytes"] / 1e6
+    tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live_mb=budget))
+    pairs = []
+    for i in range(4):
+        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        b = tight.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    assert tight.stats()["live"] == 4  # not observed yet: nothing of their own
+    for k in range(3):
+        for n, (a, b, pa, pb) in enumerate(pairs):
+            pairs[n] = (a, b, _drive(ref, a, k, pa), _drive(tight, b, k, pb))
+            assert tight.stats()["live_bytes"] <= max(budget * 1e6, observed["live_bytes"] * 1.5)
+    for a, b, _, _ in pairs:
+        pd.testing.assert_frame_equal(_steps(ref, a), _steps(tight, b), check_exact=True)
+    stats = tight.stats()
+    assert stats["live"] <= 2 and stats["evicted"] >= 6 and stats["rebuilt"] >= 6
+    assert stats["templates"] == 1  # the rebuilt sessions forked the same template again
+    with pytest.raises(ValueError, match="max_live_mb"):
+        replace(base, max_live_mb=0)
+
+
 def test_idle_sessions_expire_archived_or_dropped_and_none_is_lost(field_config, tmp_path):
     """A robot that never closes: after expire_after its observed actions are archived (an
     unobserved one dropped), a session that observed nothing is dropped, a busy one is kept."""

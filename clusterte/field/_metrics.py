@@ -29,6 +29,8 @@ _LATENCY_BUCKETS = (
 #: (stat, metric name without the prefix, help).
 _SESSION_GAUGES = (
     ("live", "live_sessions", "Sessions in workers' memory"),
+    ("live_bytes", "live_session_bytes", "Bytes of the arrays sessions in workers' memory own"),
+    ("template_bytes", "shared_agent_bytes", "Bytes of the agents sessions share until their first observe"),
     ("evicted", "evicted_sessions", "Sessions evicted from memory since the workers started"),
     ("rebuilt", "rebuilt_sessions", "Sessions rebuilt from their journals since the workers started"),
     ("rebuild_seconds", "rebuild_seconds", "Seconds spent replaying journals since the workers started"),

@@ -18,8 +18,10 @@ A session is rebuilt after a restart by replaying its journal through a fresh
 seed, so the replay ends in the state the killed service had, pending action included. A torn
 last line (the service died while writing it, so that request was never answered) is dropped.
 The same replay brings back a session evicted from memory (idle for ``evict_after`` seconds,
-or the least recently used beyond ``max_live``), and catches up a session another process
-changed since this one last held it (its journal grew).
+or the least recently used beyond ``max_live`` sessions or ``max_live_mb`` of their own
+arrays), and catches up a session another process changed since this one last held it (its
+journal grew). Sessions of one method and model version share one agent until their robots
+observe a first action (:mod:`clusterte.field._agents`).
 
 A session nobody touched for ``expire_after`` seconds (a robot that died, or forgot to close)
 is closed by the service (:meth:`FieldSessions.expire_idle`): the actions it observed are
@@ -59,6 +61,7 @@ from clusterte.archive import (
     experience_frame,
     validate_frame,
 )
+from clusterte.field._agents import AgentTemplates, SharedAgent, array_buffers, owned_nbytes
 from clusterte.field._common import (
     SESSION_KEY,
     FieldError,
@@ -87,6 +90,8 @@ _ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 _SESSION_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 #: Model versions kept loaded (sessions hold their own agents; an older one reloads).
 _MODEL_CACHE = 4
+#: Agents kept for new sessions to share (a method on a model version each).
+_TEMPLATE_CACHE = 8
 
 
 class SessionBusy(Exception):
@@ -140,8 +145,14 @@ class FieldSettings:
     bounds : OutcomeBounds, optional
         The archive's plausibility bounds (checked at each observe, as the archive would).
     max_live : int, default=64
-        Sessions kept in memory by one process (about 3 MB each on quick's repertoire); the
-        least recently used beyond it is evicted and rebuilt from its journal when needed.
+        Sessions kept in memory by one process; the least recently used beyond it is evicted
+        and rebuilt from its journal when needed.
+    max_live_mb : float, default=512
+        Megabytes (10^6 bytes) of the sessions' own arrays kept in memory by one process (a
+        session that observed an action holds a copy of its agent's posterior state: about
+        13 MB for ``proposed_hybrid`` on quick's fleet); the least recently used beyond it is
+        evicted like one beyond ``max_live``. The agents sessions share are not counted
+        (:meth:`FieldSessions.stats`: ``template_bytes``).
     evict_after : float, default=300
         Seconds without a request after which a session is evicted from memory (by
         :meth:`FieldSessions.sweep`).
@@ -160,6 +171,7 @@ class FieldSettings:
     state_dir: Path
     bounds: OutcomeBounds | None = None
     max_live: int = 64
+    max_live_mb: float = 512.0
     evict_after: float = 300.0
     expire_after: float = 3600.0
 
@@ -168,10 +180,11 @@ class FieldSettings:
             raise ValueError(f"max_live must be an integer, got {self.max_live!r}")
         if self.max_live < 1:
             raise ValueError(f"max_live must be >= 1 session, got {self.max_live}")
-        for name in ("evict_after", "expire_after"):
+        for name in ("max_live_mb", "evict_after", "expire_after"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or math.isnan(value) or value <= 0:
-                raise ValueError(f"{name} must be > 0 seconds (inf: never), got {value!r}")
+                unit = "MB" if name == "max_live_mb" else "seconds"
+                raise ValueError(f"{name} must be > 0 {unit} (inf: never), got {value!r}")
 
 
 @dataclass
@@ -185,6 +198,7 @@ class _Live:
     last_time: float = -math.inf  # of the last observed action (time must not go backwards)
     journal_size: int = 0  # bytes of journal this state reflects (another process may append)
     last_used: float = 0.0  # monotonic seconds of the last request
+    nbytes: int = 0  # of the session's own arrays, at its last request
 
     @property
     def folder(self) -> Path:
@@ -192,7 +206,7 @@ class _Live:
 
     def take(self, other: _Live) -> None:
         """Become ``other`` (a fresher rebuild of the same session), keeping this lock."""
-        for name in ("session", "closed", "pending_inputs", "last_time", "journal_size"):
+        for name in ("session", "closed", "pending_inputs", "last_time", "journal_size", "nbytes"):
             setattr(self, name, getattr(other, name))
 
 
@@ -223,7 +237,8 @@ class FieldSessions:
 
     Thread-safe, and safe with other processes on the same ``state_dir`` (each request holds
     its session's file lock and first catches up with what another process journaled); at most
-    ``settings.max_live`` sessions stay in memory.
+    ``settings.max_live`` sessions and ``settings.max_live_mb`` of their arrays stay in
+    memory.
 
     Parameters
     ----------
@@ -244,6 +259,9 @@ class FieldSessions:
         self._lock = threading.Lock()
         self._live: OrderedDict[str, _Live] = OrderedDict()
         self._models: OrderedDict[int, ClusterModel] = OrderedDict()
+        self.templates = AgentTemplates(self._template, _TEMPLATE_CACHE)
+        # Arrays every session reads and none owns (the repertoire's parameters, the arena).
+        self._common = frozenset(array_buffers((self.context, settings.arena)))
         self.counts = {
             "opened": 0,
             "evicted": 0,
@@ -353,10 +371,13 @@ class FieldSessions:
         self._remember(live)
         return record
 
+    def _template(self, key: tuple[str, int | None]):
+        method, version = key
+        return self.context.make_agent(method, None if version is None else self._model(version))
+
     def _build(self, record: dict[str, Any]) -> _Live:
         s = self.settings
-        model = None if record["model_version"] is None else self._model(record["model_version"])
-        agent = self.context.make_agent(record["method"], model)
+        agent = self.templates.session_agent((record["method"], record["model_version"]))
         session = AdaptationSession(
             agent,
             self.context.params,
@@ -368,22 +389,42 @@ class FieldSessions:
 
     def _remember(self, live: _Live) -> _Live:
         """Keep ``live`` in memory (or the copy another thread kept first), evicting the least
-        recently used idle sessions beyond ``max_live``."""
+        recently used idle sessions beyond the limits (:meth:`_shrink`)."""
         sid = live.record["session_id"]
         live.last_used = self._clock()
         with self._lock:
-            live = self._live.setdefault(sid, live)
+            kept = self._live.setdefault(sid, live)
             self._live.move_to_end(sid)
-            excess = len(self._live) - self.settings.max_live
-            if excess > 0:
-                for other in list(self._live)[:-1]:
-                    if excess <= 0:
-                        break
-                    if not self._live[other].lock.locked():
-                        del self._live[other]
-                        self.counts["evicted"] += 1
-                        excess -= 1
-            return live
+        if kept is live:
+            live.nbytes = self._nbytes_of(live)
+        self._shrink()
+        return kept
+
+    def _nbytes_of(self, live: _Live) -> int:
+        """Bytes of the arrays ``live`` holds of its own (not its shared agent's, nor the
+        context's)."""
+        agent = live.session.agent
+        own = agent.nbytes if isinstance(agent, SharedAgent) else 0
+        return own + owned_nbytes(
+            live.session, self._common, skip=lambda o: isinstance(o, SharedAgent)
+        )
+
+    def _shrink(self) -> None:
+        """Evict the least recently used idle sessions while more than ``max_live`` are in
+        memory or their arrays exceed ``max_live_mb`` (never the most recently used one)."""
+        s = self.settings
+        with self._lock:
+            count = len(self._live)
+            total = sum(live.nbytes for live in self._live.values())
+            for sid in list(self._live)[:-1]:
+                if count <= s.max_live and total <= s.max_live_mb * 1e6:
+                    break
+                live = self._live[sid]
+                if live.lock.locked():
+                    continue
+                del self._live[sid]
+                self.counts["evicted"] += 1
+                count, total = count - 1, total - live.nbytes
 
     def _get(self, session_id: str) -> _Live:
         with self._lock:
@@ -406,7 +447,11 @@ class FieldSessions:
         with _holding(live.lock, wait), _flocked(live.folder / "lock", wait):
             self._catch_up(live)
             live.last_used = self._clock()
-            yield live
+            try:
+                yield live
+            finally:
+                live.nbytes = self._nbytes_of(live)
+        self._shrink()
 
     def _catch_up(self, live: _Live) -> None:
         """Rebuild ``live`` if another process changed its session since this one held it."""
@@ -757,15 +802,20 @@ class FieldSessions:
         return {"evicted": evicted, "expired": [r["session_id"] for r in expired]}
 
     def stats(self) -> dict[str, Any]:
-        """This process's counters: sessions in memory, opened, evicted, rebuilt (and the
-        seconds their replays took), expired, archived, plans (and their seconds), RSS."""
+        """This process's counters: sessions in memory (and the bytes of their own arrays),
+        shared agents (and theirs), opened, evicted, rebuilt (and the seconds their replays
+        took), expired, archived, plans (and their seconds), RSS."""
         import psutil
 
         with self._lock:
             live = len(self._live)
+            live_bytes = sum(x.nbytes for x in self._live.values())
         return {
             "pid": os.getpid(),
             "live": live,
+            "live_bytes": live_bytes,
+            "templates": len(self.templates),
+            "template_bytes": self.templates.nbytes,
             **self.counts,
             "rebuild_seconds": self.rebuild_seconds,
             "plan_seconds": self.plan_seconds,
