@@ -16,13 +16,14 @@ archive's count is checked).
 * ``saturated``: ``--saturate`` robots back to back (no pause): the throughput the workers
   give (the ratio of each worker count's acts/s to one worker's, in the same run).
 * ``memory``: the service's resident memory (front and workers) before and after opening
-  ``--live`` sessions (one act each): MB per open session.
+  ``--live`` sessions (``--observe`` observed actions and one more act each): MB per open
+  session.
 
-Then ``--abandon`` sessions are opened (one act each) and never closed, on a service with
-short eviction and expiry times: peak resident memory, and after the expiry how many were
-closed by the service (archived or dropped by the documented rule: none observed an action,
-so all are dropped) -- none may be left open or lost. The time to rebuild an evicted session
-from a ``--acts``-action journal is measured on the same service.
+Then ``--abandon`` sessions are opened the same way and never closed, on a service with short
+eviction and expiry times: peak resident memory, and after the expiry how many were closed by
+the service (archived, if they observed an action, or dropped by the documented rule) -- none
+may be left open or lost. The time to rebuild an evicted session from a ``--acts``-action
+journal is measured on the same service.
 
     python benchmarks/field_load.py --config configs/quick.yaml --workers 1 2
 """
@@ -272,16 +273,27 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     }
 
 
-async def _open_many(svc: Service, n: int, first: int, method: str, concurrency: int = 16):
-    """``n`` sessions with one act each, never closed."""
+async def _open_many(
+    svc: Service, n: int, first: int, method: str, observe: int = 0, concurrency: int = 16
+):
+    """``n`` sessions, never closed: each observes ``observe`` actions, then acts once more."""
     load = Load(svc.url, svc.health["repertoire_id"], method, concurrency)
     gate = asyncio.Semaphore(concurrency)
 
     async def one(i: int) -> None:
         async with gate:
             sid = await load.open(f"gone-{i:05d}", i)
-            if sid is not None:
-                await load.act(sid, [0.0, 0.0, 0.0], TARGETS[i % len(TARGETS)])
+            pose, target = [0.0, 0.0, 0.0], TARGETS[i % len(TARGETS)]
+            for k in range(observe + 1):
+                d = None if sid is None else await load.act(sid, pose, target)
+                if d is None or k == observe:
+                    return
+                body = {"policy_id": d["policy_id"], "outcome": d["prediction"]["mean"]}
+                body |= {"start_pose": pose, "time": 3.0 * (k + 1), "step": d["step"]}
+                row = await load.post(load.at(sid, "/observe"), body)
+                if row is None:
+                    return
+                pose = [row["end_x"], row["end_y"], row["end_yaw"]]
 
     await asyncio.gather(*(one(first + i) for i in range(n)))
     await load.aclose()
@@ -290,7 +302,7 @@ async def _open_many(svc: Service, n: int, first: int, method: str, concurrency:
 
 def run_workers(args, workers: int) -> dict:
     with tempfile.TemporaryDirectory(prefix=f"field-load-{workers}-") as tmp:
-        svc = Service(args.config, workers, Path(tmp))
+        svc = Service(args.config, workers, Path(tmp), *_limits(args))
         try:
             row = {"workers": workers, "rss_start_mb": svc.rss_mb()}
             pace = args.action_seconds
@@ -299,10 +311,11 @@ def run_workers(args, workers: int) -> dict:
                 _fleet(svc, args.saturate, args.acts, 0.0, 10_000, args.method)
             )
             before = svc.rss_mb()
-            load = asyncio.run(_open_many(svc, args.live, 20_000, args.method))
+            load = asyncio.run(_open_many(svc, args.live, 20_000, args.method, args.observe))
             after = svc.rss_mb()
             row["memory"] = {
                 "sessions": args.live,
+                "observed_each": args.observe,
                 "errors": len(load.errors),
                 "rss_before_mb": before,
                 "rss_after_mb": after,
@@ -326,7 +339,7 @@ async def _abandon(svc: Service, args) -> dict:
         row = await load.post(load.at(sid, "/observe"), body)
         pose = [row["end_x"], row["end_y"], row["end_yaw"]]
     t0 = time.perf_counter()
-    opened = await _open_many(svc, args.abandon, 30_000, args.method)
+    opened = await _open_many(svc, args.abandon, 30_000, args.method, args.observe)
     open_seconds = time.perf_counter() - t0
     peak = max(peak, svc.rss_mb())
     # Evicted by now (or soon): the next request rebuilds it from its journal.
@@ -356,6 +369,8 @@ async def _abandon(svc: Service, args) -> dict:
     n_sessions = sum(1 for d in sessions.iterdir() if (d / "open.json").is_file())
     return {
         "sessions": args.abandon,
+        "observed_each": args.observe,
+        "max_live_mb": args.max_live_mb,
         "open_errors": len(opened.errors),
         "open_seconds": open_seconds,
         "rss_peak_mb": peak,
@@ -372,10 +387,14 @@ async def _abandon(svc: Service, args) -> dict:
     }
 
 
+def _limits(args) -> list[str]:
+    return [] if args.max_live_mb is None else ["--max-live-mb", str(args.max_live_mb)]
+
+
 def run_abandon(args, workers: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="field-abandon-") as tmp:
         extra = ["--evict-after", str(args.evict_after), "--expire-after", str(args.expire_after)]
-        svc = Service(args.config, workers, Path(tmp), *extra)
+        svc = Service(args.config, workers, Path(tmp), *extra, *_limits(args))
         try:
             return {"workers": workers, **asyncio.run(_abandon(svc, args))}
         finally:
@@ -416,6 +435,14 @@ def main() -> None:
     ap.add_argument(
         "--abandon-workers", type=int, nargs="+", help="worker counts (default: the largest)"
     )
+    ap.add_argument(
+        "--observe",
+        type=int,
+        default=0,
+        help="actions each memory-phase and abandoned session observes before its last act "
+        "(0: one act, nothing observed: the sessions share their method's agent)",
+    )
+    ap.add_argument("--max-live-mb", type=float, help="the service's (default: its default)")
     ap.add_argument("--evict-after", type=float, default=10.0)
     ap.add_argument("--expire-after", type=float, default=30.0)
     ap.add_argument("--out", default="benchmarks/results/field_load.json")
@@ -449,7 +476,8 @@ def main() -> None:
     print(table(rows, ref))
     for a in abandon:
         print(
-            f"\nabandoned {a['sessions']} sessions on {a['workers']} workers: peak RSS "
+            f"\nabandoned {a['sessions']} sessions ({a['observed_each']} observed actions each) "
+            f"on {a['workers']} workers: peak RSS "
             f"{a['rss_peak_mb']:.0f} MB; after the expiry {a['left_open']} left open, "
             f"{a['expired_archived']} archived, {a['expired_dropped']} dropped "
             f"({a['seconds_to_expire_all']:.0f} s); rebuild of a {a['rebuild_steps']}-action "
