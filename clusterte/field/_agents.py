@@ -50,6 +50,7 @@ class SharedAgent:
         self._template = template
         self._shared = shared  # ids of the template's buffers (alive while it is)
         self._own: Any | None = None
+        self._nbytes: int | None = 0  # None: measure again (an observe may have grown it)
 
     @property
     def forked(self) -> bool:
@@ -58,8 +59,11 @@ class SharedAgent:
 
     @property
     def nbytes(self) -> int:
-        """Bytes of this session's own arrays (0 before it forks)."""
-        return 0 if self._own is None else owned_nbytes(self._own, self._shared)
+        """Bytes of this session's own arrays (0 before it forks); measured again only after
+        an observe (the walk costs about 2 ms for ``proposed_hybrid``, an act changes nothing)."""
+        if self._nbytes is None:
+            self._nbytes = owned_nbytes(self._own, self._shared)
+        return self._nbytes
 
     @property
     def current(self) -> Any:
@@ -75,9 +79,10 @@ class SharedAgent:
         if self._own is None:
             self._own = fork_agent(self._template)
         self._own.observe(policy_id, outcome)
+        self._nbytes = None
 
     def __getattr__(self, name: str) -> Any:
-        if name.startswith("__") or name in ("_template", "_shared", "_own"):
+        if name.startswith("__") or name in ("_template", "_shared", "_own", "_nbytes"):
             raise AttributeError(name)
         return getattr(self.current, name)
 
