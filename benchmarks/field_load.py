@@ -13,8 +13,9 @@ archive's count is checked).
   answer) p50 / p95 / p99, and the service's own (request received to answer sent, from its
   ``/metrics`` histogram, Prometheus' ``histogram_quantile``: without the time the fake
   robots' process, on the same cores, took to send and read), acts/s, errors.
-* ``saturated``: ``--saturate`` robots back to back (no pause): the throughput the workers
-  give (the ratio of each worker count's acts/s to one worker's, in the same run).
+* ``saturated``: ``--saturate`` robots back to back (no pause), ``--saturate-acts`` actions
+  each: the throughput the workers give (the ratio of each worker count's acts/s to one
+  worker's, in the same run).
 * ``memory``: the service's resident memory (front and workers) before and after opening
   ``--live`` sessions (``--observe`` observed actions and one more act each): MB per open
   session.
@@ -308,7 +309,7 @@ def run_workers(args, workers: int) -> dict:
             pace = args.action_seconds
             row["paced"] = asyncio.run(_fleet(svc, args.robots, args.acts, pace, 0, args.method))
             row["saturated"] = asyncio.run(
-                _fleet(svc, args.saturate, args.acts, 0.0, 10_000, args.method)
+                _fleet(svc, args.saturate, args.saturate_acts, 0.0, 10_000, args.method)
             )
             before = svc.rss_mb()
             load = asyncio.run(_open_many(svc, args.live, 20_000, args.method, args.observe))
@@ -430,6 +431,13 @@ def main() -> None:
     ap.add_argument("--acts", type=int, default=12, help="actions per robot")
     ap.add_argument("--action-seconds", type=float, default=3.0)
     ap.add_argument("--saturate", type=int, default=16, help="unpaced robots at once")
+    ap.add_argument(
+        "--saturate-acts",
+        type=int,
+        default=48,
+        help="actions per unpaced robot: a phase long enough for the workers' steady "
+        "throughput (with 12 it lasted about 6 s on 2 workers, much of it the start and the end)",
+    )
     ap.add_argument("--live", type=int, default=48, help="sessions opened for MB/session")
     ap.add_argument("--abandon", type=int, default=1000, help="0: skip the abandonment phase")
     ap.add_argument(

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from clusterte.adapt.agents import Component, MixtureAgent, kernels_from
-from clusterte.field._agents import AgentTemplates, SharedAgent, fork_agent, owned_nbytes
+from clusterte.field._agents import (
+    AgentTemplates,
+    SharedAgent,
+    array_buffers,
+    fork_agent,
+    owned_nbytes,
+)
 from clusterte.priors import PooledData
 
 K = 40
@@ -75,6 +81,19 @@ def test_template_arrays_are_read_only_and_a_fork_shares_only_them():
     )
     assert session.nbytes == expected  # the GPs' posterior state, not the inputs they share
     assert 0 < session.nbytes < templates.nbytes
+
+
+def test_a_forks_bytes_skip_the_template_yet_equal_a_whole_walk_as_its_gps_grow():
+    templates = AgentTemplates(lambda key: _agent(), capacity=1)
+    template = templates.get("m")
+    shared = frozenset(array_buffers(template))
+    session = templates.session_agent("m")
+    sizes = []
+    for policy, outcome in _observations(40):  # the GPs' buffers double at 16 and 32 rows
+        session.observe(policy, outcome)
+        assert session.nbytes == owned_nbytes(session.current, shared)
+        sizes.append(session.nbytes)
+    assert sizes[-1] > sizes[0]
 
 
 def test_templates_are_built_once_per_key_and_bounded():

@@ -46,9 +46,12 @@ class SharedAgent:
     current agent's.
     """
 
-    def __init__(self, template: Any, shared: Set[int] = frozenset()) -> None:
+    def __init__(
+        self, template: Any, shared: Set[int] = frozenset(), objects: Set[int] = frozenset()
+    ) -> None:
         self._template = template
         self._shared = shared  # ids of the template's buffers (alive while it is)
+        self._objects = objects  # ids of the template's other objects: not walked again
         self._own: Any | None = None
         self._nbytes: int | None = 0  # None: measure again (an observe may have grown it)
 
@@ -60,9 +63,12 @@ class SharedAgent:
     @property
     def nbytes(self) -> int:
         """Bytes of this session's own arrays (0 before it forks); measured again only after
-        an observe (the walk costs about 2 ms for ``proposed_hybrid``, an act changes nothing)."""
+        an observe (an act changes nothing). The walk does not enter the template's objects
+        (everything they reach is the template's): for ``proposed_hybrid`` it visits the
+        fork's 174 GP copies, not the 58 components behind them."""
         if self._nbytes is None:
-            self._nbytes = owned_nbytes(self._own, self._shared)
+            objects = self._objects
+            self._nbytes = owned_nbytes(self._own, self._shared, skip=lambda o: id(o) in objects)
         return self._nbytes
 
     @property
@@ -82,7 +88,7 @@ class SharedAgent:
         self._nbytes = None
 
     def __getattr__(self, name: str) -> Any:
-        if name.startswith("__") or name in ("_template", "_shared", "_own", "_nbytes"):
+        if name.startswith("__") or name in ("_template", "_shared", "_objects", "_own", "_nbytes"):
             raise AttributeError(name)
         return getattr(self.current, name)
 
@@ -106,6 +112,7 @@ class AgentTemplates:
         self._lock = threading.Lock()
         self._agents: OrderedDict[Hashable, Any] = OrderedDict()
         self._buffers: dict[Hashable, frozenset[int]] = {}
+        self._objects: dict[Hashable, frozenset[int]] = {}
         self._nbytes: dict[Hashable, int] = {}
         self.built = 0
 
@@ -118,22 +125,24 @@ class AgentTemplates:
         """A new session's agent: the template of ``key``, until the session observes."""
         return SharedAgent(*self._entry(key))
 
-    def _entry(self, key: Hashable) -> tuple[Any, frozenset[int]]:
+    def _entry(self, key: Hashable) -> tuple[Any, frozenset[int], frozenset[int]]:
         with self._lock:
             if key not in self._agents:
                 agent = self._build(key)
-                buffers = array_buffers(agent)
+                objects: set[int] = set()
+                buffers = array_buffers(agent, seen=objects)
                 for array in buffers.values():  # a write would reach every session: raise
                     array.setflags(write=False)
                 self._agents[key] = agent
                 self._buffers[key] = frozenset(buffers)
+                self._objects[key] = frozenset(objects - {id(agent)})
                 self._nbytes[key] = sum(a.nbytes for a in buffers.values())
                 self.built += 1
                 while len(self._agents) > self.capacity:
                     old, _ = self._agents.popitem(last=False)
-                    del self._buffers[old], self._nbytes[old]
+                    del self._buffers[old], self._objects[old], self._nbytes[old]
             self._agents.move_to_end(key)
-            return self._agents[key], self._buffers[key]
+            return self._agents[key], self._buffers[key], self._objects[key]
 
     @property
     def nbytes(self) -> int:
@@ -145,11 +154,13 @@ class AgentTemplates:
         return len(self._agents)
 
 
-def array_buffers(obj: Any, skip: Callable[[Any], bool] = lambda o: False) -> dict[int, np.ndarray]:
+def array_buffers(
+    obj: Any, skip: Callable[[Any], bool] = lambda o: False, seen: set[int] | None = None
+) -> dict[int, np.ndarray]:
     """The numpy buffers reachable from ``obj`` by id (a view as its base), through
     attributes, lists, tuples, sets and dicts, not entering objects for which ``skip`` is
-    true."""
-    seen: set[int] = set()
+    true. ``seen``: a set that receives the ids of every object visited."""
+    seen = set() if seen is None else seen
     buffers: dict[int, np.ndarray] = {}
     stack = [obj]
     while stack:
