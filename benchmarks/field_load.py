@@ -224,6 +224,17 @@ def act_buckets(url: str) -> dict[float, float]:
     return counts
 
 
+def session_gauges(url: str, names=("evicted_sessions", "rebuilt_sessions")) -> dict[str, float]:
+    """The service's session gauges (summed over its workers) from ``/metrics``: a gauge
+    missing from the scrape (a worker too busy to answer the front in time) is absent."""
+    found: dict[str, float] = {}
+    for line in httpx.get(f"{url}/metrics", timeout=60).text.splitlines():
+        for name in names:
+            if line.startswith(f"clusterte_field_{name} "):
+                found[name] = float(line.rpartition(" ")[2])
+    return found
+
+
 def histogram_quantile(q: float, before: dict, after: dict) -> float | None:
     """Prometheus' histogram_quantile of the acts between two snapshots (linear within a
     bucket), in ms."""
@@ -246,6 +257,7 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     rng = random.Random(first)
     n_before = svc.archived()
     served_before = act_buckets(svc.url)
+    gauges_before = session_gauges(svc.url)
     t0 = time.perf_counter()
     await asyncio.gather(
         *(
@@ -257,6 +269,13 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     await load.aclose()
     archived = svc.archived() - n_before
     served = act_buckets(svc.url)
+    gauges = session_gauges(svc.url)
+    # Sessions evicted (over the byte or count budget) and rebuilt from their journals during
+    # the phase: a rebuild replays its plans, so a phase that evicts measures the budget too.
+    churn = {
+        k: gauges[k] - gauges_before[k] if k in gauges and k in gauges_before else None
+        for k in ("evicted_sessions", "rebuilt_sessions")
+    }
     return {
         "robots": robots,
         "acts": len(load.act_seconds),
@@ -268,6 +287,8 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
         "service_p99_ms": histogram_quantile(0.99, served_before, served),
         "errors": len(load.errors),
         "error_examples": load.errors[:5],
+        "evicted": churn["evicted_sessions"],
+        "rebuilt": churn["rebuilt_sessions"],
         "closed": len(load.closed),
         "closed_archived": sum(bool(r.get("archived")) for r in load.closed),
         "archive_added": archived,
@@ -402,12 +423,17 @@ def run_abandon(args, workers: int) -> dict:
             svc.stop()
 
 
+def _count(value: float | None) -> str:
+    return "?" if value is None else f"{value:.0f}"
+
+
 def table(rows: list[dict], ref: dict | None) -> str:
     head = (
         "| workers | paced acts/s | p50 ms | p95 ms | p99 ms | service p50 / p95 ms | errors "
-        "| closes archived | saturated acts/s | ratio to 1 worker | MB / open session |"
+        "| closes archived | saturated acts/s | ratio to 1 worker | evicted paced / saturated "
+        "| MB / open session |"
     )
-    out = [head, "|" + "---|" * 11]
+    out = [head, "|" + "---|" * 12]
     for r in rows:
         p, s, m = r["paced"], r["saturated"], r["memory"]
         ratio = s["acts_per_second"] / ref["saturated"]["acts_per_second"] if ref else None
@@ -417,6 +443,7 @@ def table(rows: list[dict], ref: dict | None) -> str:
             f"{p['service_p95_ms']:.0f} | {p['errors'] + s['errors']} | "
             f"{p['archive_added']}/{p['robots']} | {s['acts_per_second']:.1f} | "
             + (f"{ratio:.2f}" if ratio is not None else "-")
+            + f" | {_count(p.get('evicted'))} / {_count(s.get('evicted'))}"
             + f" | {m['mb_per_session']:.2f} |"
         )
     return "\n".join(out)

@@ -108,6 +108,7 @@ def cmd_serve(args) -> int:
         archive_root=args.archive_root,
         max_live=args.max_live,
         max_live_mb=args.max_live_mb,
+        keep_active=args.keep_active,
         evict_after=args.evict_after,
         expire_after=args.expire_after,
     )
@@ -515,6 +516,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="megabytes of session state kept in memory per process (default 512; a session "
         "that observed an action holds its own copy of the agent's posterior); older ones are "
         "evicted like those beyond --max-live",
+    )
+    sv.add_argument(
+        "--keep-active",
+        type=float,
+        help="seconds after its last request during which the budgets above do not evict a "
+        "session (default: two action durations; 0: evict the least recently used whatever "
+        "its age); over-budget requests are counted in /metrics",
     )
     sv.add_argument(
         "--evict-after",

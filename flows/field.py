@@ -42,8 +42,8 @@ def field_settings(
     config_path: str, state_dir: str | None = None, archive_root: str | None = None, **limits
 ) -> FieldSettings:
     """What ``clusterte serve`` serves for a config; ``archive_root`` replaces the config's
-    archive (e.g. a copy for a load test); ``limits``: ``max_live``, ``max_live_mb``, ``evict_after``,
-    ``expire_after`` (:class:`FieldSettings`)."""
+    archive (e.g. a copy for a load test); ``limits``: ``max_live``, ``max_live_mb``,
+    ``keep_active``, ``evict_after``, ``expire_after`` (:class:`FieldSettings`)."""
     cfg = load_config(config_path)
     fleet = current_fleet(cfg, config_path)
     rep = fleet.repertoire
@@ -125,7 +125,8 @@ def serve(
         f"/metrics), planning in {where}: repertoire {settings.repertoire_id[:12]}, model "
         f"store {settings.models_root}, {len(open_session_ids(settings.state_dir))} open "
         f"sessions journaled in {settings.state_dir} (in memory: at most {settings.max_live} "
-        f"and {settings.max_live_mb:g} MB per process, evicted after {settings.evict_after:g} s idle, expired after "
+        f"and {settings.max_live_mb:g} MB per process of sessions idle for "
+        f"{settings.active_seconds:g} s, evicted after {settings.evict_after:g} s idle, expired after "
         f"{settings.expire_after:g} s)" + (", bearer token required" if secret else ""),
         flush=True,
     )

@@ -420,8 +420,9 @@ def test_evicted_and_shared_sessions_replay_to_the_same_episodes(field_config, t
 
     base = field_settings(field_config)
     ref = FieldSessions(replace(base, state_dir=tmp_path / "ref"))
-    tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live=2))
-    other = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live=2))
+    strict = {"max_live": 2, "keep_active": 0}  # evict whatever is least recently used
+    tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", **strict))
+    other = FieldSessions(replace(base, state_dir=tmp_path / "tight", **strict))
     rep = base.repertoire_id
     pairs = []
     for i in range(4):
@@ -464,7 +465,9 @@ def test_sessions_share_their_prior_until_they_observe_and_memory_is_bounded_in_
     assert observed["live_bytes"] > 0.05 * observed["template_bytes"]  # its own posterior
     # room for two observed sessions, not three
     budget = 2.5 * observed["live_bytes"] / 1e6
-    tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", max_live_mb=budget))
+    tight = FieldSessions(
+        replace(base, state_dir=tmp_path / "tight", max_live_mb=budget, keep_active=0)
+    )
     pairs = []
     for i in range(4):
         a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
@@ -482,6 +485,46 @@ def test_sessions_share_their_prior_until_they_observe_and_memory_is_bounded_in_
     assert stats["templates"] == 1  # the rebuilt sessions forked the same template again
     with pytest.raises(ValueError, match="max_live_mb"):
         replace(base, max_live_mb=0)
+
+
+def test_active_sessions_stay_in_memory_over_the_budget_until_they_idle(field_config, tmp_path):
+    """Robots between two requests of an action are not evicted to make room (a fleet larger
+    than the budget would rebuild at every request): memory runs over the budget, counted, and
+    comes back to it once sessions idle past keep_active; episodes equal an unbounded one's."""
+    from clusterte.field import FieldSessions
+    from flows.field import field_settings
+
+    base = field_settings(field_config)
+    now = [0.0]
+    ref = FieldSessions(replace(base, state_dir=tmp_path / "ref"))
+    kept = FieldSessions(
+        replace(base, state_dir=tmp_path / "kept", max_live=2, keep_active=10.0),
+        clock=lambda: now[0],
+    )
+    rep = base.repertoire_id
+    pairs = []
+    for i in range(4):
+        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        b = kept.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
+        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    for k in range(2):
+        for n, (a, b, pa, pb) in enumerate(pairs):
+            now[0] += 1.0  # four robots, each back within 4 s: all active
+            pairs[n] = (a, b, _drive(ref, a, k, pa), _drive(kept, b, k, pb))
+    stats = kept.stats()
+    assert stats["live"] == 4 and stats["evicted"] == 0 and stats["rebuilt"] == 0
+    assert stats["over_budget"] > 0
+    now[0] += 60.0  # the others idle past keep_active: the next request brings it back to two
+    a, b, pa, pb = pairs[0]
+    pairs[0] = (a, b, _drive(ref, a, 2, pa), _drive(kept, b, 2, pb))
+    stats = kept.stats()
+    assert stats["live"] == 2 and stats["evicted"] == 2
+    for a, b, _, _ in pairs:
+        pd.testing.assert_frame_equal(_steps(ref, a), _steps(kept, b), check_exact=True)
+    assert kept.stats()["rebuilt"] >= 2  # reading the evicted ones' steps rebuilt them
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="keep_active"):
+            replace(base, keep_active=bad)
 
 
 def test_idle_sessions_expire_archived_or_dropped_and_none_is_lost(field_config, tmp_path):

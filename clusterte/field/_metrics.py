@@ -32,6 +32,7 @@ _SESSION_GAUGES = (
     ("live_bytes", "live_session_bytes", "Bytes of the arrays sessions in workers' memory own"),
     ("template_bytes", "shared_agent_bytes", "Bytes of the agents sessions share until their first observe"),
     ("evicted", "evicted_sessions", "Sessions evicted from memory since the workers started"),
+    ("over_budget", "over_budget_requests", "Requests after which the sessions in memory stayed over a budget, every one over it active"),
     ("rebuilt", "rebuilt_sessions", "Sessions rebuilt from their journals since the workers started"),
     ("rebuild_seconds", "rebuild_seconds", "Seconds spent replaying journals since the workers started"),
     ("archived", "archived_sessions", "Sessions ingested into the archive since the workers started"),

@@ -153,6 +153,14 @@ class FieldSettings:
         13 MB for ``proposed_hybrid`` on quick's fleet); the least recently used beyond it is
         evicted like one beyond ``max_live``. The agents sessions share are not counted
         (:meth:`FieldSessions.stats`: ``template_bytes``).
+    keep_active : float, optional
+        Seconds after its last request during which a session counts as active: the budgets
+        above evict only sessions idle for longer. A robot between the requests of one action
+        is not evicted to make room (its rebuild would replay every plan: about 1 s for a
+        12-action ``proposed_hybrid`` session, so a fleet larger than the budget would spend
+        its time rebuilding); when every session over the budget is active, memory runs over
+        it and :meth:`FieldSessions.stats` counts ``over_budget``. Default: two action
+        durations; 0: the budgets evict whatever is least recently used.
     evict_after : float, default=300
         Seconds without a request after which a session is evicted from memory (by
         :meth:`FieldSessions.sweep`).
@@ -172,10 +180,21 @@ class FieldSettings:
     bounds: OutcomeBounds | None = None
     max_live: int = 64
     max_live_mb: float = 512.0
+    keep_active: float | None = None
     evict_after: float = 300.0
     expire_after: float = 3600.0
 
+    @property
+    def active_seconds(self) -> float:
+        """``keep_active``, or two action durations."""
+        return 2.0 * self.action_duration if self.keep_active is None else self.keep_active
+
     def __post_init__(self) -> None:
+        keep = self.keep_active
+        if keep is not None and (
+            isinstance(keep, bool) or not isinstance(keep, int | float) or not keep >= 0
+        ):
+            raise ValueError(f"keep_active must be >= 0 seconds, got {keep!r}")
         if isinstance(self.max_live, bool) or not isinstance(self.max_live, int):
             raise ValueError(f"max_live must be an integer, got {self.max_live!r}")
         if self.max_live < 1:
@@ -265,6 +284,7 @@ class FieldSessions:
         self.counts = {
             "opened": 0,
             "evicted": 0,
+            "over_budget": 0,
             "rebuilt": 0,
             "expired": 0,
             "archived": 0,
@@ -410,21 +430,28 @@ class FieldSessions:
         )
 
     def _shrink(self) -> None:
-        """Evict the least recently used idle sessions while more than ``max_live`` are in
-        memory or their arrays exceed ``max_live_mb`` (never the most recently used one)."""
+        """Evict the least recently used sessions that are neither busy nor active
+        (``keep_active``) while more than ``max_live`` are in memory or their arrays exceed
+        ``max_live_mb`` (never the most recently used one); count it in ``over_budget`` when
+        only active sessions are left over the budget."""
         s = self.settings
+        recent = self._clock() - s.active_seconds
         with self._lock:
             count = len(self._live)
             total = sum(live.nbytes for live in self._live.values())
             for sid in list(self._live)[:-1]:
                 if count <= s.max_live and total <= s.max_live_mb * 1e6:
-                    break
+                    return
                 live = self._live[sid]
+                if live.last_used > recent:
+                    break  # this one and every more recent one are active
                 if live.lock.locked():
                     continue
                 del self._live[sid]
                 self.counts["evicted"] += 1
                 count, total = count - 1, total - live.nbytes
+            if count > s.max_live or total > s.max_live_mb * 1e6:
+                self.counts["over_budget"] += 1
 
     def _get(self, session_id: str) -> _Live:
         with self._lock:
