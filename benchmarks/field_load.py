@@ -224,14 +224,18 @@ def act_buckets(url: str) -> dict[float, float]:
     return counts
 
 
-def session_gauges(url: str, names=("evicted_sessions", "rebuilt_sessions")) -> dict[str, float]:
-    """The service's session gauges (summed over its workers) from ``/metrics``: a gauge
-    missing from the scrape (a worker too busy to answer the front in time) is absent."""
+#: The session gauges each phase reports the change of (``/metrics``, summed over workers).
+CHURN = ("evicted_sessions", "rebuilt_sessions", "over_budget_requests")
+
+
+def session_gauges(url: str, names=CHURN) -> dict[str, float]:
+    """The service's session gauges from ``/metrics``, summed over its workers (each line
+    labelled with its ``worker`` behind a front); a gauge no worker reported is absent."""
     found: dict[str, float] = {}
     for line in httpx.get(f"{url}/metrics", timeout=60).text.splitlines():
         for name in names:
-            if line.startswith(f"clusterte_field_{name} "):
-                found[name] = float(line.rpartition(" ")[2])
+            if line.startswith((f"clusterte_field_{name} ", f"clusterte_field_{name}{{")):
+                found[name] = found.get(name, 0.0) + float(line.rpartition(" ")[2])
     return found
 
 
@@ -274,7 +278,7 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     # the phase: a rebuild replays its plans, so a phase that evicts measures the budget too.
     churn = {
         k: gauges[k] - gauges_before[k] if k in gauges and k in gauges_before else None
-        for k in ("evicted_sessions", "rebuilt_sessions")
+        for k in CHURN
     }
     return {
         "robots": robots,
@@ -289,6 +293,7 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
         "error_examples": load.errors[:5],
         "evicted": churn["evicted_sessions"],
         "rebuilt": churn["rebuilt_sessions"],
+        "over_budget_requests": churn["over_budget_requests"],
         "closed": len(load.closed),
         "closed_archived": sum(bool(r.get("archived")) for r in load.closed),
         "archive_added": archived,

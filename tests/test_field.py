@@ -407,6 +407,16 @@ def _drive(sessions, sid: str, k: int, pose: list[float]) -> list[float]:
     return [row["end_x"], row["end_y"], row["end_yaw"]]
 
 
+def _paired_sessions(ref, other, repertoire_id: str, n: int = 4) -> list:
+    """``n`` robots opened on both services: (ref id, other id, ref pose, other pose)."""
+    pairs = []
+    for i in range(n):
+        a = ref.open(f"r{i}", "proposed", repertoire_id, seed=i)["session_id"]
+        b = other.open(f"r{i}", "proposed", repertoire_id, seed=i)["session_id"]
+        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    return pairs
+
+
 def _steps(sessions, sid: str) -> pd.DataFrame:
     return sessions.steps(sid).drop(columns=["plan_seconds"])
 
@@ -424,11 +434,7 @@ def test_evicted_and_shared_sessions_replay_to_the_same_episodes(field_config, t
     tight = FieldSessions(replace(base, state_dir=tmp_path / "tight", **strict))
     other = FieldSessions(replace(base, state_dir=tmp_path / "tight", **strict))
     rep = base.repertoire_id
-    pairs = []
-    for i in range(4):
-        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        b = tight.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    pairs = _paired_sessions(ref, tight, rep)
     for k in range(3):
         for n, (a, b, pa, pb) in enumerate(pairs):
             # the last session alternates between the two processes, step by step
@@ -468,11 +474,7 @@ def test_sessions_share_their_prior_until_they_observe_and_memory_is_bounded_in_
     tight = FieldSessions(
         replace(base, state_dir=tmp_path / "tight", max_live_mb=budget, keep_active=0)
     )
-    pairs = []
-    for i in range(4):
-        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        b = tight.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    pairs = _paired_sessions(ref, tight, rep)
     assert tight.stats()["live"] == 4  # not observed yet: nothing of their own
     for k in range(3):
         for n, (a, b, pa, pb) in enumerate(pairs):
@@ -502,11 +504,7 @@ def test_active_sessions_stay_in_memory_over_the_budget_until_they_idle(field_co
         clock=lambda: now[0],
     )
     rep = base.repertoire_id
-    pairs = []
-    for i in range(4):
-        a = ref.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        b = kept.open(f"r{i}", "proposed", rep, seed=i)["session_id"]
-        pairs.append((a, b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    pairs = _paired_sessions(ref, kept, rep)
     for k in range(2):
         for n, (a, b, pa, pb) in enumerate(pairs):
             now[0] += 1.0  # four robots, each back within 4 s: all active
