@@ -3,11 +3,19 @@ light enough for the front and the workers, which do not import the pipeline's f
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from pathlib import Path
 
-__all__ = ["TOKEN_ENV", "hold_state_dir", "run_http", "service_log", "token"]
+__all__ = [
+    "TOKEN_ENV",
+    "freeze_startup_objects",
+    "hold_state_dir",
+    "run_http",
+    "service_log",
+    "token",
+]
 
 TOKEN_ENV = "CLUSTERTE_TOKEN"
 
@@ -46,9 +54,23 @@ def hold_state_dir(state_dir: Path):
     return lock
 
 
+def freeze_startup_objects() -> int:
+    """Collect, then move every object the process holds so far (its imports, settings and the
+    fleet's context: a few hundred thousand) out of the cyclic garbage collector's reach; returns
+    how many. Without it each full collection walked them all: 250 ms with 32
+    ``proposed_hybrid`` sessions in one process (measured), a stall every request on that
+    worker waited out. Objects made later (shared agents, sessions) are collected as usual."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def run_http(app, host: str, port: int, ssl_keyfile: str | None, ssl_certfile: str | None) -> None:
-    """Serve ``app`` until interrupted (HTTPS with a key and certificate)."""
+    """Serve ``app`` until interrupted (HTTPS with a key and certificate), with the objects
+    built so far frozen (:func:`freeze_startup_objects`)."""
     import uvicorn
+
+    freeze_startup_objects()
 
     uvicorn.run(
         app,

@@ -126,3 +126,23 @@ def test_owned_nbytes_counts_each_buffer_once_and_skips_shared_ones():
     holder = {"a": base, "view": base[10:20], "list": [base, np.ones(5)], "obj": SharedAgent(None)}
     assert owned_nbytes(holder) == base.nbytes + 5 * 8
     assert owned_nbytes(holder, shared={id(base)}) == 5 * 8
+
+
+def test_a_service_process_freezes_what_it_built_before_serving():
+    """The objects a worker holds before it serves leave the cyclic collector's reach (a full
+    collection of a loaded worker otherwise stalls every request on it), and collection of
+    what comes later still runs."""
+    import gc
+
+    from flows.field_process import freeze_startup_objects
+
+    try:
+        frozen = freeze_startup_objects()
+        assert frozen > 1000 and gc.get_freeze_count() == frozen
+        cycle: list = []
+        cycle.append(cycle)
+        del cycle
+        assert gc.collect() >= 1  # the new cycle is found; the frozen objects are not walked
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()
