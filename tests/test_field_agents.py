@@ -133,16 +133,22 @@ def test_a_service_process_freezes_what_it_built_before_serving():
     collection of a loaded worker otherwise stalls every request on it), and collection of
     what comes later still runs."""
     import gc
+    import weakref
 
     from flows.field_process import freeze_startup_objects
+
+    class Node:
+        pass
 
     try:
         frozen = freeze_startup_objects()
         assert frozen > 1000 and gc.get_freeze_count() == frozen
-        cycle: list = []
-        cycle.append(cycle)
-        del cycle
-        assert gc.collect() >= 1  # the new cycle is found; the frozen objects are not walked
-        assert gc.get_freeze_count() == frozen
+        node = Node()
+        node.itself = node  # a cycle made after the freeze: only the collector frees it
+        gone = weakref.ref(node)
+        del node
+        gc.collect()
+        assert gone() is None
+        assert gc.get_freeze_count() == frozen  # the frozen objects stay out of its reach
     finally:
         gc.unfreeze()
