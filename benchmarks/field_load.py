@@ -210,11 +210,17 @@ def _percentiles(seconds: list[float]) -> dict:
 ACT_ROUTE = "/sessions/{session_id}/act"
 
 
-def act_buckets(url: str) -> dict[float, float]:
-    """Cumulative counts of the service's own act latency histogram (every worker's summed):
-    upper bound (s) -> acts at most that long, from request received to answer sent."""
+def scrape(url: str) -> str:
+    """The service's ``/metrics`` text (behind a front: every worker's, labelled)."""
+    return httpx.get(f"{url}/metrics", timeout=60).text
+
+
+def act_buckets(metrics: str) -> dict[float, float]:
+    """Cumulative counts of the service's own act latency histogram (every worker's summed) in
+    a ``/metrics`` text: upper bound (s) -> acts at most that long, from request received to
+    answer sent."""
     counts: dict[float, float] = {}
-    for line in httpx.get(f"{url}/metrics", timeout=30).text.splitlines():
+    for line in metrics.splitlines():
         if not line.startswith("clusterte_field_request_seconds_bucket{") or ACT_ROUTE not in line:
             continue
         labels, _, value = line.rpartition(" ")
@@ -228,11 +234,11 @@ def act_buckets(url: str) -> dict[float, float]:
 CHURN = ("evicted_sessions", "rebuilt_sessions", "over_budget_requests")
 
 
-def session_gauges(url: str, names=CHURN) -> dict[str, float]:
-    """The service's session gauges from ``/metrics``, summed over its workers (each line
-    labelled with its ``worker`` behind a front); a gauge no worker reported is absent."""
+def session_gauges(metrics: str, names=CHURN) -> dict[str, float]:
+    """The session gauges in a ``/metrics`` text, summed over the workers (each line labelled
+    with its ``worker`` behind a front); a gauge no worker reported is absent."""
     found: dict[str, float] = {}
-    for line in httpx.get(f"{url}/metrics", timeout=60).text.splitlines():
+    for line in metrics.splitlines():
         for name in names:
             if line.startswith((f"clusterte_field_{name} ", f"clusterte_field_{name}{{")):
                 found[name] = found.get(name, 0.0) + float(line.rpartition(" ")[2])
@@ -260,8 +266,8 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     load = Load(svc.url, svc.health["repertoire_id"], method, robots)
     rng = random.Random(first)
     n_before = svc.archived()
-    served_before = act_buckets(svc.url)
-    gauges_before = session_gauges(svc.url)
+    before = scrape(svc.url)
+    served_before, gauges_before = act_buckets(before), session_gauges(before)
     t0 = time.perf_counter()
     await asyncio.gather(
         *(
@@ -272,8 +278,8 @@ async def _fleet(svc: Service, robots: int, acts: int, pause: float, first: int,
     wall = time.perf_counter() - t0
     await load.aclose()
     archived = svc.archived() - n_before
-    served = act_buckets(svc.url)
-    gauges = session_gauges(svc.url)
+    after = scrape(svc.url)
+    served, gauges = act_buckets(after), session_gauges(after)
     # Sessions evicted (over the byte or count budget) and rebuilt from their journals during
     # the phase: a rebuild replays its plans, so a phase that evicts measures the budget too.
     churn = {

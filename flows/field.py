@@ -125,9 +125,10 @@ def serve(
         f"/metrics), planning in {where}: repertoire {settings.repertoire_id[:12]}, model "
         f"store {settings.models_root}, {len(open_session_ids(settings.state_dir))} open "
         f"sessions journaled in {settings.state_dir} (in memory: at most {settings.max_live} "
-        f"and {settings.max_live_mb:g} MB per process of sessions idle for "
-        f"{settings.active_seconds:g} s, evicted after {settings.evict_after:g} s idle, expired after "
-        f"{settings.expire_after:g} s)" + (", bearer token required" if secret else ""),
+        f"sessions and {settings.max_live_mb:g} MB per process, but never one active in the "
+        f"last {settings.active_seconds:g} s; evicted after {settings.evict_after:g} s idle, "
+        f"expired after {settings.expire_after:g} s)"
+        + (", bearer token required" if secret else ""),
         flush=True,
     )
     if workers:
