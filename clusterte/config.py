@@ -303,6 +303,10 @@ class SubclustersConfig(_Section):
     sweeps: int = Field(5, ge=0)
     # A sub-cluster's posterior conditions on this many members: linear-time sweeps.
     max_pooled: int = Field(8, ge=1)
+    # The mixture calibration of proposed_temper / proposed_cal, fitted with the sub-clusters
+    # by leave-one-experience-out replay (clusterte.adapt.calibration): about a minute of one
+    # core per re-clustering of quick's fleet, for the methods that read it only.
+    calibration: bool = True
 
 
 class FinetuneConfig(_Section):
@@ -451,6 +455,8 @@ class ExperimentConfig(_Section):
                 raise ValueError(f"{where} {method}: set clustering.finetune.enabled")
             if parts - {ModelPart.FINETUNED} and not self.clustering.subclusters.enabled:
                 raise ValueError(f"{where} {method}: set clustering.subclusters.enabled")
+            if ModelPart.CALIBRATION in parts and not self.clustering.subclusters.calibration:
+                raise ValueError(f"{where} {method}: set clustering.subclusters.calibration")
         return self
 
     @model_validator(mode="after")
@@ -676,5 +682,9 @@ def load_robustness_config(path: str | Path) -> RobustnessConfig:
         if parts - {ModelPart.FINETUNED} and not draw_cfg.clustering.subclusters.enabled:
             raise ConfigFileError(
                 f"{path}: density.methods has {m}: set clustering.subclusters.enabled in {base}"
+            )
+        if ModelPart.CALIBRATION in parts and not draw_cfg.clustering.subclusters.calibration:
+            raise ConfigFileError(
+                f"{path}: density.methods has {m}: set clustering.subclusters.calibration"
             )
     return cfg

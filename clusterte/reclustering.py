@@ -177,8 +177,9 @@ def extend_model(
     (warm-started from ``init.finetuned``) into ``model.finetuned`` (its ``vectors`` and
     ``basis_fit`` say how; with fewer than 4 usable experiences the SVD basis is kept).
     ``clustering.subclusters``: sub-clusters of ``model`` (and of
-    ``model.finetuned``), and ``model.calibration`` for ``proposed_tau`` and ``proposed_cal``
-    (:func:`clusterte.adapt.calibration.calibrate`, on these experiences only). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
+    ``model.finetuned``), and, with ``subclusters.calibration``, ``model.calibration`` for
+    ``proposed_temper`` and ``proposed_cal`` (:func:`clusterte.adapt.calibration.calibrate`, on
+    these experiences only). ``seed_keys`` (:func:`robot_seed_keys`) seed every order and split
     per experience; without them the experience ids do.
     """
     wanted = set(ModelPart) if parts is None else set(parts)
@@ -218,7 +219,8 @@ def extend_model(
         add_subclusters(model, experiences, ctx, clustering, seed, seed_keys)
         if model.finetuned is not None:
             add_subclusters(model.finetuned, experiences, ctx, clustering, seed, seed_keys)
-    if clustering.subclusters.enabled and ModelPart.CALIBRATION in wanted:
+    sub = clustering.subclusters
+    if sub.enabled and sub.calibration and ModelPart.CALIBRATION in wanted:
         model.calibration = calibrate(
             model, experiences, ctx.calibrated_components, ctx.features(), seed=seed
         ).to_json()

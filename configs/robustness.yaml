@@ -26,11 +26,12 @@ ranges:
   factor_spread: 0.5
   robots_per_situation: [3, 4, 6, 8]
 fleet: {waves: 1, batch_size: 8}
-# quick fits the fine-tuned basis (proposed_ft) with its clusters; no draw's method reads it,
-# and its second Gibbs run was about 31 s of a draw's single-core re-clustering (measured on
-# quick's fleet: the whole stage 2:05, of which the fine-tuned Gibbs 31 s, the calibration 62 s,
-# the sub-clusters 1 s). The draws' models are otherwise the same.
-clustering: {finetune: {enabled: false}}
+# quick fits the fine-tuned basis (proposed_ft) and the mixture calibration (proposed_temper,
+# proposed_cal) with its clusters; no draw's method reads either, and they were most of a
+# draw's single-core re-clustering (measured on quick's fleet: the whole stage 2:05, of which
+# the fine-tuned basis's Gibbs run 31 s and the calibration's replay 62 s; the sub-clusters 1 s).
+# The draws' models are otherwise the same.
+clustering: {finetune: {enabled: false}, subclusters: {calibration: false}}
 # One planner seed per case (issue #30's <= 100 min for 12 draws): the power analysis above
 # counts cases, not planner draws, and a second seed was half of a draw's time.
 evaluation:

@@ -219,3 +219,28 @@ def test_calibrated_methods_from_the_context(tmp_path):
     sub = ctx.make_agent("proposed_sub", loaded)
     assert [c.label for c in temper.components] == [c.label for c in sub.components]
     assert temper.temper == cal.temper and sub.temper == 1.0
+
+
+def test_the_calibration_is_fitted_only_where_the_config_asks_for_it():
+    """``clustering.subclusters.calibration`` off: the re-clustering fits the sub-clusters and
+    leaves the calibration (a minute of replay on quick's fleet) out; on: both."""
+    from test_agents import _context
+
+    from clusterte.config import ClusteringConfig
+    from clusterte.dp import DPConfig, gibbs_cluster, synthetic_problem
+    from clusterte.reclustering import extend_model
+
+    prob = synthetic_problem(n_policies=40, n_clusters=2, per_cluster=4, seed=1)
+    ctx = _context(prob)
+    fitted = {}
+    for calibration in (False, True):
+        model, _ = gibbs_cluster(
+            prob.experiences, ctx.features(), prob.intact, prob.vectors, prob.sim_outcomes,
+            DPConfig(sweeps=2, burn_in=0),
+        )  # fmt: skip
+        clustering = ClusteringConfig.model_validate({"subclusters": {"calibration": calibration}})
+        fitted[calibration] = extend_model(model, prob.experiences, ctx, clustering, seed=0)
+    assert fitted[False].calibration is None and fitted[True].calibration is not None
+    assert fitted[False].subclusters and [s.members for s in fitted[False].subclusters] == [
+        s.members for s in fitted[True].subclusters
+    ]

@@ -94,6 +94,11 @@ def test_variant_methods_need_their_clustering_options():
         clustering={"subclusters": {"enabled": True}, "finetune": {"enabled": True}},
     )
     assert cfg.clustering.finetune.penalties
+    # the calibrated mixtures read the calibration, which a config may leave unfitted
+    no_cal = {"subclusters": {"calibration": False}}
+    with pytest.raises(ValueError, match="proposed_cal: set clustering.subclusters.calibration"):
+        ExperimentConfig(name="x", evaluation={"methods": ["proposed_cal"]}, clustering=no_cal)
+    ExperimentConfig(name="x", evaluation={"methods": ["proposed_hybrid"]}, clustering=no_cal)
 
 
 def test_waves_adapt_with_any_fleet_method_that_has_its_options():

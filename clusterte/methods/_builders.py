@@ -128,8 +128,8 @@ def build_fleet_experiences(
 def _calibration(name: str, model: ClusterModel) -> MixtureCalibration:
     if model.calibration is None:
         raise ValueError(
-            f"{name} needs a calibrated model: enable clustering.subclusters and re-cluster "
-            "(the calibration is fitted with the sub-clusters)"
+            f"{name} needs a calibrated model: enable clustering.subclusters and its "
+            "calibration, and re-cluster (the calibration is fitted with the sub-clusters)"
         )
     return MixtureCalibration.from_json(model.calibration)
 
