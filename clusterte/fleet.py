@@ -27,11 +27,14 @@ from clusterte.adapt.mcts import Arena, MCTSConfig
 from clusterte.methods import FleetPrior, method_spec
 from clusterte.priors import ClusterModel
 from clusterte.seeding import (
+    FLEET_ROBOT,
     FLEET_SITUATIONS,
     episode_rng,
     fleet_robot_seed,
     probe_rng,
     reality_rng,
+    robot_index,
+    robot_name,
     targets_rng,
 )
 from clusterte.sim.conditions import ConditionDistribution, ConditionSpec
@@ -250,20 +253,21 @@ def draw_situations(
     seed: int,
     start: int = 0,
     stream: int = FLEET_SITUATIONS,
+    prefix: str = FLEET_ROBOT,
 ) -> pd.DataFrame:
     """Hidden situations of robots ``start .. start+n-1`` (ground truth: evaluation only).
 
     Returns
     -------
-    One row per robot: robot_id (``robot-00000``), situation (the world entry's name), spec
-    (the jittered condition as JSON).
+    One row per robot: robot_id (``robot-00000``: :func:`clusterte.seeding.robot_name` with
+    ``prefix``), situation (the world entry's name), spec (the jittered condition as JSON).
     """
     rows = []
     for k in range(start, start + n):
         src, spec = world.draw(seed, stream, k)
         rows.append(
             {
-                "robot_id": f"robot-{k:05d}",
+                "robot_id": robot_name(k, prefix),
                 "situation": world.names[src],
                 "spec": spec.model_dump_json(),
             }
@@ -295,7 +299,7 @@ def fleet_jobs(
             r.robot_id,
             f"{r.robot_id}-ep{wave_tag}",
             r.spec,
-            fleet_robot_seed(seed, int(r.robot_id.split("-")[1])),
+            fleet_robot_seed(seed, robot_index(r.robot_id)),
             method,
             context_path,
             settings,

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 import numpy as np
 import pandas as pd
 
-from clusterte.seeding import FLEET_SITUATIONS
+from clusterte.seeding import FLEET_SITUATIONS, robot_name
 from clusterte.sim.conditions import ConditionDistribution, jitter
 
 __all__ = ["assign_situations", "situation_order"]
@@ -96,7 +96,7 @@ def assign_situations(
         spec = jitter(entry, np.random.default_rng([seed, stream, k]), k)
         rows.append(
             {
-                "robot_id": f"robot-{k:05d}",
+                "robot_id": robot_name(k),
                 "situation": entry.spec.name,
                 "spec": spec.model_dump_json(),
             }

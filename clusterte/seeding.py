@@ -61,6 +61,28 @@ def subcluster_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, _SUBCLUSTERS])
 
 
+#: The prefix of a simulated fleet robot's id (``robot-00042``); the field's robots use ``field``.
+FLEET_ROBOT = "robot"
+
+
+def robot_name(index: int, prefix: str = FLEET_ROBOT) -> str:
+    """The id of robot ``index``: ``<prefix>-<index, five digits>`` (part of the results: the
+    experience keys hash it, :func:`experience_key`)."""
+    if index < 0:
+        raise ValueError(f"a robot index is >= 0, got {index}")
+    if not prefix or "-" in prefix:
+        raise ValueError(f"a robot id prefix is a non-empty word without '-', got {prefix!r}")
+    return f"{prefix}-{index:05d}"
+
+
+def robot_index(robot_id: str) -> int:
+    """The index of a robot id made by :func:`robot_name` (``robot-00042`` -> 42)."""
+    prefix, sep, digits = str(robot_id).partition("-")
+    if not (prefix and sep and digits.isdigit()):
+        raise ValueError(f"not a robot id of the form <prefix>-<index>: {robot_id!r}")
+    return int(digits)
+
+
 def fleet_robot_seed(seed: int, robot_index: int) -> int:
     """Seed of fleet robot ``robot_index`` (its targets and its planner)."""
     return seed * 100003 + robot_index

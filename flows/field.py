@@ -26,6 +26,8 @@ from tasks.artifacts import FleetArtifact, load_pointer
 DEFAULT_PORT = 8765
 #: Field robots' indices start here, so they never replay a fleet robot's situation draw.
 FIELD_ROBOT_START = 100_000
+#: The field's simulated robots' id prefix (``field-100000``), apart from the fleet's ``robot``.
+FIELD_ROBOT = "field"
 
 
 def current_fleet(cfg: ExperimentConfig, config_path: str) -> FleetArtifact:
@@ -163,8 +165,9 @@ def field_jobs(
     cfg = load_config(config_path)
     fleet = current_fleet(cfg, config_path)
     seed = cfg.deployment_stage_seed
-    situations = draw_situations(cfg.world_distribution(), n_robots, seed, start=first)
-    situations["robot_id"] = situations["robot_id"].str.replace("robot-", "field-", regex=False)
+    situations = draw_situations(
+        cfg.world_distribution(), n_robots, seed, start=first, prefix=FIELD_ROBOT
+    )
     reality = cfg.reality.model()
     jobs = fleet_jobs(
         situations,
