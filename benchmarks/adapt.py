@@ -217,7 +217,8 @@ def benchmark_decision(K: int = 2000, seeds: int = 5, cfg: MCTSConfig | None = N
     obstacles, the same in an empty arena, and a target 0.45 m ahead with the robot 0.25 m
     from a wall.  Decision times exclude the one-off :class:`DistanceField` build per
     (arena, target), reported separately as ``field_build_ms``."""
-    cfg = MCTSConfig() if cfg is None else cfg
+    # the committed decision times were measured at 400 descents, depth 10, discount 0.95
+    cfg = MCTSConfig(iterations=400, max_depth=10, gamma=0.95) if cfg is None else cfg
     boxes = ((0.0, 0.6, 0.3, 0.3), (-0.8, -0.6, 0.25, 0.4))
     scenarios = [
         (Arena(-2.0, 2.0, -2.0, 2.0, obstacles=boxes), (-1.2, 0.0, 0.3), (0.6, 1.2)),

@@ -20,6 +20,7 @@ from pydantic import (
     model_validator,
 )
 
+from clusterte.adapt.mcts import MCTSConfig
 from clusterte.comparisons import Comparison
 from clusterte.methods import (
     CONTROL,
@@ -242,11 +243,21 @@ class ArenaConfig(_Section):
     target_min_distance: float = Field(0.5, ge=0)
 
 
+_PLANNER = MCTSConfig()
+
+
 class MCTSSettings(_Section):
-    iterations: int = Field(300, ge=1)
-    max_depth: int = Field(6, ge=1)
-    c_uct: float = Field(1.0, ge=0)
-    gamma: float = Field(0.9, gt=0, le=1)
+    """The planner's size and discount (``mcts:``); its defaults are the library's
+    (:class:`clusterte.adapt.mcts.MCTSConfig`), the rest of its settings stay the library's."""
+
+    iterations: int = Field(_PLANNER.iterations, ge=1)
+    max_depth: int = Field(_PLANNER.max_depth, ge=1)
+    c_uct: float = Field(_PLANNER.c_uct, ge=0)
+    gamma: float = Field(_PLANNER.gamma, gt=0, le=1)
+
+    def planner(self) -> MCTSConfig:
+        """The library's planner settings with these four."""
+        return MCTSConfig(**self.model_dump())
 
 
 class RTEConfig(_Section):

@@ -14,7 +14,6 @@ import pickle
 import sys
 from pathlib import Path
 
-from clusterte.adapt import MCTSConfig
 from clusterte.archive import OutcomeBounds
 from clusterte.config import ExperimentConfig, load_config
 from clusterte.field import FieldSessions, FieldSettings, open_session_ids
@@ -56,7 +55,7 @@ def field_settings(
         models_root=model_store_root(cfg, fleet),
         repertoire_id=rep.repertoire_id,
         arena=TaskSettings.from_config(cfg.arena).arena(),
-        mcts=MCTSConfig(**cfg.mcts.model_dump()),
+        mcts=cfg.mcts.planner(),
         action_duration=sim.policy_duration + sim.settle_duration,
         state_dir=Path(state_dir) if state_dir else Path(cfg.output_dir) / "field",
         bounds=OutcomeBounds.from_repertoire(rep.load(), rep.repertoire_id),

@@ -140,3 +140,19 @@ def test_a_comparison_is_written_a_colon_b_and_keyed_a_vs_b():
             Comparison.parse(bad, "evaluation.primary")
     with pytest.raises(ValueError, match="not a comparison key"):
         Comparison.from_key("rte")
+
+
+def test_the_planner_has_one_set_of_defaults():
+    """``mcts:`` (MCTSSettings) takes its defaults from the library's MCTSConfig, and builds the
+    planner's settings with its four values and the library's others."""
+    import dataclasses
+
+    from clusterte.adapt.mcts import MCTSConfig
+    from clusterte.config import MCTSSettings
+
+    library = MCTSConfig()
+    assert MCTSSettings().planner() == library
+    for name, value in MCTSSettings().model_dump().items():
+        assert getattr(library, name) == value
+    planner = MCTSSettings(iterations=200, max_depth=5).planner()
+    assert planner == dataclasses.replace(library, iterations=200, max_depth=5)

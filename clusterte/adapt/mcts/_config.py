@@ -11,18 +11,19 @@ __all__ = ["MCTSConfig"]
 class MCTSConfig:
     """Settings of :func:`~clusterte.adapt.mcts.plan`.
 
-    Defaults keep one decision at K = 2000 well under 0.3 s. Rewards are in units of one
-    reached target.
+    The search's size and discount default to the experiment configuration's (``mcts:``,
+    :class:`clusterte.config.MCTSSettings`, which takes them from here). Rewards are in units of
+    one reached target.
 
     Parameters
     ----------
-    iterations : int, default=400
+    iterations : int, default=300
         UCT descents per decision.
-    max_depth : int, default=10
+    max_depth : int, default=6
         Total horizon (tree + rollout), in steps.
     c_uct : float, default=1.0
         UCT exploration constant.
-    gamma : float, default=0.95
+    gamma : float, default=0.9
         Discount per step, in (0, 1].
     pw_action_k, pw_action_alpha : float, default=1.0, 0.5
         Progressive widening over actions: ``ceil(k * N**alpha)`` action children.
@@ -53,10 +54,10 @@ class MCTSConfig:
         Wall-clock cap on the search.
     """
 
-    iterations: int = 400
-    max_depth: int = 10  # total horizon (tree + rollout), in steps
+    iterations: int = 300
+    max_depth: int = 6  # total horizon (tree + rollout), in steps
     c_uct: float = 1.0
-    gamma: float = 0.95
+    gamma: float = 0.9
     pw_action_k: float = 1.0
     pw_action_alpha: float = 0.5
     pw_outcome_k: float = 1.0
