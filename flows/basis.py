@@ -6,7 +6,7 @@ from prefect import flow
 
 from clusterte.config import ExperimentConfig
 from flows.tracking import mlflow_run
-from tasks.artifacts import BasisArtifact, ConditionOutcomes
+from tasks.artifacts import BASIS_ARRAYS, STAGE_SUMMARY, BasisArtifact, ConditionOutcomes
 from tasks.basis import fit_basis_task
 from tasks.caching import task_key
 
@@ -35,7 +35,7 @@ def build_basis(
                 },
                 step=r,
             )
-        for name in ("basis.npz", "scree.png", "heldout_error.parquet", "summary.json"):
+        for name in (BASIS_ARRAYS, "scree.png", "heldout_error.parquet", STAGE_SUMMARY):
             run.artifact(out / name)
     print(
         f"basis rank {s['rank']}, held-out relative error at r: {s.get('heldout_error_at_rank')} (r = 0 gives 1.0)"

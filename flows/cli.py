@@ -62,7 +62,7 @@ def cmd_robustness(args) -> int:
     from flows.robustness import robustness
 
     res = robustness(args.config, args.address, draws=args.draws, publish_results=args.publish)
-    print(f"\nresults: {res.out_dir / 'results.md'}")
+    print(f"\nresults: {res.files.results}")
     return 0
 
 

@@ -77,9 +77,8 @@ def density_response(
 
     Call it inside a flow (the robustness study's): the level fits are submitted to the flow's
     task runner, one after another, beside the episodes."""
-    out = Path(evaluation.out_dir)
-    cases = pd.read_parquet(out / "cases.parquet")
-    main_cases = pd.read_parquet(out / "cases_metrics.parquet")
+    cases = pd.read_parquet(evaluation.files.cases)
+    main_cases = pd.read_parquet(evaluation.files.case_metrics)
     level_cases = {}
     parts = tuple(sorted(model_parts_of(methods)))
     # The fits (one core each) run one after another beside the episodes (on the workers):

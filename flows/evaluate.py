@@ -24,7 +24,13 @@ from flows.conditions import submit_condition, submit_reset_free
 from flows.provenance import compare_with_committed, provenance, provenance_markdown
 from flows.tracking import mlflow_run
 from tasks.adapt import run_robot_batch
-from tasks.artifacts import ClusterArtifact, EvaluationArtifact, FleetArtifact, Repertoire
+from tasks.artifacts import (
+    ClusterArtifact,
+    EvaluationArtifact,
+    EvaluationFiles,
+    FleetArtifact,
+    Repertoire,
+)
 from tasks.caching import task_key
 from tasks.common import write_json, write_parquet, write_text
 from tasks.evaluate import (
@@ -282,11 +288,11 @@ def evaluate(
             batches.append(run_robot_batch.submit(batch_jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         actions = left_out_rows(actions)
-        write_parquet(actions, base / "actions.parquet")
-        write_parquet(cases, base / "cases.parquet")
+        write_parquet(actions, EvaluationFiles(base).actions)
+        write_parquet(cases, EvaluationFiles(base).cases)
         summary = report_with_provenance(cfg, setup, base)
         log_evaluation(run, cfg, base, summary, methods)
-    print((base / "results.md").read_text())
+    print(EvaluationFiles(base).results.read_text())
     reproduction = compare_with_committed(summary, cfg.name)
     print(reproduction.line)
     return EvaluationArtifact(base, summary, reproduction.verdict, reproduction.line)
@@ -344,12 +350,13 @@ def evaluation_jobs(
 
 
 def report_with_provenance(cfg: ExperimentConfig, setup: CaseSetup, base: Path) -> dict:
-    """The report of ``base / "actions.parquet"`` (each method in its registry family) with
-    the provenance of the run and of every model used."""
+    """The report of the actions in ``base`` (each method in its registry family) with the
+    provenance of the run and of every model used."""
     ev = cfg.evaluation
     methods = setup.methods
+    files = EvaluationFiles(base)
     summary = write_report(
-        base / "actions.parquet",
+        files.actions,
         cfg.arena,
         list(methods_where(lambda s: not s.fleet_model and s.row is Row.MAIN, methods)),
         ev.bootstrap,
@@ -365,24 +372,16 @@ def report_with_provenance(cfg: ExperimentConfig, setup: CaseSetup, base: Path) 
         **models_used({f"left out: {s}": d for s, d in setup.left_out_models.items()}),
     }
     summary = {**summary, "provenance": provenance(cfg, used)}
-    write_json(summary, base / "summary.json")
-    results_md = (
-        (base / "results.md").read_text() + "\n" + provenance_markdown(summary["provenance"])
-    )
-    write_text(results_md, base / "results.md")
+    write_json(summary, files.summary)
+    results_md = files.results.read_text() + "\n" + provenance_markdown(summary["provenance"])
+    write_text(results_md, files.results)
     return summary
 
 
 def log_evaluation(run, cfg: ExperimentConfig, base: Path, summary: dict, methods) -> None:
     """The evaluation's files, per-method child runs, tests and provenance in MLflow."""
-    for name in (
-        "summary.json",
-        "results.md",
-        "actions.parquet",
-        "episodes.parquet",
-        "cases.parquet",
-    ):
-        run.artifact(base / name)
+    for path in EvaluationFiles(base).logged():
+        run.artifact(path)
     for png in sorted(base.glob("*.png")):
         run.artifact(png, "plots")
     for method in methods:

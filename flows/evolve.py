@@ -6,7 +6,7 @@ from prefect import flow
 
 from clusterte.config import ExperimentConfig
 from flows.tracking import mlflow_run
-from tasks.artifacts import Repertoire
+from tasks.artifacts import RANDOM_SEARCH, REPERTOIRE_TABLE, Repertoire
 from tasks.caching import task_key
 from tasks.evolve import plot_qd_curves, run_map_elites, run_random_search
 
@@ -46,8 +46,8 @@ def evolve_repertoire(
             {"n_policies": rep.n_policies, "reach_dx": rep.reach[0], "reach_dy": rep.reach[1]}
         )
         run.tags({"repertoire_id": rep.repertoire_id})
-        names = ["repertoire.parquet", "archive_heatmap.png", "history.parquet"]
-        for name in names + (["random_search.json"] if random is not None else []):
+        names = [REPERTOIRE_TABLE, "archive_heatmap.png", "history.parquet"]
+        for name in names + ([RANDOM_SEARCH] if random is not None else []):
             run.artifact(out / name)
         run.artifact(curves)
     vs = ""

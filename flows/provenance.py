@@ -12,11 +12,15 @@ from clusterte import numerics
 from clusterte.comparisons import Comparison
 from clusterte.config import ExperimentConfig
 from clusterte.methods import CONTROL, REFERENCE
+from tasks.artifacts import EvaluationFiles
 
 REPO = Path(__file__).resolve().parents[1]
 COMMITTED = REPO / "docs" / "results"
 #: What ``clusterte run --publish`` copies to :data:`COMMITTED` (source, destination pattern).
-RUN_FILES = (("summary.json", "{name}-summary.json"), ("results.md", "{name}-results.md"))
+RUN_FILES = tuple(
+    (f.name, f"{{name}}-{f.name}")
+    for f in (EvaluationFiles(Path()).summary, EvaluationFiles(Path()).results)
+)
 IGNORED = ("provenance",)
 
 

@@ -51,6 +51,7 @@ from flows.density import DensityResult, density_response
 from flows.pipeline import clock, pipeline
 from flows.provenance import COMMITTED, git_commit
 from flows.tracking import mlflow_run
+from tasks.artifacts import EvaluationFiles
 from tasks.common import save_figure, write_json, write_parquet, write_text
 
 #: The study's Markdown is the library's (:mod:`clusterte.report`, issue #31); these names
@@ -58,21 +59,53 @@ from tasks.common import save_figure, write_json, write_parquet, write_text
 ROBOT_BINS = report.ROBOT_BINS
 markdown = report.robustness_markdown
 diagnostics_markdown = report.robustness_diagnostics_markdown
-#: What :func:`publish` copies to ``docs/results/``: the study's file -> its committed name
-#: (``{name}``: the robustness config's name).
-PUBLISHED = (
-    ("summary.json", "{name}-summary.json"),
-    ("results.md", "{name}-results.md"),
-    ("forest.png", "{name}_forest.png"),
-    ("gap_closure.png", "{name}_gap_closure.png"),
-    ("diagnostics.parquet", "{name}-diagnostics.parquet"),
-)
-#: Published too when the study ran its dose-response (``density`` in its config).
-PUBLISHED_DENSITY = (
-    ("dose_response.parquet", "{name}-dose_response.parquet"),
-    ("dose_response_draws.parquet", "{name}-dose_response_draws.parquet"),
-    ("dose_response.png", "{name}_dose_response.png"),
-)
+
+
+@dataclass(frozen=True)
+class RobustnessFiles:
+    """The study's files in its folder (``outputs/robustness/<key>/``), each named once: what
+    the study writes and, by :meth:`published`, what :func:`publish` copies to
+    ``docs/results/``."""
+
+    out_dir: Path
+
+    @property
+    def summary(self) -> Path:
+        return self.out_dir / "summary.json"
+
+    @property
+    def results(self) -> Path:
+        return self.out_dir / "results.md"
+
+    @property
+    def forest(self) -> Path:
+        return self.out_dir / "forest.png"
+
+    @property
+    def gap_closure(self) -> Path:
+        return self.out_dir / "gap_closure.png"
+
+    @property
+    def diagnostics(self) -> Path:
+        """Per draw, method and situation (:func:`draw_diagnostics`)."""
+        return self.out_dir / "diagnostics.parquet"
+
+    @property
+    def dose_response(self) -> tuple[Path, Path, Path]:
+        """The pooled table, the per-draw table and their plot (when the study ran one)."""
+        return (
+            self.out_dir / "dose_response.parquet",
+            self.out_dir / "dose_response_draws.parquet",
+            self.out_dir / "dose_response.png",
+        )
+
+    def published(self, name: str) -> list[tuple[Path, str]]:
+        """(file, its committed name) for a study called ``name``: ``<name>-<file>``, plots
+        ``<name>_<file>``; the dose-response's files if the study wrote them."""
+        files = [self.summary, self.results, self.forest, self.gap_closure, self.diagnostics]
+        if self.dose_response[0].is_file():
+            files += list(self.dose_response)
+        return [(f, f"{name}{'_' if f.suffix == '.png' else '-'}{f.name}") for f in files]
 
 
 @dataclass(frozen=True)
@@ -81,6 +114,10 @@ class RobustnessArtifact:
 
     out_dir: Path
     summary: dict
+
+    @property
+    def files(self) -> RobustnessFiles:
+        return RobustnessFiles(self.out_dir)
 
 
 def _study_key(config_path: Path, base_path: Path) -> str:
@@ -129,7 +166,7 @@ def draw_closures(results_dir: Path, methods) -> dict[str, ClosureData | None]:
     """Each method's paired seen cases with rte and the oracle in one draw (its
     ``cases_metrics.parquet``: case rows, planner replicates averaged), for the Fieller
     intervals of its gap closure (:func:`clusterte.robustness.closure_data`)."""
-    cases = pd.read_parquet(Path(results_dir) / "cases_metrics.parquet")
+    cases = pd.read_parquet(EvaluationFiles(Path(results_dir)).case_metrics)
     return {m: closure_data(cases, m) for m in methods}
 
 
@@ -175,8 +212,8 @@ def draw_diagnostics(result, index: int) -> pd.DataFrame:
     """:func:`clusterte.report.situation_diagnostics` of one draw's pipeline result."""
     out = result.evaluation.out_dir
     diag = report.situation_diagnostics(
-        pd.read_parquet(out / "cases_metrics.parquet"),
-        pd.read_parquet(out / "actions.parquet"),
+        pd.read_parquet(EvaluationFiles(out).case_metrics),
+        pd.read_parquet(EvaluationFiles(out).actions),
         pd.read_parquet(result.fleet.steps),
         pd.read_parquet(result.fleet.ground_truth),
         methods=methods_where(lambda s: s.diagnosed),
@@ -187,12 +224,10 @@ def draw_diagnostics(result, index: int) -> pd.DataFrame:
 
 
 def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]:
-    """Copy a study's files (:data:`PUBLISHED`: summary, results, plots and the per-draw
-    diagnostics, one table with a ``draw`` column) from ``out_dir`` to ``committed``
-    (:func:`flows.provenance.publish`)."""
-    files = PUBLISHED
-    if (Path(out_dir) / PUBLISHED_DENSITY[0][0]).is_file():
-        files = files + PUBLISHED_DENSITY
+    """Copy a study's files (:meth:`RobustnessFiles.published`: summary, results, plots and
+    the per-draw diagnostics, one table with a ``draw`` column) from ``out_dir`` to
+    ``committed`` (:func:`flows.provenance.publish`)."""
+    files = [(path.name, dst) for path, dst in RobustnessFiles(Path(out_dir)).published(name)]
     return provenance.publish(out_dir, name, files, committed)
 
 
@@ -331,9 +366,10 @@ def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> bo
             m: half_closure_level(pooled_density, m) for m in study.rcfg.density.methods
         },
     }
-    write_parquet(per_draw, study.out / "dose_response_draws.parquet")
-    write_parquet(pooled_density, study.out / "dose_response.parquet")
-    save_figure(plot_dose_response(per_draw, pooled_density), study.out / "dose_response.png")
+    pooled_path, per_draw_path, plot_path = RobustnessFiles(study.out).dose_response
+    write_parquet(per_draw, per_draw_path)
+    write_parquet(pooled_density, pooled_path)
+    save_figure(plot_dose_response(per_draw, pooled_density), plot_path)
     return True
 
 
@@ -341,11 +377,12 @@ def _write_results(out: Path, summary: dict, draws: list[_DrawResult]) -> None:
     """The study's summary, diagnostics, results.md and its forest and gap-closure plots."""
     diagnostics = [d.diagnostics for d in draws]
     diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
-    write_json(summary, out / "summary.json")
-    write_parquet(diag, out / "diagnostics.parquet")
-    write_text(report.robustness_results_markdown(summary, diag), out / "results.md")
-    save_figure(report.plot_forest(summary), out / "forest.png")
-    save_figure(report.plot_gap_closure(summary), out / "gap_closure.png")
+    files = RobustnessFiles(out)
+    write_json(summary, files.summary)
+    write_parquet(diag, files.diagnostics)
+    write_text(report.robustness_results_markdown(summary, diag), files.results)
+    save_figure(report.plot_forest(summary), files.forest)
+    save_figure(report.plot_gap_closure(summary), files.gap_closure)
 
 
 def _log_pooled(run, pooled: dict) -> None:
@@ -378,15 +415,15 @@ def robustness(
         run.params({"draws": study.n, "draw_seed": rcfg.seed, "base": rcfg.base})
         results = _run_draws(study, dask_address)
         summary = _study_summary(study, results)
-        density = _dose_response(study, summary, results)
+        _dose_response(study, summary, results)
         _write_results(out, summary, results)
         _log_pooled(run, summary["pooled"])
-        for f, _ in PUBLISHED + (PUBLISHED_DENSITY if density else ()):
-            run.artifact(out / f)
+        for path, _ in RobustnessFiles(out).published(rcfg.name):
+            run.artifact(path)
         if publish_results:
             for path in publish(out, rcfg.name):
                 print(f"published {path}")
     pooled = summary["pooled"]
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
-    print(f"\nresults: {out / 'results.md'}")
+    print(f"\nresults: {RobustnessFiles(out).results}")
     return RobustnessArtifact(out, summary)

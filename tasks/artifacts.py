@@ -16,6 +16,14 @@ import pandas as pd
 
 from tasks.common import write_json
 
+#: The files stages write in their directories, named once: the writer and every reader use
+#: these (or the records' properties below).
+STAGE_SUMMARY = "summary.json"  # a design-time stage's summary (repertoire, basis)
+REPERTOIRE_TABLE = "repertoire.parquet"
+RANDOM_SEARCH = "random_search.json"
+BASIS_ARRAYS = "basis.npz"
+MODEL_TRACE = "trace.parquet"  # in a cluster model's directory: one record per Gibbs sweep
+
 
 @dataclass(frozen=True)
 class Repertoire:
@@ -36,7 +44,7 @@ class Repertoire:
     @property
     def table(self) -> Path:
         """``repertoire.parquet``: columns p00..p35, dx, dy, dyaw (K rows)."""
-        return self.root / "repertoire.parquet"
+        return self.root / REPERTOIRE_TABLE
 
     def load(self) -> pd.DataFrame:
         return pd.read_parquet(self.table)
@@ -88,7 +96,7 @@ class BasisArtifact:
 
     @property
     def path(self) -> Path:
-        return self.root / "basis.npz"
+        return self.root / BASIS_ARRAYS
 
     def cache_token(self) -> str:
         return self.key
@@ -172,9 +180,59 @@ class ClusterArtifact:
     scores: dict = field(default_factory=dict, compare=False, hash=False)
     experiences_hash: str = ""  # content hash of the experiences it was fitted on
 
+    @property
+    def trace(self) -> Path:
+        """The Gibbs sweeps' records (``trace.parquet``; absent in a model from before them)."""
+        return self.model_dir / MODEL_TRACE
+
     def cache_token(self) -> str:
         # The directory is unique per (store, version) and versions are immutable.
         return str(self.model_dir)
+
+
+@dataclass(frozen=True)
+class EvaluationFiles:
+    """The evaluation's files in ``out_dir``: what its flow and its report task write and what
+    the robustness study and the dose-response read."""
+
+    out_dir: Path
+
+    @property
+    def actions(self) -> Path:
+        """Every action of every episode (the flow's robot batches, concatenated)."""
+        return self.out_dir / "actions.parquet"
+
+    @property
+    def cases(self) -> Path:
+        """The test cases (test set, condition, spec, seed)."""
+        return self.out_dir / "cases.parquet"
+
+    @property
+    def episodes(self) -> Path:
+        """One row per episode (method, case, planner replicate): the episode metrics."""
+        return self.out_dir / "episodes.parquet"
+
+    @property
+    def case_metrics(self) -> Path:
+        """One row per (method, case): the mean over its planner replicates."""
+        return self.out_dir / "cases_metrics.parquet"
+
+    @property
+    def calibration(self) -> Path:
+        return self.out_dir / "calibration.parquet"
+
+    @property
+    def summary(self) -> Path:
+        return self.out_dir / "summary.json"
+
+    @property
+    def results(self) -> Path:
+        """``results.md``: the tables, then the run's provenance."""
+        return self.out_dir / "results.md"
+
+    def logged(self) -> tuple[Path, ...]:
+        """What the evaluation logs to MLflow besides its plots."""
+        return (self.summary, self.results, self.actions, self.episodes, self.cases)
 
 
 @dataclass(frozen=True)
@@ -188,8 +246,12 @@ class EvaluationArtifact:
     reproduction_line: str = field(default="", compare=False, hash=False)
 
     @property
+    def files(self) -> EvaluationFiles:
+        return EvaluationFiles(self.out_dir)
+
+    @property
     def results_md(self) -> Path:
-        return self.out_dir / "results.md"
+        return self.files.results
 
 
 def save_pointer(path: Path, fleet: FleetArtifact, model: ClusterArtifact | None) -> None:

@@ -12,7 +12,7 @@ from prefect import task
 from clusterte.basis import DIMS, Basis, fit_basis, projection_error
 from clusterte.condition_outcomes import outcome_tensor
 from clusterte.plotting import plt
-from tasks.artifacts import BasisArtifact, ConditionOutcomes
+from tasks.artifacts import BASIS_ARRAYS, STAGE_SUMMARY, BasisArtifact, ConditionOutcomes
 from tasks.caching import STAGE_CACHE
 from tasks.common import save_figure, write_json, write_npz, write_parquet
 
@@ -37,10 +37,10 @@ def fit_basis_task(
     A, _ = outcome_tensor(table, train, len(rep))
     valid = np.isfinite(A).all(axis=2)
     basis = fit_basis(A, valid, intact, settings.rank, settings.explained_variance)
-    write_npz(out / "basis.npz", **basis.save_arrays())
+    write_npz(out / BASIS_ARRAYS, **basis.save_arrays())
     full = fit_basis(A, valid, intact, rank=min(len(train), len(rep)))
     summary = {
-        "basis": str(out / "basis.npz"),
+        "basis": str(out / BASIS_ARRAYS),
         "rank": basis.rank,
         "n_train": len(train),
         "n_heldout": len(held),
@@ -68,7 +68,7 @@ def fit_basis_task(
             for i, d in enumerate(DIMS)
         }
     save_figure(_scree(full, basis.rank, summary.get("heldout_error_curve")), out / "scree.png")
-    write_json(summary, out / "summary.json")
+    write_json(summary, out / STAGE_SUMMARY)
     return BasisArtifact(out, out.name, basis.rank, summary)
 
 

@@ -18,7 +18,7 @@ from clusterte.qd.run import evolve, random_search
 from clusterte.sim.conditions import ConditionSpec
 from clusterte.sim.evaluator import evaluate_batch
 from clusterte.sim.world import SimSettings
-from tasks.artifacts import Repertoire
+from tasks.artifacts import RANDOM_SEARCH, REPERTOIRE_TABLE, STAGE_SUMMARY, Repertoire
 from tasks.caching import STAGE_CACHE
 from tasks.common import save_figure, write_json, write_parquet
 
@@ -82,7 +82,7 @@ def run_map_elites(
     me = evolve(repertoire, seed, evaluate, out / "checkpoint.pkl", on_batch)
     bar.close()
     df = me.repertoire()
-    write_parquet(df, out / "repertoire.parquet")
+    write_parquet(df, out / REPERTOIRE_TABLE)
     write_parquet(pd.DataFrame(me.history), out / "history.parquet")
     save_figure(
         archive_heatmap(
@@ -108,7 +108,7 @@ def run_map_elites(
             "out_dir": str(out),
             "descriptor_reach": list(result.reach),
         },
-        out / "summary.json",
+        out / STAGE_SUMMARY,
     )
     return result
 
@@ -126,7 +126,7 @@ def run_random_search(
     """Uniform random policies at the same budget, in the same archive."""
     get_run_logger().info("random search: %d evaluations", budget)
     result = random_search(repertoire, seed, budget, intact_evaluator(sim, workers, dask_address))
-    write_json(result, Path(out_dir) / "random_search.json")
+    write_json(result, Path(out_dir) / RANDOM_SEARCH)
     return result
 
 

@@ -16,7 +16,7 @@ from clusterte.adapt.context import AdaptationContext
 from clusterte.model_store import ModelStore
 from clusterte.priors import ClusterModel
 from clusterte.reclustering import cluster_experiences, extend_model, robot_seed_keys
-from tasks.artifacts import ClusterArtifact, FleetArtifact
+from tasks.artifacts import MODEL_TRACE, ClusterArtifact, FleetArtifact
 from tasks.common import write_json, write_parquet
 from tasks.experiences import FIT_RECORD, experiences_digest, fit_record, read_experiences
 
@@ -124,7 +124,7 @@ def recluster_task(
 
     def write(directory: Path) -> None:
         model.save(directory)
-        write_parquet(pd.DataFrame(trace), directory / "trace.parquet")
+        write_parquet(pd.DataFrame(trace), directory / MODEL_TRACE)
         write_json(record, directory / FIT_RECORD)
 
     version, out = store.save(write, key=fit_key)

@@ -18,6 +18,7 @@ from clusterte.methods import HEADLINE, REFERENCE
 from clusterte.priors import ClusterModel
 from clusterte.reclustering import cluster_scores, subcluster_table
 from clusterte.test_sets import SEEN
+from tasks.artifacts import MODEL_TRACE, EvaluationFiles
 from tasks.common import save_figure, write_json, write_parquet
 
 if TYPE_CHECKING:
@@ -34,7 +35,7 @@ def score_clusters(model_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
     model, truth = ClusterModel.load(model_dir), pd.read_parquet(ground_truth)
     df, table, scores = cluster_scores(model, truth)
     out = Path(out_dir)
-    trace = Path(model_dir) / "trace.parquet"
+    trace = Path(model_dir) / MODEL_TRACE
     if trace.is_file():
         records = pd.read_parquet(trace).to_dict("records")
         save_figure(report.plot_gibbs_trace(records), out / "trace.png")
@@ -65,14 +66,15 @@ def write_report(
 ) -> dict:
     """Metrics, paired tests, plots and Markdown of every method (``summary.json``)."""
     out = Path(out_dir)
+    files = EvaluationFiles(out)
     actions = pd.read_parquet(actions_path)
     episodes = report.episode_metrics(actions, arena.n_targets, arena.max_actions_per_target)
-    write_parquet(report.capability_recovered(episodes), out / "episodes.parquet")
+    write_parquet(report.capability_recovered(episodes), files.episodes)
     # A case's metric is the mean over its planner replicates (paired tests pair cases).
     cap = report.capability_recovered(report.case_metrics(episodes))
-    write_parquet(cap, out / "cases_metrics.parquet")
+    write_parquet(cap, files.case_metrics)
     calibration = report.calibration(actions)
-    write_parquet(calibration, out / "calibration.parquet")
+    write_parquet(calibration, files.calibration)
     summary = report.summarize(
         cap,
         baselines,
@@ -83,7 +85,7 @@ def write_report(
         attribution=attribution,
         primary=primary,
     )
-    (out / "results.md").write_text(report.markdown_table(summary))
+    files.results.write_text(report.markdown_table(summary))
     main = report.main_fraction(actions[actions["test_set"] != "reference"])
     save_figure(report.plot_learning_curves(main, arena.n_targets), out / "learning_curves.png")
     save_figure(report.plot_prediction_error(main), out / "prediction_error.png")
@@ -95,7 +97,7 @@ def write_report(
         summary["rte_missing_leg_prediction_error"] = report.prediction_error_by_index(
             missing
         ).to_dict("list")
-    write_json(summary, out / "summary.json")
+    write_json(summary, files.summary)
     save_figure(report.plot_method_means(summary), out / "method_means.png")
     if (main["method"] == HEADLINE).any():
         save_figure(report.plot_cluster_weights(main), out / "cluster_weights.png")
