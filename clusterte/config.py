@@ -369,6 +369,19 @@ class ClusteringConfig(_Section):
         return self
 
 
+def unfitted_option(method: str, clustering: ClusteringConfig) -> str | None:
+    """The ``clustering`` key that must be on for ``method``'s model parts to be fitted (the
+    fine-tuned basis, the sub-clusters, the mixture calibration), or None if they all are."""
+    parts = method_spec(method).model_parts
+    if ModelPart.FINETUNED in parts and not clustering.finetune.enabled:
+        return "clustering.finetune.enabled"
+    if parts - {ModelPart.FINETUNED} and not clustering.subclusters.enabled:
+        return "clustering.subclusters.enabled"
+    if ModelPart.CALIBRATION in parts and not clustering.subclusters.calibration:
+        return "clustering.subclusters.calibration"
+    return None
+
+
 class EvaluationConfig(_Section):
     n_seen: int = Field(10, ge=0)
     novel: str | None = "conditions/novel.yaml"
@@ -458,16 +471,14 @@ class ExperimentConfig(_Section):
     @model_validator(mode="after")
     def _variants_have_models(self) -> ExperimentConfig:
         used = [("evaluation.methods has", m) for m in self.evaluation.methods]
+        if self.fleet.agent != AUTO_AGENT:
+            used.append(("fleet.agent is", self.fleet.agent))
         if self.fleet.waves > 1:
             used.append(("fleet.wave_agent is", self.fleet.wave_agent))
         for where, method in used:
-            parts = method_spec(method).model_parts
-            if ModelPart.FINETUNED in parts and not self.clustering.finetune.enabled:
-                raise ValueError(f"{where} {method}: set clustering.finetune.enabled")
-            if parts - {ModelPart.FINETUNED} and not self.clustering.subclusters.enabled:
-                raise ValueError(f"{where} {method}: set clustering.subclusters.enabled")
-            if ModelPart.CALIBRATION in parts and not self.clustering.subclusters.calibration:
-                raise ValueError(f"{where} {method}: set clustering.subclusters.calibration")
+            option = unfitted_option(method, self.clustering)
+            if option is not None:
+                raise ValueError(f"{where} {method}: set {option}")
         return self
 
     @model_validator(mode="after")
@@ -685,17 +696,10 @@ def load_robustness_config(path: str | Path) -> RobustnessConfig:
     except ValidationError as err:
         raise ConfigFileError(format_validation_error(path, err)) from None
     for m in cfg.density.methods if cfg.density else ():
-        parts = method_spec(m).model_parts
-        if ModelPart.FINETUNED in parts and not draw_cfg.clustering.finetune.enabled:
+        option = unfitted_option(m, draw_cfg.clustering)
+        if option is not None:
             raise ConfigFileError(
-                f"{path}: density.methods has {m}: set clustering.finetune.enabled"
-            )
-        if parts - {ModelPart.FINETUNED} and not draw_cfg.clustering.subclusters.enabled:
-            raise ConfigFileError(
-                f"{path}: density.methods has {m}: set clustering.subclusters.enabled in {base}"
-            )
-        if ModelPart.CALIBRATION in parts and not draw_cfg.clustering.subclusters.calibration:
-            raise ConfigFileError(
-                f"{path}: density.methods has {m}: set clustering.subclusters.calibration"
+                f"{path}: density.methods has {m}: set {option} (in this file's clustering "
+                f"override or in {base})"
             )
     return cfg

@@ -130,10 +130,11 @@ def cmd_field_sim(args) -> int:
 
     from clusterte.field import FieldClient, FieldRequestError
     from clusterte.field.robots import run_field_robot
-    from flows.field import field_jobs
+    from flows.field import FIELD_ROBOT_START, field_jobs
     from flows.field_process import token as service_token
 
-    jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, args.first)
+    first = FIELD_ROBOT_START if args.first is None else args.first
+    jobs, repertoire_id = field_jobs(args.config, args.robots, args.method, first)
     model = args.model if args.model == "current" else int(args.model)
     token = service_token()
     if args.cafile and not Path(args.cafile).is_file():
@@ -575,7 +576,9 @@ def build_parser() -> argparse.ArgumentParser:
     fs.add_argument("--method", default=HEADLINE, help=f"the robots' method (default {HEADLINE})")
     fs.add_argument("--model", default="current", help="model version or 'current'")
     fs.add_argument(
-        "--first", type=int, default=100_000, help="index of the first robot (its situation draw)"
+        "--first",
+        type=int,
+        help="index of the first robot (its situation draw; default: past every fleet robot's)",
     )
     fs.add_argument("--out", help="write every robot's steps to this Parquet file")
     fs.set_defaults(func=cmd_field_sim)

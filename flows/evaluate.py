@@ -278,6 +278,7 @@ def evaluate(
         ),
     )
     base = Path(out_dir) if out_dir else cfg.stage_dir("evaluation", key)
+    files = EvaluationFiles(base)
     with mlflow_run(
         cfg, "evaluate", parent_run_id, sections=("evaluation", "arena", "mcts")
     ) as run:
@@ -288,11 +289,11 @@ def evaluate(
             batches.append(run_robot_batch.submit(batch_jobs, runs, cfg.workers, dask_address))
         actions = pd.concat([pd.read_parquet(b.result()) for b in batches], ignore_index=True)
         actions = left_out_rows(actions)
-        write_parquet(actions, EvaluationFiles(base).actions)
-        write_parquet(cases, EvaluationFiles(base).cases)
+        write_parquet(actions, files.actions)
+        write_parquet(cases, files.cases)
         summary = report_with_provenance(cfg, setup, base)
         log_evaluation(run, cfg, base, summary, methods)
-    print(EvaluationFiles(base).results.read_text())
+    print(files.results.read_text())
     reproduction = compare_with_committed(summary, cfg.name)
     print(reproduction.line)
     return EvaluationArtifact(base, summary, reproduction.verdict, reproduction.line)

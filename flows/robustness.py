@@ -91,21 +91,27 @@ class RobustnessFiles:
         return self.out_dir / "diagnostics.parquet"
 
     @property
-    def dose_response(self) -> tuple[Path, Path, Path]:
-        """The pooled table, the per-draw table and their plot (when the study ran one)."""
-        return (
-            self.out_dir / "dose_response.parquet",
-            self.out_dir / "dose_response_draws.parquet",
-            self.out_dir / "dose_response.png",
-        )
+    def dose_response(self) -> Path:
+        """The pooled dose-response table (when the study ran one)."""
+        return self.out_dir / "dose_response.parquet"
 
-    def published(self, name: str) -> list[tuple[Path, str]]:
-        """(file, its committed name) for a study called ``name``: ``<name>-<file>``, plots
-        ``<name>_<file>``; the dose-response's files if the study wrote them."""
+    @property
+    def dose_response_draws(self) -> Path:
+        """The dose-response per draw (a ``draw`` column)."""
+        return self.out_dir / "dose_response_draws.parquet"
+
+    @property
+    def dose_response_plot(self) -> Path:
+        return self.out_dir / "dose_response.png"
+
+    def published(self) -> list[tuple[Path, str]]:
+        """(file, its committed name with ``{name}`` for the study's name) for what
+        :func:`publish` copies: ``{name}-<file>``, plots ``{name}_<file>``; the dose-response's
+        files if the study wrote them (its folder is keyed by its config, density included)."""
         files = [self.summary, self.results, self.forest, self.gap_closure, self.diagnostics]
-        if self.dose_response[0].is_file():
-            files += list(self.dose_response)
-        return [(f, f"{name}{'_' if f.suffix == '.png' else '-'}{f.name}") for f in files]
+        if self.dose_response.is_file():
+            files += [self.dose_response, self.dose_response_draws, self.dose_response_plot]
+        return [(f, f"{{name}}{'_' if f.suffix == '.png' else '-'}{f.name}") for f in files]
 
 
 @dataclass(frozen=True)
@@ -227,7 +233,7 @@ def publish(out_dir: Path, name: str, committed: Path = COMMITTED) -> list[Path]
     """Copy a study's files (:meth:`RobustnessFiles.published`: summary, results, plots and
     the per-draw diagnostics, one table with a ``draw`` column) from ``out_dir`` to
     ``committed`` (:func:`flows.provenance.publish`)."""
-    files = [(path.name, dst) for path, dst in RobustnessFiles(Path(out_dir)).published(name)]
+    files = [(path.name, dst) for path, dst in RobustnessFiles(Path(out_dir)).published()]
     return provenance.publish(out_dir, name, files, committed)
 
 
@@ -352,12 +358,12 @@ def _study_summary(study: _Study, draws: list[_DrawResult]) -> dict:
     }
 
 
-def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> bool:
+def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> None:
     """Pool the draws' dose-responses into ``summary["dose_response"]`` and write their tables
-    and plot; False (nothing done) when the study ran none."""
+    and plot; nothing when the study ran none."""
     done = [(k, d.density) for k, d in enumerate(draws) if d.density is not None]
     if not done:
-        return False
+        return
     per_draw = pd.concat([dr.table.assign(draw=k) for k, dr in done], ignore_index=True)
     pooled_density = dose_response_table([dr.data for _, dr in done])
     summary["dose_response"] = {
@@ -366,11 +372,10 @@ def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> bo
             m: half_closure_level(pooled_density, m) for m in study.rcfg.density.methods
         },
     }
-    pooled_path, per_draw_path, plot_path = RobustnessFiles(study.out).dose_response
-    write_parquet(per_draw, per_draw_path)
-    write_parquet(pooled_density, pooled_path)
-    save_figure(plot_dose_response(per_draw, pooled_density), plot_path)
-    return True
+    files = RobustnessFiles(study.out)
+    write_parquet(per_draw, files.dose_response_draws)
+    write_parquet(pooled_density, files.dose_response)
+    save_figure(plot_dose_response(per_draw, pooled_density), files.dose_response_plot)
 
 
 def _write_results(out: Path, summary: dict, draws: list[_DrawResult]) -> None:
@@ -418,7 +423,7 @@ def robustness(
         _dose_response(study, summary, results)
         _write_results(out, summary, results)
         _log_pooled(run, summary["pooled"])
-        for path, _ in RobustnessFiles(out).published(rcfg.name):
+        for path, _ in RobustnessFiles(out).published():
             run.artifact(path)
         if publish_results:
             for path in publish(out, rcfg.name):

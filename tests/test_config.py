@@ -99,6 +99,14 @@ def test_variant_methods_need_their_clustering_options():
     with pytest.raises(ValueError, match="proposed_cal: set clustering.subclusters.calibration"):
         ExperimentConfig(name="x", evaluation={"methods": ["proposed_cal"]}, clustering=no_cal)
     ExperimentConfig(name="x", evaluation={"methods": ["proposed_hybrid"]}, clustering=no_cal)
+    # ... and so does a fleet that adapts with one (not only its later waves)
+    with pytest.raises(ValueError, match="fleet.agent is proposed_cal: set clustering.subcl"):
+        ExperimentConfig(
+            name="x",
+            evaluation={"methods": ["rte"]},
+            fleet={"agent": "proposed_cal"},
+            clustering=no_cal,
+        )
 
 
 def test_waves_adapt_with_any_fleet_method_that_has_its_options():

@@ -19,6 +19,10 @@ from clusterte.adapt.mcts import (
     wrap_angle,
 )
 
+#: The search these behaviour tests were written at (the library's defaults until they became
+#: the configuration's 300 / 6 / 0.9): a bigger one than the experiments plan with.
+SEARCH = MCTSConfig(iterations=400, max_depth=10, gamma=0.95)
+
 
 def synthetic_repertoire(K: int, rng: np.random.Generator, radius: float = 0.5):
     """(mean, var) (K, 3): end points uniform over a disc, yaw in ±0.6 rad, std 1-8 cm."""
@@ -152,7 +156,7 @@ def test_plan_avoids_action_leaving_the_arena():
     naive = int(np.argmin(np.linalg.norm(compose(pose, mean)[:, :2] - target, axis=1)))
     assert naive == 0  # the naive greedy choice leaves the arena
     for seed in range(3):
-        a = plan(pose, target, mean, var, arena, MCTSConfig(), np.random.default_rng(seed))
+        a = plan(pose, target, mean, var, arena, SEARCH, np.random.default_rng(seed))
         end = end_of(pose, mean, a)
         assert a not in (0, 1)
         assert not arena.segment_collides(pose[:2], end[:2])
@@ -166,11 +170,11 @@ def test_obstacle_avoidance_closed_loop():
     pose = np.array([0.0, 0.0, 0.0])
     target = np.array([1.1, 0.0])
     rng = np.random.default_rng(3)
-    a = plan(pose, target, mean, var, arena, MCTSConfig(), rng)
+    a = plan(pose, target, mean, var, arena, SEARCH, rng)
     assert not arena.segment_collides(pose[:2], end_of(pose, mean, a)[:2])
     # executing mean outcomes reaches the target without touching the obstacle
     for _ in range(8):
-        a = plan(pose, target, mean, var, arena, MCTSConfig(), rng)
+        a = plan(pose, target, mean, var, arena, SEARCH, rng)
         new = end_of(pose, mean, a)
         assert not arena.segment_collides(pose[:2], new[:2])
         pose = new
@@ -205,7 +209,7 @@ def test_multistep_target_first_action_makes_progress():
     for seed, yaw, heading in [(0, 0.0, 0.0), (1, 1.0, 2.5), (2, -2.0, -1.2)]:
         pose = np.array([-0.5, 0.3, yaw])
         target = pose[:2] + 1.5 * np.array([math.cos(heading), math.sin(heading)])
-        a = plan(pose, target, mean, var, arena, MCTSConfig(), np.random.default_rng(seed))
+        a = plan(pose, target, mean, var, arena, SEARCH, np.random.default_rng(seed))
         d1 = np.linalg.norm(end_of(pose, mean, a)[:2] - target)
         assert d1 < 1.5 - 0.25, (seed, d1)
 
@@ -223,7 +227,7 @@ def test_variance_matters_near_wall(risky_first):
     mean = np.array([pair[0][0], pair[1][0], *others])
     var = np.array([pair[0][1], pair[1][1], *([[1e-4] * 3] * len(others))])
     i_safe = 1 if risky_first else 0
-    a, st = plan(pose, target, mean, var, arena, MCTSConfig(), np.random.default_rng(0), True)
+    a, st = plan(pose, target, mean, var, arena, SEARCH, np.random.default_rng(0), True)
     assert a == i_safe
     q = dict(zip(st["root_actions"], st["root_values"], strict=True))
     assert q[i_safe] > q[1 - i_safe]

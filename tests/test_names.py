@@ -47,10 +47,10 @@ def test_published_names_are_the_committed_files(tmp_path, repo):
 
     committed = {p.name for p in (repo / "docs" / "results").iterdir()}
     files = RobustnessFiles(tmp_path)
-    assert len(files.published("robustness")) == 5  # no dose-response written: not published
-    for path in files.dose_response:
+    assert len(files.published()) == 5  # no dose-response written: not published
+    for path in (files.dose_response, files.dose_response_draws, files.dose_response_plot):
         path.touch()
-    published = files.published("robustness")
+    published = [(p, dst.format(name="robustness")) for p, dst in files.published()]
     assert {dst for _, dst in published} <= committed and len(published) == 8
     assert all(p.parent == tmp_path for p, _ in published)
     for _, dst in RUN_FILES:

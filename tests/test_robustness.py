@@ -243,6 +243,14 @@ def test_a_robustness_config_is_checked_against_its_base(tmp_path, repo):
     assert load_robustness_config(write(off)).clustering == {"finetune": {"enabled": False}}
     with pytest.raises(ConfigFileError, match="density.methods has proposed_ft: set clust"):
         load_robustness_config(write(off + "density: {levels: [1], methods: [proposed_ft]}\n"))
+    no_cal = "clustering: {finetune: {enabled: false}, subclusters: {calibration: false}}\n"
+    no_cal += "evaluation: {methods: [rte, proposed_hybrid, oracle]}\n"
+    with pytest.raises(
+        ConfigFileError,
+        match="density.methods has proposed_cal: set clustering.subclusters.calibration "
+        r"\(in this file's clustering override",
+    ):
+        load_robustness_config(write(no_cal + "density: {levels: [1], methods: [proposed_cal]}\n"))
     missing = tmp_path / "m.yaml"
     missing.write_text("name: r\nbase: nowhere.yaml\n")
     with pytest.raises(ConfigFileError, match="not found"):
