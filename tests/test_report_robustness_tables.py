@@ -77,11 +77,13 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
     _assert_well_formed(text)
     lines = text.split("\n")
     headings = [line for line in lines if line.startswith("#")]
+    # configs/robustness.yaml fits no mixture calibration (no row reads it), so its results
+    # have no calibration table (a draw with one: test_a_draws_calibration_entry_and_its_table)
+    assert all(d["calibration"] is None for d in summary["draws"])
     assert headings == [
         "# Robustness over drawn deployments",
         "## Draws",
         "## Gap closure per draw (Fieller 95 % interval, seen cases)",
-        "## The calibration each draw's fleet chose (proposed_temper, proposed_cal)",
         "## Dose-response within worlds (robots per situation, nested subsets)",
         "## Pooled (random effects over draws, Hartung-Knapp)",
         "## Where the fleet priors fall short (per situation, every draw)",
@@ -99,7 +101,8 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
     control = first["primary"]["seen"]["oracle_vs_rte"]
     assert cells[5].startswith(f"{control['mean_difference']:+.2f} (")
 
-    pooled = [line for line in _section(lines, headings[5]) if line.startswith("| ")]
+    pooled_heading = "## Pooled (random effects over draws, Hartung-Knapp)"
+    pooled = [line for line in _section(lines, pooled_heading) if line.startswith("| ")]
     assert len(pooled) == len(summary["pooled"]) + 1
     name, e = "proposed_sub_vs_rte", summary["pooled"]["proposed_sub_vs_rte"]
     row = next(line for line in pooled if line.startswith("| proposed_sub − rte |"))
@@ -112,7 +115,8 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
     assert e["p_value"] < 0.001 and row.count("| < 0.001 |") >= 1 and "<0.001" not in text
 
     dose = summary["dose_response"]
-    dose_rows = [line for line in _section(lines, headings[4]) if line.startswith("| ")]
+    dose_heading = "## Dose-response within worlds (robots per situation, nested subsets)"
+    dose_rows = [line for line in _section(lines, dose_heading) if line.startswith("| ")]
     assert len(dose_rows) == len(dose["pooled"]) + 1
     assert any(line.startswith("Fewest robots per situation") for line in lines)
 
