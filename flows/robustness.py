@@ -216,10 +216,10 @@ def draw_entry(
 
 def draw_diagnostics(result, index: int) -> pd.DataFrame:
     """:func:`clusterte.report.situation_diagnostics` of one draw's pipeline result."""
-    out = result.evaluation.out_dir
+    files = result.evaluation.files
     diag = report.situation_diagnostics(
-        pd.read_parquet(EvaluationFiles(out).case_metrics),
-        pd.read_parquet(EvaluationFiles(out).actions),
+        pd.read_parquet(files.case_metrics),
+        pd.read_parquet(files.actions),
         pd.read_parquet(result.fleet.steps),
         pd.read_parquet(result.fleet.ground_truth),
         methods=methods_where(lambda s: s.diagnosed),
@@ -250,6 +250,10 @@ class _Study:
     n: int
     out: Path
     evaluation: dict
+
+    @property
+    def files(self) -> RobustnessFiles:
+        return RobustnessFiles(self.out)
 
 
 @dataclass(frozen=True)
@@ -372,17 +376,16 @@ def _dose_response(study: _Study, summary: dict, draws: list[_DrawResult]) -> No
             m: half_closure_level(pooled_density, m) for m in study.rcfg.density.methods
         },
     }
-    files = RobustnessFiles(study.out)
+    files = study.files
     write_parquet(per_draw, files.dose_response_draws)
     write_parquet(pooled_density, files.dose_response)
     save_figure(plot_dose_response(per_draw, pooled_density), files.dose_response_plot)
 
 
-def _write_results(out: Path, summary: dict, draws: list[_DrawResult]) -> None:
+def _write_results(files: RobustnessFiles, summary: dict, draws: list[_DrawResult]) -> None:
     """The study's summary, diagnostics, results.md and its forest and gap-closure plots."""
     diagnostics = [d.diagnostics for d in draws]
     diag = pd.concat(diagnostics, ignore_index=True) if diagnostics else pd.DataFrame()
-    files = RobustnessFiles(out)
     write_json(summary, files.summary)
     write_parquet(diag, files.diagnostics)
     write_text(report.robustness_results_markdown(summary, diag), files.results)
@@ -421,14 +424,14 @@ def robustness(
         results = _run_draws(study, dask_address)
         summary = _study_summary(study, results)
         _dose_response(study, summary, results)
-        _write_results(out, summary, results)
+        _write_results(study.files, summary, results)
         _log_pooled(run, summary["pooled"])
-        for path, _ in RobustnessFiles(out).published():
+        for path, _ in study.files.published():
             run.artifact(path)
         if publish_results:
             for path in publish(out, rcfg.name):
                 print(f"published {path}")
     pooled = summary["pooled"]
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
-    print(f"\nresults: {RobustnessFiles(out).results}")
+    print(f"\nresults: {study.files.results}")
     return RobustnessArtifact(out, summary)
