@@ -14,6 +14,8 @@ from clusterte import report
 from clusterte.report._tables import _fmt_p
 
 RESULTS = "docs/results"
+DOSE_HEADING = "## Dose-response within worlds (robots per situation, nested subsets)"
+POOLED_HEADING = "## Pooled (random effects over draws, Hartung-Knapp)"
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +86,8 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
         "# Robustness over drawn deployments",
         "## Draws",
         "## Gap closure per draw (Fieller 95 % interval, seen cases)",
-        "## Dose-response within worlds (robots per situation, nested subsets)",
-        "## Pooled (random effects over draws, Hartung-Knapp)",
+        DOSE_HEADING,
+        POOLED_HEADING,
         "## Where the fleet priors fall short (per situation, every draw)",
     ]
     draws = summary["draws"]
@@ -101,8 +103,7 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
     control = first["primary"]["seen"]["oracle_vs_rte"]
     assert cells[5].startswith(f"{control['mean_difference']:+.2f} (")
 
-    pooled_heading = "## Pooled (random effects over draws, Hartung-Knapp)"
-    pooled = [line for line in _section(lines, pooled_heading) if line.startswith("| ")]
+    pooled = [line for line in _section(lines, POOLED_HEADING) if line.startswith("| ")]
     assert len(pooled) == len(summary["pooled"]) + 1
     name, e = "proposed_sub_vs_rte", summary["pooled"]["proposed_sub_vs_rte"]
     row = next(line for line in pooled if line.startswith("| proposed_sub − rte |"))
@@ -115,8 +116,7 @@ def test_the_robustness_results_of_the_committed_study(robustness_inputs):
     assert e["p_value"] < 0.001 and row.count("| < 0.001 |") >= 1 and "<0.001" not in text
 
     dose = summary["dose_response"]
-    dose_heading = "## Dose-response within worlds (robots per situation, nested subsets)"
-    dose_rows = [line for line in _section(lines, dose_heading) if line.startswith("| ")]
+    dose_rows = [line for line in _section(lines, DOSE_HEADING) if line.startswith("| ")]
     assert len(dose_rows) == len(dose["pooled"]) + 1
     assert any(line.startswith("Fewest robots per situation") for line in lines)
 
