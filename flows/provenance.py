@@ -21,7 +21,9 @@ RUN_FILES = tuple(
     (f.name, f"{{name}}-{f.name}")
     for f in (EvaluationFiles(Path()).summary, EvaluationFiles(Path()).results)
 )
-IGNORED = ("provenance",)
+#: Keys a reproduction check skips at any depth: where and by which commit a result was made
+#: (a robustness summary carries them per draw), not what it says.
+IGNORED = ("provenance", "results_dir")
 
 
 def _git(repo: Path, *args: str) -> str:
@@ -88,7 +90,7 @@ def _flat(obj, prefix: str = "") -> dict:
     if isinstance(obj, dict):
         out = {}
         for k, v in obj.items():
-            if prefix == "" and k in IGNORED:
+            if k in IGNORED:
                 continue
             out.update(_flat(v, f"{prefix}{k}."))
         return out
@@ -106,6 +108,18 @@ def _same(a, b) -> bool:
     return a == b
 
 
+def summary_differences(ours: dict, committed: dict) -> dict[str, tuple]:
+    """``{flattened key: (committed value, our value)}`` for every value that differs between
+    two summaries as JSON reads them (keys like ``draws.3.calibration``, sorted; a side
+    without the key has ``None``); :data:`IGNORED` keys are skipped and NaN equals NaN."""
+    a, b = _flat(ours), _flat(committed)
+    return {
+        k: (b.get(k), a.get(k))
+        for k in sorted(a.keys() | b.keys())
+        if not _same(a.get(k), b.get(k))
+    }
+
+
 def machine_line(m: dict | None) -> str:
     """One line of a provenance's machine: CPU, SIMD level, numeric mode, key versions."""
     if not m:
@@ -121,8 +135,13 @@ def machine_line(m: dict | None) -> str:
 
 def headline_comparisons(summary: dict) -> dict[str, dict]:
     """The comparisons a README quotes: every primary comparison and the positive control
-    (oracle - rte), per test set, keyed ``test_set/name``."""
-    out = {}
+    (oracle - rte), per test set, keyed ``test_set/name``; of a robustness summary, every
+    pooled comparison, keyed ``pooled/name``."""
+    out = {
+        f"pooled/{name}": {"mean_difference": e["estimate"], "ci": e.get("ci")}
+        for name, e in summary.get("pooled", {}).items()
+        if "estimate" in e
+    }
     for test_set, family in summary.get("primary", {}).items():
         for name, t in family.items():
             out[f"{test_set}/{name}"] = t
@@ -171,8 +190,7 @@ def compare_with_committed(
         return Reproduction("missing", f"no committed summary at {path} to compare with")
     committed = json.loads(path.read_text())
     ours = json.loads(json.dumps(summary, default=float))
-    a, b = _flat(ours), _flat(committed)
-    diffs = [k for k in sorted(a.keys() | b.keys()) if not _same(a.get(k), b.get(k))]
+    diffs = summary_differences(ours, committed)
     prov = committed.get("provenance", {})
     origin = prov.get("commit", "an unrecorded commit")
     rel = path.relative_to(REPO) if path.is_relative_to(REPO) else path
@@ -186,7 +204,7 @@ def compare_with_committed(
     heads = headline_comparisons(committed)
     ours_heads = headline_comparisons(ours)
     off = tuple(k for k, t in heads.items() if not _holds(t, ours_heads.get(k)))
-    shown = ", ".join(f"{k}: {b.get(k)} -> {a.get(k)}" for k in diffs[:3])
+    shown = ", ".join(f"{k}: {old} -> {new}" for k, (old, new) in list(diffs.items())[:3])
     if not off:
         return Reproduction(
             "within",

@@ -49,7 +49,7 @@ from clusterte.sim.world import SimSettings
 from flows import provenance
 from flows.density import DensityResult, density_response
 from flows.pipeline import clock, pipeline
-from flows.provenance import COMMITTED, git_commit
+from flows.provenance import COMMITTED, compare_with_committed, git_commit
 from flows.tracking import mlflow_run
 from tasks.artifacts import EvaluationFiles
 from tasks.common import save_figure, write_json, write_parquet, write_text
@@ -120,6 +120,9 @@ class RobustnessArtifact:
 
     out_dir: Path
     summary: dict
+    # How the summary compares with the committed one (flows.provenance.Reproduction.verdict).
+    reproduction: str = "missing"
+    reproduction_line: str = ""
 
     @property
     def files(self) -> RobustnessFiles:
@@ -428,10 +431,13 @@ def robustness(
         _log_pooled(run, summary["pooled"])
         for path, _ in study.files.published():
             run.artifact(path)
+        # before publishing, which would compare the summary with itself
+        reproduction = compare_with_committed(summary, rcfg.name)
         if publish_results:
             for path in publish(out, rcfg.name):
                 print(f"published {path}")
     pooled = summary["pooled"]
     print(json.dumps({k: v.get("estimate") for k, v in pooled.items()}, indent=2))
     print(f"\nresults: {study.files.results}")
-    return RobustnessArtifact(out, summary)
+    print(reproduction.line)
+    return RobustnessArtifact(out, summary, reproduction.verdict, reproduction.line)

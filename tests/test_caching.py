@@ -234,3 +234,31 @@ def test_a_report_change_moves_no_fitted_model_or_episode():
         closure = module_closure(task)
         assert not [m for m in closure if m.startswith("clusterte.report") or m == "tasks.report"]
     assert "clusterte.report" in module_closure("tasks.report")
+
+
+def test_a_robustness_summary_is_checked_against_the_committed_one(tmp_path, repo):
+    """Where a draw ran (its provenance, its results folder) is not what it says; a moved
+    value is named by its place in the draws; a pooled estimate that leaves the committed
+    interval is a headline that moved."""
+    import copy
+
+    from flows.provenance import compare_with_committed
+
+    committed = json.loads((repo / "docs/results/robustness-summary.json").read_text())
+    (tmp_path / "robustness-summary.json").write_text(json.dumps(committed))
+    elsewhere = copy.deepcopy(committed)
+    for k, draw in enumerate(elsewhere["draws"]):
+        draw["provenance"] = {"commit": "another"}
+        draw["results_dir"] = f"elsewhere/{k}"
+    assert compare_with_committed(elsewhere, "robustness", tmp_path).verdict == "identical"
+
+    moved = copy.deepcopy(committed)
+    moved["draws"][3]["calibration"] = {"temperature": 0.5}
+    res = compare_with_committed(moved, "robustness", tmp_path)
+    assert res.verdict == "within" and res.differing == ("draws.3.calibration.temperature",)
+
+    name, e = next((n, e) for n, e in committed["pooled"].items() if "estimate" in e)
+    off = copy.deepcopy(committed)
+    off["pooled"][name]["estimate"] = e["ci"][1] + 1.0
+    res = compare_with_committed(off, "robustness", tmp_path)
+    assert res.verdict == "beyond" and res.headline_off == (f"pooled/{name}",)
